@@ -1,9 +1,119 @@
-"""`unit-collect` commands: serve (placeholder until its owner fills it in)."""
+"""`unit-collect serve` (the dashboard) and `unit-collect bench dashboard`."""
 
 from __future__ import annotations
+
+import secrets
+from pathlib import Path
 
 import typer
 
 
+def run_server(
+    *,
+    data: Path,
+    sensor: str,
+    mocap: str,
+    host: str,
+    port: int,
+    token: str | None,
+    viewer: bool = True,
+    viewer_port: int | None = None,
+    job_slots: int = 1,
+    gpus: list[str] | None = None,
+) -> None:
+    """Validate the settings, print the URL (and the token), and serve until Ctrl-C."""
+    import socket
+
+    import uvicorn
+
+    from unit_collect.service.app import create_app
+    from unit_collect.service.settings import ServiceSettings, UnsafeSettings, is_loopback
+
+    if token is None and not is_loopback(host):
+        token = secrets.token_urlsafe(24)
+        typer.echo(f"binding {host}: generated access token {token}")
+    try:
+        settings = ServiceSettings(
+            data_dir=data,
+            sensor=sensor,
+            mocap=mocap,
+            host=host,
+            port=port,
+            token=token,
+            viewer=viewer,
+            viewer_port=viewer_port,
+            job_slots=job_slots,
+            gpus=gpus or [],
+        )
+    except (UnsafeSettings, ValueError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from exc
+    # Bind first so that port 0 resolves to a real port before the URL is printed.
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        typer.echo(f"error: cannot listen on {host}:{port}: {exc}", err=True)
+        raise typer.Exit(2) from exc
+    actual_port = sock.getsockname()[1]
+    if settings.viewer_port is None and port == 0:
+        settings = settings.model_copy(update={"viewer_port": 0})
+    settings = settings.model_copy(update={"port": actual_port})
+    shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+    url = f"http://{shown}:{actual_port}/" + (f"?token={settings.token}" if settings.token else "")
+    typer.echo(f"UniT Collect dashboard: {url}", color=False)
+    typer.echo(f"data directory: {settings.data_dir.resolve()}")
+    config = uvicorn.Config(create_app(settings), log_level="warning", lifespan="on")
+    server = uvicorn.Server(config)
+    server.run(sockets=[sock])
+
+
 def register(app: typer.Typer, bench: typer.Typer) -> None:
     """Add this module's commands to the root app and the bench group."""
+
+    @app.command("serve")
+    def serve(
+        data: Path = typer.Option(Path("data"), "--data", help="Data directory (datasets, runs, job queue)."),
+        sensor: str = typer.Option("sim", help="sim | sim:OBJECT | gelsight[:SERIAL] | video:PATH | none."),
+        mocap: str = typer.Option("sim", help="sim | none | natnet://HOST[:PORT][?multicast=1]."),
+        host: str = typer.Option("127.0.0.1", help="Interface to bind; not loopback needs a token."),
+        port: int = typer.Option(8000, min=0, max=65535, help="API port (0: any free port)."),
+        token: str | None = typer.Option(
+            None,
+            envvar="UNIT_COLLECT_TOKEN",
+            help="Access token (generated when binding a public interface).",
+        ),
+        viewer: bool = typer.Option(True, "--viewer/--no-viewer", help="Start the viser 3D viewer."),
+        viewer_port: int | None = typer.Option(None, help="viser port (default: API port + 1)."),
+        job_slots: int = typer.Option(1, min=1, help="Training jobs at once (one per GPU)."),
+        gpu: list[str] = typer.Option([], "--gpu", help="GPU id for a job slot (repeat: one slot each)."),
+    ) -> None:
+        """Start the dashboard: REST API, live view, 3D viewer and the training job queue."""
+        run_server(
+            data=data,
+            sensor=sensor,
+            mocap=mocap,
+            host=host,
+            port=port,
+            token=token,
+            viewer=viewer,
+            viewer_port=viewer_port,
+            job_slots=job_slots,
+            gpus=gpu,
+        )
+
+    @bench.command("dashboard")
+    def bench_dashboard(
+        duration: float = typer.Option(10.0, min=2.0, help="Seconds of each measurement."),
+        viewers: int = typer.Option(5, min=0, help="Browser-like WebSocket viewers during the load test."),
+        out: Path | None = typer.Option(None, help="Write the figures as JSON here."),
+    ) -> None:
+        """Live-view latency in Chromium, and API p99 while recording + training with N viewers."""
+        from unit_collect.service.bench import run_dashboard_bench
+
+        result = run_dashboard_bench(duration_s=duration, n_viewers=viewers)
+        typer.echo(result.report())
+        if out is not None:
+            out.write_text(result.model_dump_json(indent=2))

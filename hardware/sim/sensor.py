@@ -1,0 +1,245 @@
+"""The simulated GelSight Mini: a :class:`~hardware.sensor.TactileSensor` that renders a :class:`Scenario`.
+
+``open_sensor("sim")`` / ``open_sensor("sim:usb_plug", motion="pose", seed=3)`` make one; pass
+``scenario=`` to share the scenario with the simulated Motive (the recorder does, so recorded poses can
+be checked against the truth). Frames are due at ``scenario.start_time + k / rate_hz`` on the host
+clock and stamped with exactly that time; ``true_pose`` is the scenario's ``T_sensor_object`` at it.
+
+Holding 10 Hz on two shared cores: the scenario is deterministic, so a render thread works up to
+``lookahead_s`` ahead of the clock in small batches (taxim costs about 50-90 ms per 240x320 frame on
+one core); frames without contact reuse one background render, and rendered frames are cached on disk
+(:class:`~hardware.sim.render.SimRenderer`), so a replayed scenario costs no taxim time at all. If the
+renderer still falls behind, frames that are already late are skipped (counted in ``dropped``) rather
+than delivered stale.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from hardware.errors import ReadTimeout
+from hardware.sensor import SensorInfo, TactileFrame, TactileSensor
+from hardware.sim.render import SimRenderer
+from hardware.sim.scenario import Motion, Scenario
+
+log = logging.getLogger(__name__)
+
+
+class SimSensorConfig(BaseModel):
+    """Options of the simulated sensor."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    rate_hz: float = Field(10.0, gt=0.0, le=60.0, description="frame rate")
+    render_size: tuple[int, int] = Field((240, 320), description="taxim resolution (H, W); output is 240x320")
+    with_shadow: bool = Field(False, description="taxim shadows (3-5x slower)")
+    markers: bool = Field(True, description="draw the 7x9 marker grid and report shear")
+    lookahead_s: float = Field(1.0, ge=0.0, le=30.0, description="how far ahead of the clock to render")
+    batch_size: int = Field(4, ge=1, le=32, description="frames per taxim call")
+    cache_dir: str | None = Field(None, description="cache folder (default ~/.cache/unit_collect)")
+    disk_cache: bool = Field(True, description="keep rendered frames on disk")
+
+
+def sim_info(spec: str = "sim", config: SimSensorConfig | None = None, object_name: str = "ball") -> SensorInfo:
+    """The :class:`SensorInfo` of a simulated Mini."""
+    config = config or SimSensorConfig()
+    return SensorInfo(
+        spec=spec,
+        kind="sim",
+        name="Simulated GelSight Mini (taxim, GelSight Mini calibration)",
+        serial="sim",
+        device=None,
+        raw_size=(config.render_size[1], config.render_size[0]),
+        crop=None,
+        rate_hz=config.rate_hz,
+        settings={
+            "object": object_name,
+            "render_size": list(config.render_size),
+            "with_shadow": config.with_shadow,
+        },
+        markers=config.markers,
+    )
+
+
+def render_at(
+    scenario: Scenario, times: np.ndarray, renderer: SimRenderer
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Frames ``(N, 240, 320, 3)``, shear ``(N, 7, 9, 2)`` and true ``T_sensor_object`` ``(N, 7)`` at ``times``."""
+    contact = scenario.contact(np.asarray(times, np.float64).reshape(-1))
+    images, shear = renderer.render(scenario.object, contact.T_sensor_object, contact.anchor)
+    return images, shear, contact.T_sensor_object
+
+
+class SimSensor(TactileSensor):
+    """A simulated GelSight Mini driven by a :class:`~hardware.sim.scenario.Scenario` (see module doc)."""
+
+    def __init__(
+        self,
+        scenario: Scenario | None = None,
+        *,
+        config: SimSensorConfig | None = None,
+        renderer: SimRenderer | None = None,
+        **options: object,
+    ) -> None:
+        super().__init__()
+        self.scenario = scenario if scenario is not None else Scenario(start_time=time.time())
+        self.config = config if config is not None else SimSensorConfig(**options)
+        if config is not None and options:
+            raise TypeError(f"SimSensor: pass either config= or options, not both ({sorted(options)})")
+        c = self.config
+        self.renderer = renderer or SimRenderer(
+            render_size=c.render_size,
+            with_shadow=c.with_shadow,
+            markers=c.markers,
+            batch_size=c.batch_size,
+            cache_dir=c.cache_dir,
+            disk_cache=c.disk_cache,
+        )
+        self.dropped = 0  # frames skipped because they were late
+        self._frames: dict[int, TactileFrame] = {}
+        self._ready = threading.Condition()
+        self._render_stop = threading.Event()
+        self._render_thread: threading.Thread | None = None
+        self._next_k = 0  # next frame index the capture thread hands out
+        self._render_k = 0  # next frame index the render thread renders
+        self._render_error: BaseException | None = None
+
+    @classmethod
+    def from_spec(
+        cls,
+        object_name: str | None = None,
+        *,
+        scenario: Scenario | None = None,
+        seed: int = 0,
+        motion: Motion = "random",
+        start_time: float | None = None,
+        **options: object,
+    ) -> SimSensor:
+        """The sensor of ``sim[:OBJECT]``: a new scenario unless ``scenario`` is given."""
+        if scenario is None:
+            scenario = Scenario(
+                object_name or "ball",
+                seed=seed,
+                motion=motion,
+                start_time=time.time() if start_time is None else start_time,
+            )
+        elif object_name and object_name != scenario.config.object_name:
+            raise ValueError(
+                f"sim:{object_name} conflicts with the scenario's object {scenario.config.object_name!r}"
+            )
+        return cls(scenario, **options)
+
+    @property
+    def info(self) -> SensorInfo:
+        """Simulator settings (object, render size, shadows, rate)."""
+        name = self.scenario.config.object_name
+        info = sim_info(f"sim:{name}", self.config, name)
+        info.settings.update(
+            {"seed": self.scenario.config.seed, "motion": self.scenario.config.motion, "dropped": self.dropped}
+        )
+        return info
+
+    @property
+    def period_s(self) -> float:
+        """Time between frames."""
+        return 1.0 / self.config.rate_hz
+
+    def frame_time(self, k: int) -> float:
+        """Host time (s) of frame ``k`` of the schedule."""
+        return self.scenario.config.start_time + k * self.period_s
+
+    # --- device -----------------------------------------------------------------------------------
+    def _open(self) -> None:
+        self.renderer.warm_up()  # taxim start-up and jit happen here, not while frames are due
+        # First frame: a render batch from now, on the scenario's grid (so frames repeat across runs).
+        first_due = time.time() + 0.3
+        k0 = math.ceil((first_due - self.scenario.config.start_time) / self.period_s)
+        with self._ready:
+            self._frames.clear()
+            self._next_k = k0
+            self._render_k = k0
+            self._render_error = None
+        self._render_stop.clear()
+        self._render_thread = threading.Thread(target=self._render_loop, name="sim-render", daemon=True)
+        self._render_thread.start()
+
+    def _close(self) -> None:
+        self._render_stop.set()
+        with self._ready:
+            self._ready.notify_all()
+        if self._render_thread is not None:
+            self._render_thread.join(timeout=10.0)
+            self._render_thread = None
+
+    def _due_k(self) -> int:
+        return math.floor((time.time() - self.scenario.config.start_time) / self.period_s)
+
+    def _render_loop(self) -> None:
+        ahead = max(1, int(round(self.config.lookahead_s * self.config.rate_hz)))
+        batch = self.config.batch_size
+        while not self._render_stop.is_set():
+            with self._ready:
+                # Never render frames that are already late; never run more than `ahead` frames ahead.
+                start = max(self._render_k, self._due_k() + 1, self._next_k)
+                if start >= self._due_k() + ahead + 1:
+                    self._ready.wait(self.period_s / 2)
+                    continue
+            ks = np.arange(start, start + batch)
+            try:
+                images, shear, poses = render_at(
+                    self.scenario, np.array([self.frame_time(int(k)) for k in ks]), self.renderer
+                )
+            except Exception as exc:  # reported to the reader via _grab
+                log.exception("sim render failed")
+                with self._ready:
+                    self._render_error = exc
+                    self._ready.notify_all()
+                return
+            with self._ready:
+                for i, k in enumerate(ks):
+                    self._frames[int(k)] = TactileFrame(
+                        images[i],
+                        self.frame_time(int(k)),
+                        int(k),
+                        shear[i] if self.config.markers else None,
+                        poses[i],
+                    )
+                self._render_k = int(ks[-1]) + 1
+                for old in [k for k in self._frames if k < self._next_k]:
+                    del self._frames[old]
+                self._ready.notify_all()
+
+    def _grab(self) -> TactileFrame:
+        deadline = time.monotonic() + 5.0
+        with self._ready:
+            while True:
+                if self._render_error is not None:
+                    raise ReadTimeout(f"sim: the renderer stopped: {self._render_error!r}")
+                k = self._next_k
+                due = self._due_k()
+                if k < due:  # late already: skip to the frame due now
+                    self.dropped += due - k
+                    log.debug("sim: skipped %d late frames", due - k)
+                    for old in range(k, due):
+                        self._frames.pop(old, None)
+                    self._next_k = k = due
+                frame = self._frames.get(k)
+                if frame is not None:
+                    break
+                if time.monotonic() > deadline:
+                    raise ReadTimeout("sim: no frame rendered within 5 s (is the CPU overloaded?)")
+                self._ready.wait(0.05)
+        wait = frame.timestamp - time.time()
+        if wait > 0:
+            time.sleep(wait)  # release each frame at its time, as a camera would
+        with self._ready:
+            self._frames.pop(k, None)
+            self._next_k = k + 1
+            self._ready.notify_all()
+        return frame

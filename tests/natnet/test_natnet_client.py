@@ -1,0 +1,261 @@
+"""NatNetClient against the simulated Motive over real UDP on loopback (ephemeral ports)."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import natnet
+import numpy as np
+import pytest
+
+from hardware.errors import DeviceNotFound, UnknownRigidBody
+from hardware.mocap import MocapFrame, open_mocap
+from hardware.natnet import protocol as nn
+from hardware.natnet.client import NatNetClient, probe_natnet
+from hardware.natnet.sim_motive import SimMotiveConfig
+from unit_collect import geometry as geo
+
+
+def _collect(source, seconds: float) -> list[MocapFrame]:
+    frames: list[MocapFrame] = []
+    source.add_listener(frames.append)
+    time.sleep(seconds)
+    source.remove_listener(frames.append)
+    return frames
+
+
+def _until(predicate, timeout_s: float = 3.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+@pytest.mark.parametrize(("version", "up"), [((4, 1), "y"), ((3, 0), "y"), ((4, 2), "z")])
+def test_poses_match_the_truth_at_exposure_time(version: tuple[int, int], up: str) -> None:
+    """Through open_mocap("sim"): real UDP, Motive's Y-up world converted back to Z up, exposure times."""
+    sim = SimMotiveConfig(natnet_version=version, up_axis=up, seed=5, motion="slide")
+    mocap = open_mocap("sim", sim=sim, bodies=["sensor", "usb_plug"])
+    assert mocap.up_axis == up  # Motive set to stream Z up: the client must not rotate again
+    with mocap:
+        frames = _collect(mocap, 0.5)
+        stats = mocap.stats()
+        scenario = mocap._server.scenario  # the truth both simulators follow
+    assert len(frames) >= 20, "the stream should deliver most of 60 frames even on a loaded machine"
+    assert stats.natnet_version == f"{version[0]}.{version[1]}" and stats.frames >= len(frames)
+    assert sorted(mocap.rigid_bodies) == ["sensor", "usb_plug"]
+    for f in frames:
+        sensor, obj = scenario.world_poses(f.t_exposure)
+        assert f.bodies["sensor"].valid and f.bodies["usb_plug"].valid
+        assert np.abs(f.bodies["sensor"].pose[:3] - sensor[:3]).max() < 1e-4  # 0.1 mm
+        assert np.abs(f.bodies["usb_plug"].pose[:3] - obj[:3]).max() < 1e-4
+        assert geo.quat_angle(f.bodies["usb_plug"].pose[3:], obj[3:]) < 1e-3
+        # the pose time is the cameras' mid-exposure, a few ms before the packet arrived
+        assert 0.0 < f.t_received - f.t_exposure < 0.2
+        if version >= (4, 1):  # the sim's precision timestamp is the true exposure time
+            assert abs(f.t_exposure - f.precision_timestamp) < 2e-3
+    assert stats.software_latency_ms is not None and 0 < stats.system_latency_ms < 100
+    assert stats.clock_offset_s is not None and stats.tracking == {"sensor": True, "usb_plug": True}
+
+
+def test_natnet_package_receives_the_same_poses_alongside_ours(start_motive, connect_client) -> None:
+    """Two clients at once; the third-party client reads our server's frames like ours does."""
+    motive = start_motive(seed=2)
+    ours = connect_client(motive)
+    theirs = natnet.NatNetClient(
+        server_ip_address="127.0.0.1",
+        local_ip_address="127.0.0.1",
+        command_port=motive.command_port,
+        data_port=motive.data_port,
+        use_multicast=False,
+    )
+    their_frames: list = []
+    theirs.on_data_frame_received_event.handlers.append(their_frames.append)
+    descriptions: list = []
+    theirs.on_data_description_received_event.handlers.append(descriptions.append)
+    theirs.connect(timeout=2.0)
+    try:
+        theirs.request_modeldef()
+        theirs.run_async()
+        frames = {f.frame_number: f for f in _collect(ours, 0.6)}
+    finally:
+        theirs.shutdown()
+    assert descriptions and sorted(rb.name for rb in descriptions[0].rigid_bodies) == ["sensor", "usb_plug"]
+    common = [f for f in their_frames if f.prefix.frame_number in frames]
+    assert len(common) >= 10
+    ids = {rb.name: rb.id_num for rb in descriptions[0].rigid_bodies}
+    for f in common:
+        for name in ("sensor", "usb_plug"):
+            rb = next(r for r in f.rigid_bodies if r.id_num == ids[name])
+            assert rb.tracking_valid
+            their_pose = geo.y_up_to_z_up(np.array([*rb.pos, *rb.rot]))
+            np.testing.assert_allclose(their_pose, frames[f.prefix.frame_number].bodies[name].pose, atol=1e-6)
+
+
+def test_multicast_on_loopback_ours_and_natnet_package(start_motive, connect_client) -> None:
+    motive = start_motive(multicast=True, seed=4)
+    ours = connect_client(motive)
+    theirs = natnet.NatNetClient(
+        server_ip_address="127.0.0.1",
+        local_ip_address="127.0.0.1",
+        multicast_address=motive.config.multicast_group,
+        command_port=motive.command_port,
+        data_port=motive.data_port,
+        use_multicast=True,
+    )
+    their_frames: list = []
+    theirs.on_data_frame_received_event.handlers.append(their_frames.append)
+    theirs.connect(timeout=2.0)
+    try:
+        theirs.run_async()
+        frames = {f.frame_number: f for f in _collect(ours, 0.5)}
+    finally:
+        theirs.shutdown()
+    assert len(frames) >= 20
+    common = [f for f in their_frames if f.prefix.frame_number in frames]
+    assert len(common) >= 10
+    f = common[-1]
+    rb = next(r for r in f.rigid_bodies if r.id_num == 1)  # sensor has id 1 in the simulator
+    np.testing.assert_allclose(
+        geo.y_up_to_z_up(np.array([*rb.pos, *rb.rot])),
+        frames[f.prefix.frame_number].bodies["sensor"].pose,
+        atol=1e-6,
+    )
+
+
+def test_silent_or_absent_server_gives_device_not_found() -> None:
+    silent = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    silent.bind(("127.0.0.1", 0))  # the port exists but nobody answers
+    port = silent.getsockname()[1]
+    try:
+        client = NatNetClient("127.0.0.1", port, connect_timeout_s=0.3)
+        with pytest.raises(DeviceNotFound, match=rf"127\.0\.0\.1:{port}.*unit-collect devices"):
+            client.connect()
+        assert not client.is_connected
+        with pytest.raises(DeviceNotFound, match=rf"no NatNet server at 127\.0\.0\.1:{port}"):
+            probe_natnet("127.0.0.1", port, timeout_s=0.3)
+    finally:
+        silent.close()
+
+
+def test_unknown_rigid_body_lists_the_known_names(start_motive) -> None:
+    motive = start_motive()
+    client = NatNetClient(motive.host, motive.command_port, bodies=["sensor", "wrench"])
+    with pytest.raises(UnknownRigidBody, match=r"'wrench'.*known rigid bodies: sensor, usb_plug"):
+        client.connect()
+    assert not client.is_connected
+
+
+def test_tracking_dropouts_and_packet_loss_are_reported(start_motive, connect_client) -> None:
+    motive = start_motive(rate_hz=240, dropout_prob=0.05, dropout_s=0.05, loss_prob=0.2, seed=1)
+    client = connect_client(motive)
+    frames = _collect(client, 0.6)
+    stats = client.stats()
+    numbers = [f.frame_number for f in frames]
+    assert numbers == sorted(numbers)
+    assert stats.drops > 0 and motive.frames_lost > 0
+    invalid = [s for f in frames for s in f.bodies.values() if not s.valid]
+    assert invalid, "drop-outs must show up as untracked samples"
+    assert all(np.isnan(s.pose).all() for s in invalid)
+    valid = [s for f in frames for s in f.bodies.values() if s.valid]
+    assert valid and all(np.isfinite(s.pose).all() for s in valid)
+
+
+def test_motive_restart_is_followed(start_motive, connect_client, caplog) -> None:
+    first = start_motive(seed=1)
+    client = connect_client(first, silence_s=0.3, keepalive_s=0.1)
+    before = client.wait_frame(2.0)
+    ports = {"command_port": first.command_port, "data_port": first.data_port}
+    first.stop()
+    assert _until(lambda: client.stats().silent, 2.0), "a silent server must show in the stats"
+    # Motive comes back on the same ports with new streaming ids and frame numbers from 1
+    second = start_motive(seed=9, first_body_id=20, **ports)
+    assert _until(lambda: client.stats().reconnects >= 1 and not client.stats().silent, 4.0)
+    after = client.wait_frame(2.0)
+    assert after.frame_number < before.frame_number + 200
+    assert set(after.bodies) == {"sensor", "usb_plug"} and after.bodies["sensor"].valid
+    sensor, _ = second.scenario.world_poses(after.t_exposure)
+    assert np.abs(after.bodies["sensor"].pose[:3] - sensor[:3]).max() < 1e-4
+    assert "restarted or reconnected" in caplog.text
+
+
+def test_malformed_packets_are_counted_and_the_stream_goes_on(start_motive, connect_client) -> None:
+    motive = start_motive()
+    client = connect_client(motive)
+    client.wait_frame(2.0)
+    attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        good = motive.frame_packet(3)
+        for bad in (b"\x07", b"\x07\x00\xff\xff" + b"x" * 20, good[:40], b"\x05\x00\x04\x00\xff\xff\xff\x7f"):
+            attacker.sendto(bad, client.local_address)
+        assert _until(lambda: client.stats().malformed == 4, 2.0)
+    finally:
+        attacker.close()
+    # a listener that raises does not stop the stream either
+    client.add_listener(lambda frame: 1 / 0)
+    n = client.stats().frames
+    assert _until(lambda: client.stats().frames > n + 5, 2.0)
+    assert client.is_connected
+
+
+def test_server_forgets_clients_that_stop_keepaliving(start_motive, connect_client) -> None:
+    motive = start_motive(client_timeout_s=0.3)
+    client = connect_client(motive, keepalive_s=0.1)
+    quiet = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        quiet.bind(("127.0.0.1", 0))
+        quiet.settimeout(1.0)
+        quiet.sendto(nn.pack_request(nn.MessageId.CONNECT, "Ping"), (motive.host, motive.command_port))
+        message_id, payload = nn.parse_header(quiet.recv(2048))
+        assert message_id == nn.MessageId.SERVER_INFO
+        assert nn.parse_server_info(payload).clock_frequency_hz == motive.config.clock_frequency_hz
+        assert quiet.getsockname() in motive.clients
+        assert nn.parse_header(quiet.recv(4096))[0] == nn.MessageId.FRAME_OF_DATA  # streamed to it
+        assert _until(lambda: quiet.getsockname() not in motive.clients, 2.0)
+        assert client.local_address[1] in [port for _, port in motive.clients]  # ours keeps itself alive
+    finally:
+        quiet.close()
+
+
+def test_probe_reports_the_server_info(start_motive) -> None:
+    motive = start_motive(natnet_version=(4, 2), clock_frequency_hz=3_000_000)
+    info = probe_natnet(motive.host, motive.command_port, timeout_s=1.0)
+    assert info.version == (4, 2) and info.clock_frequency_hz == 3_000_000
+    assert info.app_name == "Motive (simulated)"
+    assert _until(lambda: motive.clients == [], 1.0), "the probe says goodbye"
+
+
+def test_open_mocap_specs() -> None:
+    assert open_mocap("none") is None
+    client = open_mocap("natnet://10.0.0.5:1600?multicast=1&up=z&local=10.0.0.2", bodies=["sensor"])
+    assert isinstance(client, NatNetClient)
+    assert (client.host, client.command_port, client.multicast, client.up_axis, client.local_ip) == (
+        "10.0.0.5",
+        1600,
+        True,
+        "z",
+        "10.0.0.2",
+    )
+    assert open_mocap("natnet://motive.local").command_port == 1510
+    with pytest.raises(ValueError, match="use none, sim or natnet"):
+        open_mocap("optitrack")
+    with pytest.raises(ValueError, match="unknown option"):
+        open_mocap("natnet://host?colour=red")
+    with pytest.raises(DeviceNotFound, match="names no host"):
+        open_mocap("natnet://")
+
+
+def test_wait_frame_times_out_when_frames_stop(start_motive, connect_client) -> None:
+    from hardware.errors import ReadTimeout
+
+    motive = start_motive()
+    client = connect_client(motive)
+    client.wait_frame(2.0)
+    motive.stop()
+    time.sleep(0.05)
+    with pytest.raises(ReadTimeout, match=r"no NatNet frame from 127\.0\.0\.1"):
+        client.wait_frame(0.3)
+    assert client.stats().last_frame_age_s > 0.3

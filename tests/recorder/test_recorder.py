@@ -1,0 +1,228 @@
+"""The recorder against a real on-disk store, with fake devices that fail the ways real ones do."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+from recorder_fakes import FakeMocap, FakeSensor
+
+from hardware.errors import UnknownRigidBody
+from unit_collect import geometry as g
+from unit_collect.conventions import POSE6D_KEY, POSE_VALID_KEY, TIMESTAMP_KEY, TRUE_POSE6D_KEY
+from unit_collect.recorder import (
+    TAG_CLOCK_JUMP,
+    TAG_MOCAP_SILENT,
+    TAG_SENSOR_DISCONNECTED,
+    LiveFrame,
+    Recorder,
+    RecorderConfig,
+    RecorderStatus,
+)
+from unit_collect.store import EpisodeMeta, EpisodeStore
+
+
+def _record(rec: Recorder, seconds: float, object_name: str = "usb_plug") -> None:
+    rec.start_episode(EpisodeMeta(object=object_name), duration_s=seconds)
+    assert rec.wait(seconds + 5.0)
+
+
+def test_records_aligned_frames_and_raw_mocap(store: EpisodeStore, scenario) -> None:
+    sensor, mocap = FakeSensor(scenario), FakeMocap(scenario)
+    with Recorder(store, sensor, mocap, RecorderConfig()) as rec:
+        _record(rec, 1.5)
+        result = rec.last_result
+        lateness = rec.tick_lateness_s
+    assert not sensor.is_connected and not mocap.is_connected  # the recorder connected, so it disconnects
+    assert result is not None and result.index == 0 and result.reason == "duration reached"
+    ep = store.episode(0)
+    n = len(ep)
+    assert 14 <= n <= 16
+    t = ep[TIMESTAMP_KEY]
+    assert np.all(np.diff(t) > 0.05)
+    # Drift-free schedule: the mean frame spacing is the tick period.
+    assert (t[-1] - t[0]) / (n - 1) == pytest.approx(0.1, abs=0.01)
+    assert ep[POSE_VALID_KEY].all()
+    pose, truth = ep[POSE6D_KEY].astype(np.float64), ep[TRUE_POSE6D_KEY].astype(np.float64)
+    assert np.abs(pose[:, :3] - truth[:, :3]).max() < 1e-4  # 0.1 mm: the fake mocap has exact timestamps
+    assert g.quat_angle(pose[:, 3:], truth[:, 3:]).max() < 1e-3
+    raw = store.raw("mocap", 0)
+    span = raw[TIMESTAMP_KEY][-1] - raw[TIMESTAMP_KEY][0]
+    assert len(raw[TIMESTAMP_KEY]) / span == pytest.approx(120, rel=0.15)
+    assert raw["sensor_valid"].all() and raw["usb_plug_pose"].shape[1] == 7
+    assert raw[TIMESTAMP_KEY][0] <= t[0] and raw[TIMESTAMP_KEY][-1] >= t[-1]
+    meta = store.episode_meta(0)
+    assert meta.object == "usb_plug" and meta.extra["recording"]["dropped_frames"] == 0
+    assert len(lateness) == n and max(lateness) < 0.05
+
+
+def test_countdown_then_cancel_commits_nothing(store: EpisodeStore, scenario) -> None:
+    with Recorder(store, FakeSensor(scenario), None, RecorderConfig(countdown_s=5.0)) as rec:
+        rec.start_episode(EpisodeMeta(object="ball"))
+        time.sleep(0.3)
+        status = rec.status()
+        assert status.state == "countdown" and 4.0 < status.countdown_left_s < 5.0
+        result = rec.stop()
+    assert result is not None and result.index is None and "cancelled" in result.reason
+    assert store.n_episodes == 0
+
+
+def test_stop_and_discard_and_minutes_against_target(store: EpisodeStore, scenario) -> None:
+    with Recorder(store, FakeSensor(scenario), None, RecorderConfig(target_minutes=1.0)) as rec:
+        rec.start_episode(EpisodeMeta(object="ball"))
+        time.sleep(0.6)
+        assert rec.state == "recording"
+        with pytest.raises(RuntimeError, match="already"):
+            rec.start_episode(EpisodeMeta(object="ball"))
+        with pytest.raises(RuntimeError, match="stop"):
+            rec.discard_last()
+        result = rec.stop()
+        assert result is not None and result.index == 0 and result.frames >= 4
+        _record(rec, 0.3, "nut")  # another object does not count
+        _record(rec, 0.5, "ball")
+        status = rec.status()
+        assert store.n_episodes == 3
+        metas = store.episode_metas()
+        minutes = (metas[0].duration_s + metas[2].duration_s) / 60
+        assert status.minutes_recorded == pytest.approx(minutes)
+        assert "ball" in status.line() and "/1 min" in status.line()
+        rec.discard_last()
+        assert store.n_episodes == 2
+        assert rec.status().minutes_recorded == pytest.approx(metas[0].duration_s / 60)
+    assert TRUE_POSE6D_KEY in store.keys and POSE6D_KEY not in store.keys  # no mocap: no pose columns
+
+
+def test_sensor_unplugged_mid_episode_ends_it_cleanly(store: EpisodeStore, scenario) -> None:
+    sensor = FakeSensor(scenario)
+    with Recorder(store, sensor, FakeMocap(scenario), RecorderConfig()) as rec:
+        rec.start_episode(EpisodeMeta(object="usb_plug", tags=["session-a"]), duration_s=30)
+        time.sleep(0.8)
+        sensor.unplug()
+        assert rec.wait(5.0), "the episode should end by itself when the camera goes away"
+        result = rec.last_result
+        status = rec.status()
+    assert result is not None and result.index == 0 and TAG_SENSOR_DISCONNECTED in result.tags
+    assert status.state == "idle" and status.sensor_error and "check the cable" in status.sensor_error
+    meta = store.episode_meta(0)
+    assert meta.tags == ["session-a", TAG_SENSOR_DISCONNECTED]
+    assert "gave up after 1 reconnect" in meta.notes
+    assert meta.n_frames == result.frames >= 5
+    assert len(store.episode(0)) == meta.n_frames  # every frame written before the fault is there
+
+
+def test_mocap_silent_then_restarted(store: EpisodeStore, scenario) -> None:
+    mocap = FakeMocap(scenario)
+    with Recorder(store, FakeSensor(scenario), mocap, RecorderConfig(mocap_silent_s=0.3)) as rec:
+        rec.start_episode(EpisodeMeta(object="usb_plug"), duration_s=3.0)
+        time.sleep(0.8)
+        mocap.silent = True
+        time.sleep(0.9)
+        status = rec.status()
+        assert status.mocap == "silent" and "mocap silent" in status.line()
+        mocap.restart()
+        mocap.silent = False
+        assert rec.wait(5.0)
+        final = rec.status()
+    assert final.mocap == "ok" and final.mocap_restarts == 1
+    ep, meta = store.episode(0), store.episode_meta(0)
+    valid = ep[POSE_VALID_KEY]
+    t = ep[TIMESTAMP_KEY] - ep[TIMESTAMP_KEY][0]
+    assert valid[t < 0.6].all() and valid[t > 2.2].all()
+    assert not valid[(t > 1.0) & (t < 1.5)].any()
+    assert TAG_MOCAP_SILENT in meta.tags
+    assert meta.extra["recording"]["mocap_restarts"] == 1
+
+
+def test_untracked_body_gives_invalid_poses(store: EpisodeStore, scenario) -> None:
+    mocap = FakeMocap(scenario)
+    mocap.untracked.add("usb_plug")
+    with Recorder(store, FakeSensor(scenario), mocap, RecorderConfig()) as rec:
+        _record(rec, 0.6)
+        status = rec.status()
+    assert status.tracking == {"sensor": True, "usb_plug": False}
+    assert "usb_plug:LOST" in status.line()
+    assert not store.episode(0)[POSE_VALID_KEY].any()
+
+
+def test_clock_jump_is_detected_and_marked(store: EpisodeStore, scenario) -> None:
+    offset = [0.0]
+    with Recorder(
+        store, FakeSensor(scenario), None, RecorderConfig(), wall_clock=lambda: time.time() + offset[0]
+    ) as rec:
+        rec.start_episode(EpisodeMeta(object="ball"), duration_s=1.2)
+        time.sleep(0.5)
+        offset[0] = -3600.0  # the wall clock steps back an hour (NTP, a user)
+        assert rec.wait(5.0)
+        status = rec.status()
+    meta = store.episode_meta(0)
+    assert status.clock_jumps == 1 and TAG_CLOCK_JUMP in meta.tags and "-3600" in meta.notes
+    assert 11 <= meta.n_frames <= 13  # the monotonic schedule did not notice
+
+
+def test_slow_listener_never_slows_recording(store: EpisodeStore, scenario) -> None:
+    seen: list[LiveFrame] = []
+    release = threading.Event()
+
+    def slow(frame: LiveFrame) -> None:
+        seen.append(frame)
+        release.wait(5.0)
+
+    with Recorder(store, FakeSensor(scenario), FakeMocap(scenario), RecorderConfig()) as rec:
+        rec.add_frame_listener(slow)
+        fast: list[LiveFrame] = []
+        remove = rec.add_frame_listener(fast.append)
+        time.sleep(0.3)  # idle: listeners see a live preview
+        assert fast and not fast[-1].recording
+        _record(rec, 1.0)
+        remove()
+        release.set()
+    assert 9 <= store.episode_meta(0).n_frames <= 11
+    assert store.episode_meta(0).extra["recording"]["dropped_frames"] == 0
+    assert len(seen) <= 3  # the blocked listener got few frames and missed the rest
+    recorded = [f for f in fast if f.recording]
+    assert [f.episode_frame for f in recorded] == list(range(len(recorded)))
+    assert all(f.pose_valid and f.pose is not None for f in recorded)
+
+
+def test_single_body_mode_records_world_poses(store: EpisodeStore, scenario) -> None:
+    config = RecorderConfig(sensor_body=None, object_body="usb_plug")
+    with Recorder(store, FakeSensor(scenario), FakeMocap(scenario), config) as rec:
+        _record(rec, 0.5)
+    ep = store.episode(0)
+    assert ep[POSE_VALID_KEY].all()
+    _, world_object = scenario.world_poses(ep[TIMESTAMP_KEY])
+    assert np.abs(ep[POSE6D_KEY][:, :3] - world_object[:, :3]).max() < 1e-4
+
+
+def test_unknown_rigid_body_is_refused_with_the_names(store: EpisodeStore, scenario) -> None:
+    rec = Recorder(store, FakeSensor(scenario), FakeMocap(scenario), RecorderConfig(object_body="allen_key"))
+    with pytest.raises(UnknownRigidBody, match=r"allen_key.*sensor.*usb_plug"):
+        rec.connect()
+
+
+def test_bad_config_is_refused(store: EpisodeStore, scenario) -> None:
+    with pytest.raises(ValueError, match="exceeds the frame rate"):
+        Recorder(store, FakeSensor(scenario, fps=12.0), None, RecorderConfig(rate_hz=20))
+    with pytest.raises(ValidationError, match="rate_hz"):
+        RecorderConfig(rate_hz=0)
+    with pytest.raises(ValidationError, match="extra"):
+        RecorderConfig(rate=10)  # type: ignore[call-arg]
+
+
+def test_status_is_a_pydantic_health_line(store: EpisodeStore, scenario) -> None:
+    with Recorder(store, FakeSensor(scenario), FakeMocap(scenario), RecorderConfig()) as rec:
+        rec.start_episode(EpisodeMeta(object="usb_plug"))
+        time.sleep(1.0)
+        status = rec.status()
+        rec.stop()
+    again = RecorderStatus.model_validate_json(status.model_dump_json())
+    assert again == status
+    assert status.state == "recording" and status.episode_frames >= 7
+    assert status.measured_rate_hz == pytest.approx(10, rel=0.2)
+    assert status.mocap == "ok" and status.mocap_rate_hz > 100
+    assert status.mocap_latency_ms is not None and 1.0 < status.mocap_latency_ms < 20
+    assert status.disk_free_gb is not None and status.disk_free_gb > 0
+    assert status.pose_valid_fraction == 1.0

@@ -1,0 +1,197 @@
+"""The `train policy` job end to end on real stores (UniT policy layout and ours), key discovery, the bad
+store error, and the frozen encoder staying frozen."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from training.config import PretrainConfig, build_config
+from training.policy.config import POLICY_PRESETS, PolicyConfig, PolicyDataConfig
+from training.policy.data import PolicyDataError, discover_keys
+from training.policy.job import PolicyJob, train_policy
+from training.rundir import RunDir
+from training.trainer import save_checkpoint, setup_runtime
+from training.vqgan import VQGAN
+from unit_collect.store import EpisodeMeta, EpisodeStore
+
+N_EPISODES, N_FRAMES = 5, 24
+
+
+def _tactile_frames(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Smooth, compressible 240x320 BGR frames with a moving blob (cheap to write)."""
+    yy, xx = np.mgrid[0:240, 0:320]
+    frames = np.empty((n, 240, 320, 3), dtype=np.uint8)
+    for i in range(n):
+        cy, cx = rng.uniform(60, 180), rng.uniform(80, 240)
+        blob = np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / 800.0)
+        frames[i] = (100 + 120 * blob)[..., None].astype(np.uint8)
+    return frames
+
+
+def _trajectory(rng: np.random.Generator, n: int, dim: int) -> np.ndarray:
+    """Smooth joint trajectories: per dimension a sine of fixed frequency and random phase/amplitude."""
+    t = np.arange(n + 1)[:, None]
+    amp = rng.uniform(0.5, 1.5, dim)
+    phase = rng.uniform(0, 2 * np.pi, dim)
+    return (amp * np.sin(2 * np.pi * t / 40.0 + phase)).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def unit_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A store in the UniT authors' policy layout: action[t] = qpos[t + 1] (a learnable relation)."""
+    path = tmp_path_factory.mktemp("policy") / "aloha"
+    rng = np.random.default_rng(0)
+    store = EpisodeStore.create(path)
+    try:
+        for _ in range(N_EPISODES):
+            traj = _trajectory(rng, N_FRAMES, 14)
+            arrays = {
+                "tactile_left_image": _tactile_frames(rng, N_FRAMES),
+                "cam_high": rng.integers(0, 255, (N_FRAMES, 64, 64, 3), dtype=np.uint8),
+                "qpos": traj[:-1],
+                "action": traj[1:],
+            }
+            store.add_episode(arrays, EpisodeMeta(object="legs"))
+    finally:
+        store.close()
+    return path
+
+
+@pytest.fixture(scope="module")
+def our_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One of our recording stores: tactile_image + 6Dpose + timestamp, no action key."""
+    path = tmp_path_factory.mktemp("policy") / "ours"
+    rng = np.random.default_rng(1)
+    store = EpisodeStore.create(path)
+    try:
+        for e in range(4):
+            pose = np.zeros((N_FRAMES, 7), dtype=np.float32)
+            pose[:, :3] = _trajectory(rng, N_FRAMES, 3)[:-1] * 0.01
+            pose[:, 6] = 1.0
+            arrays = {
+                "tactile_image": _tactile_frames(rng, N_FRAMES),
+                "6Dpose": pose,
+                "timestamp": 1.7e9 + e * 100 + np.arange(N_FRAMES) / 10.0,
+            }
+            store.add_episode(arrays, EpisodeMeta(object="allen_key"))
+    finally:
+        store.close()
+    return path
+
+
+@pytest.fixture(scope="module")
+def representation(tmp_path_factory: pytest.TempPathFactory, unit_store: Path) -> Path:
+    """A tiny pretraining checkpoint (random weights) in the format of `train pretrain`."""
+    cfg = build_config(PretrainConfig, preset="tiny", flags={"data": {"dataset": str(unit_store)}})
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("rep") / "tiny_vqgan.pt"
+    save_checkpoint(path, {"model": VQGAN(cfg.model).state_dict(), "config": cfg.model_dump(mode="json")})
+    return path
+
+
+def _config(dataset: Path, representation: Path, **flags: object) -> PolicyConfig:
+    data = {"data": {"dataset": str(dataset)}, "representation": str(representation)}
+    return build_config(PolicyConfig, preset="tiny", presets=POLICY_PRESETS, flags={**data, **flags})
+
+
+def test_tiny_policy_on_the_unit_layout_beats_constant_predictors(
+    unit_store: Path, representation: Path, tmp_path: Path
+) -> None:
+    cfg = _config(unit_store, representation, trainer={"steps": 240})
+    summary = train_policy(cfg, tmp_path / "run")
+
+    run = RunDir(tmp_path / "run")
+    assert json.loads(run.config_path.read_text())["job"] == "policy"
+    assert run.read_progress().state == "done"
+    assert run.read_summary() == json.loads(json.dumps(summary))
+    metrics = run.read_metrics()
+    assert any(m["kind"] == "train" and "loss" in m for m in metrics)
+    evals = [m for m in metrics if m["kind"] == "eval"]
+    assert evals and evals[-1]["step"] == 240
+    assert run.latest_checkpoint.is_file() and run.best_checkpoint.is_file()
+    assert summary["keys"]["tactile"] == ["tactile_left_image"]
+    assert summary["keys"]["camera"] == ["cam_high"]
+    assert summary["keys"]["lowdim"] == ["qpos"]
+    final = summary["final"]
+    # Held-out episodes: the learnt policy must clearly beat predicting zeros or the training mean.
+    assert final["action_mse"] < 0.5 * final["baseline_mean_mse"], final
+    assert final["action_mse"] < 0.5 * final["baseline_zero_mse"], final
+    # The training loss fell.
+    losses = [m["loss"] for m in metrics if m["kind"] == "train"]
+    assert np.mean(losses[-3:]) < 0.6 * losses[0]
+
+
+def test_our_store_derives_actions_from_the_next_pose(our_store: Path, representation: Path, tmp_path: Path) -> None:
+    cfg = _config(our_store, representation, trainer={"steps": 6, "log_every": 3})
+    summary = train_policy(cfg, tmp_path / "run")
+    assert summary["keys"] == {
+        "tactile": ["tactile_image"],
+        "camera": [],
+        "lowdim": ["6Dpose"],
+        "action": "6Dpose",
+        "action_from": "6Dpose",
+    }
+    assert np.isfinite(summary["final"]["action_mse"])
+
+
+def test_store_without_actions_lists_the_keys_present(tmp_path: Path, representation: Path) -> None:
+    store = EpisodeStore.create(tmp_path / "bad")
+    rng = np.random.default_rng(2)
+    store.add_episode({"tactile_left_image": _tactile_frames(rng, 20), "qpos": np.zeros((20, 14), np.float32)})
+    store.close()
+    cfg = _config(tmp_path / "bad", representation)
+    with pytest.raises(PolicyDataError, match=r"no action key 'action'.*qpos.*tactile_left_image"):
+        train_policy(cfg, tmp_path / "run")
+    progress = RunDir(tmp_path / "run").read_progress()
+    assert progress.state == "failed" and "qpos" in progress.last_error
+
+
+def test_key_discovery_rules() -> None:
+    keys = {
+        "tactile_left_image": ((240, 320, 3), "uint8"),
+        "tactile_right_image": ((240, 320, 3), "uint8"),
+        "cam_low": ((480, 640, 3), "uint8"),
+        "cam_high": ((480, 640, 3), "uint8"),
+        "qpos": ((14,), "float32"),
+        "action": ((14,), "float32"),
+    }
+    found = discover_keys(keys, PolicyDataConfig(dataset=Path(".")))
+    assert found.tactile == ["tactile_left_image", "tactile_right_image"]
+    assert found.camera == ["cam_high", "cam_low"]
+    assert (found.lowdim, found.action, found.action_from) == (["qpos"], "action", None)
+    with pytest.raises(PolicyDataError, match="camera keys .*'cam_side'.* keys present: action"):
+        discover_keys(keys, PolicyDataConfig(dataset=Path("."), camera_keys=["cam_side"]))
+    no_fallback = PolicyDataConfig(dataset=Path("."), action_key="act", action_fallback=None)
+    with pytest.raises(PolicyDataError, match="no action key 'act'"):
+        discover_keys(keys, no_fallback)
+
+
+def test_the_encoder_stays_frozen_while_the_policy_trains(
+    unit_store: Path, representation: Path, tmp_path: Path
+) -> None:
+    # Without the latent cache the encoder runs inside every training step: the strongest check.
+    cfg = _config(unit_store, representation, cache_latents=False, trainer={"steps": 3})
+    run = RunDir(tmp_path / "run")
+    run.prepare(resume=False)
+    job = PolicyJob(cfg, run, setup_runtime(cfg.trainer))
+    job.lr_schedule = torch.optim.lr_scheduler.LambdaLR(job.optimizer, lambda _: 1.0)
+    encoder = job.tactile_encoder
+    before = {k: v.clone() for k, v in encoder.state_dict().items()}
+    trainable_before = {k: v.clone() for k, v in job.net.state_dict().items()}
+    batch = torch.utils.data.default_collate([job.train_set[i] for i in range(8)])
+    assert batch["obs"]["tactile_left_image"].dtype == torch.uint8  # raw frames, encoded in the step
+    for step in range(3):
+        job.step(batch, step)
+    assert not encoder.training and not encoder.encoder.training
+    assert all(not p.requires_grad and p.grad is None for p in encoder.parameters())
+    assert all(torch.equal(before[k], v) for k, v in encoder.state_dict().items())
+    # ... while the policy itself did train, and none of its parameters belong to the encoder.
+    assert any(not torch.equal(trainable_before[k], v) for k, v in job.net.state_dict().items())
+    encoder_ids = {id(p) for p in encoder.parameters()}
+    assert not encoder_ids & {id(p) for p in job.net.parameters()}
+    assert not any(k.startswith("encoder.") for k in job.state()["model"])

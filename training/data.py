@@ -1,0 +1,153 @@
+"""How the training jobs get their frames: the foundation's store, saved split and loader, nothing else.
+
+Thin helpers over :class:`unit_collect.loader.TactileDataset`: open the side a job needs with a clear
+error when keys are missing, resolve the saved episode-level split (or make the UniT default one when
+the store has none, and say so), and read a few fixed frames for image grids.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from unit_collect import conventions as cv
+from unit_collect.loader import LoaderError, LoaderSide, TactileDataset
+from unit_collect.splits import NoSavedSplit, SavedSplit, load_split, make_split
+from unit_collect.splits import SplitConfig as StoreSplitConfig
+from unit_collect.store import EpisodeMeta, EpisodeStore
+
+log = logging.getLogger(__name__)
+
+
+class DataError(ValueError):
+    """The store lacks what a job needs (the message lists the keys it has)."""
+
+
+def store_keys(dataset: Path) -> list[str]:
+    """The data keys of the store at ``dataset``."""
+    store = EpisodeStore.open(dataset, mode="r")
+    try:
+        return list(store.keys)
+    finally:
+        store.close()
+
+
+def require_keys(dataset: Path, keys: Sequence[str], *, job: str) -> list[str]:
+    """Raise :class:`DataError` naming the missing keys and the keys present; returns the keys present."""
+    present = store_keys(dataset)
+    missing = [k for k in keys if k not in present]
+    if missing:
+        raise DataError(
+            f"{dataset}: the {job} job needs key(s) {', '.join(missing)}, but the store has only "
+            f"{', '.join(present) or 'no keys'}; choose the key with --set data.image_key=... (or pose_key / "
+            "label_key)"
+        )
+    return present
+
+
+def open_side(
+    dataset: Path,
+    keys: Sequence[str],
+    *,
+    side: LoaderSide,
+    split: SavedSplit | None,
+    image_hw: tuple[int, int] | None,
+    with_index: bool = False,
+) -> TactileDataset:
+    """The frames of one split side (``"all"`` = every active episode) at ``image_hw``."""
+    try:
+        return TactileDataset(
+            dataset, side=side, keys=list(keys), split=split, image_hw=tuple(image_hw) if image_hw else None,
+            with_index=with_index
+        )
+    except LoaderError as exc:
+        raise DataError(str(exc)) from None
+
+
+@dataclass(frozen=True)
+class ResolvedSplit:
+    """The split a job uses, which side it evaluates on, and where it came from."""
+
+    split: SavedSplit
+    eval_side: LoaderSide
+    source: str  # "saved" or "made (not saved): ..."
+
+
+def resolve_split(dataset: Path, *, val_ratio: float, seed: int) -> ResolvedSplit:
+    """The store's saved split; when it has none, the UniT default made on the fly (logged, not saved).
+
+    Evaluation uses the ``test`` side when the split has one, else ``val``.
+    """
+    store = EpisodeStore.open(dataset, mode="r")
+    try:
+        try:
+            split = load_split(store)
+            source = "saved"
+        except NoSavedSplit:
+            split = make_split(store, StoreSplitConfig(mode="unit", val_ratio=val_ratio, seed=seed))
+            source = f"made (not saved): unit mode, seed {seed}, val_ratio {val_ratio}"
+            log.warning(
+                "%s has no saved split: using one made now (%s); save one with `unit-collect split %s`",
+                dataset,
+                source,
+                dataset,
+            )
+    finally:
+        store.close()
+    eval_side: LoaderSide = "test" if split.test else "val"
+    if not split.side(eval_side):
+        raise DataError(
+            f"{dataset}: the split has no {eval_side} episode to evaluate on ({len(split.train)} train)"
+        )
+    log.info(
+        "split (%s): %d train / %d val / %d test episodes; evaluating on %s",
+        source,
+        len(split.train),
+        len(split.val),
+        len(split.test),
+        eval_side,
+    )
+    return ResolvedSplit(split, eval_side, source)
+
+
+def episode_metas(dataset: Path) -> dict[int, EpisodeMeta]:
+    """Metadata of every active episode, by episode index."""
+    store = EpisodeStore.open(dataset, mode="r")
+    try:
+        return {int(i): store.episode_meta(int(i)) for i in store.active_episodes()}
+    finally:
+        store.close()
+
+
+def sample_episodes(ds: TactileDataset) -> np.ndarray:
+    """Episode index of each sample of ``ds`` (N,)."""
+    firsts = np.array([ds.frame_indices(i)[0] for i in range(len(ds))], dtype=np.int64)
+    store = EpisodeStore.open(ds.dataset_dir, mode="r")
+    try:
+        ends = np.asarray(store.episode_ends, dtype=np.int64)
+    finally:
+        store.close()
+    return np.searchsorted(ends, firsts, side="right")
+
+
+def evenly_spaced(indices: np.ndarray, n: int) -> np.ndarray:
+    """Up to ``n`` entries of ``indices`` spread evenly from first to last."""
+    if len(indices) == 0:
+        return indices
+    pos = np.linspace(0, len(indices) - 1, num=min(n, len(indices))).round().astype(int)
+    return indices[pos]
+
+
+def read_images(ds: TactileDataset, key: str, samples: Sequence[int]) -> torch.Tensor:
+    """(len(samples), C, H, W) float images of the given samples of ``ds``."""
+    return torch.stack([item[key] for item in ds.__getitems__([int(i) for i in samples])])
+
+
+def default_pose_key(task: str) -> str:
+    """The store key of a pose task's target: ``3Dpose`` for 3d, ``6Dpose`` for 6d."""
+    return cv.POSE3D_KEY if task == "3d" else cv.POSE6D_KEY

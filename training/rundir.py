@@ -1,0 +1,180 @@
+"""The run directory: the contract between a training job and whoever watches it (torch-free).
+
+Layout (docs/training.md)::
+
+    RUN_DIR/
+      config.json      resolved job config (pydantic model dump); a resumed run reloads it
+      metrics.jsonl    one JSON object per logged step or evaluation (see :meth:`RunDir.append_metrics`)
+      progress.json    :class:`Progress`: state, fraction done, ETA, last error
+      checkpoints/     latest.pt (resume) and best.pt (lowest validation metric)
+      images/          PNGs with the step in the name (reconstruction grids, latent images)
+      summary.json     final metrics, written once at the end
+      train.log        the job's log lines
+
+The dashboard only reads these files; jobs write them atomically (temp file + rename) so a reader never
+sees half a JSON document.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field
+
+JobState = Literal["queued", "running", "done", "failed", "cancelled"]
+
+
+class Progress(BaseModel):
+    """What ``progress.json`` holds."""
+
+    state: JobState = Field("queued", description="queued, running, done, failed or cancelled.")
+    fraction: float = Field(0.0, ge=0.0, le=1.0, description="Fraction of the optimiser steps done.")
+    step: int = Field(0, ge=0, description="Optimiser steps done.")
+    total_steps: int | None = Field(None, ge=0, description="Optimiser steps planned.")
+    epoch: int = Field(0, ge=0, description="Current epoch (0-based).")
+    eta_s: float | None = Field(None, ge=0.0, description="Estimated seconds to the end.")
+    samples_per_s: float | None = Field(None, ge=0.0, description="Recent training throughput.")
+    started_at: float | None = Field(None, description="Epoch seconds when this process started the job.")
+    updated_at: float = Field(default_factory=time.time, description="Epoch seconds of this write.")
+    message: str = Field("", description="Short human-readable status line.")
+    last_error: str | None = Field(None, description="The error that failed the job, if any.")
+    pid: int | None = Field(None, description="Process id of the job (to cancel it with SIGTERM).")
+
+
+class RunDirError(RuntimeError):
+    """A run directory that cannot be used as asked (e.g. exists without --resume)."""
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write ``data`` as JSON to ``path`` through a temp file and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2, default=str)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+class RunDir:
+    """Paths and readers/writers of one run directory (see the module docstring for the layout)."""
+
+    def __init__(self, path: Path | str) -> None:
+        self.path = Path(path)
+
+    # --- paths ---
+    @property
+    def config_path(self) -> Path:
+        return self.path / "config.json"
+
+    @property
+    def metrics_path(self) -> Path:
+        return self.path / "metrics.jsonl"
+
+    @property
+    def progress_path(self) -> Path:
+        return self.path / "progress.json"
+
+    @property
+    def summary_path(self) -> Path:
+        return self.path / "summary.json"
+
+    @property
+    def log_path(self) -> Path:
+        return self.path / "train.log"
+
+    @property
+    def checkpoints_dir(self) -> Path:
+        return self.path / "checkpoints"
+
+    @property
+    def images_dir(self) -> Path:
+        return self.path / "images"
+
+    @property
+    def latest_checkpoint(self) -> Path:
+        return self.checkpoints_dir / "latest.pt"
+
+    @property
+    def best_checkpoint(self) -> Path:
+        return self.checkpoints_dir / "best.pt"
+
+    def image_path(self, name: str, step: int) -> Path:
+        """``images/<name>_step<step:07d>.png``."""
+        return self.images_dir / f"{name}_step{step:07d}.png"
+
+    # --- lifecycle ---
+    def exists(self) -> bool:
+        """True when a job already wrote a config here."""
+        return self.config_path.is_file()
+
+    def prepare(self, *, resume: bool) -> None:
+        """Create the directories; refuse to overwrite an existing run unless resuming."""
+        if self.exists() and not resume:
+            raise RunDirError(
+                f"{self.path} already holds a run; pass --resume to continue it or pick another --out"
+            )
+        if resume and not self.exists():
+            raise RunDirError(f"cannot resume: {self.path} holds no run (no config.json)")
+        self.checkpoints_dir.mkdir(parents=True, exist_ok=True)
+        self.images_dir.mkdir(parents=True, exist_ok=True)
+
+    # --- config ---
+    def write_config(self, config: BaseModel) -> None:
+        write_json_atomic(self.config_path, config.model_dump(mode="json"))
+
+    def read_config(self) -> dict[str, Any]:
+        return json.loads(self.config_path.read_text())
+
+    # --- metrics ---
+    def append_metrics(self, record: dict[str, Any]) -> None:
+        """Append one JSON line: keys like ``step``, ``epoch``, ``kind`` ('train'/'eval'), losses, ``lr``,
+        ``samples_per_s``, eval metrics, and ``time`` (epoch s, added when absent)."""
+        record = {"time": round(time.time(), 3), **record}
+        with self.metrics_path.open("a") as f:
+            f.write(json.dumps(record, default=float) + "\n")
+            f.flush()
+
+    def read_metrics(self) -> list[dict[str, Any]]:
+        """Every complete line of metrics.jsonl (a torn last line from a killed job is skipped)."""
+        if not self.metrics_path.is_file():
+            return []
+        out = []
+        for line in self.metrics_path.read_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+        return out
+
+    def truncate_metrics(self, after_step: int) -> None:
+        """Drop metric lines logged after ``after_step`` (a resumed run repeats those steps)."""
+        kept = [m for m in self.read_metrics() if int(m.get("step", 0)) <= after_step]
+        tmp = self.metrics_path.with_suffix(".jsonl.tmp")
+        tmp.write_text("".join(json.dumps(m) + "\n" for m in kept))
+        os.replace(tmp, self.metrics_path)
+
+    # --- progress and summary ---
+    def write_progress(self, progress: Progress) -> None:
+        write_json_atomic(self.progress_path, progress.model_dump(mode="json"))
+
+    def read_progress(self) -> Progress | None:
+        if not self.progress_path.is_file():
+            return None
+        return Progress.model_validate_json(self.progress_path.read_text())
+
+    def write_summary(self, summary: dict[str, Any]) -> None:
+        write_json_atomic(self.summary_path, summary)
+
+    def read_summary(self) -> dict[str, Any] | None:
+        if not self.summary_path.is_file():
+            return None
+        return json.loads(self.summary_path.read_text())

@@ -1,0 +1,956 @@
+"""The 10 Hz recorder: tactile frames + time-aligned mocap poses, written through the episode store.
+
+One :class:`Recorder` owns one tactile sensor and (optionally) one mocap source. It runs a tick thread
+on an absolute schedule (tick ``k`` is due at ``t0 + k / rate_hz`` on ``time.monotonic``, so it never
+drifts, and a wall-clock step cannot disturb it); each tick takes the sensor's newest frame, aligns the
+mocap poses to that frame's capture time (:func:`unit_collect.sync.align_pose`) and, while an episode
+is recording, appends it to the store's live episode writer. The raw mocap stream is kept beside the
+aligned data at its native rate (``append_raw``). The mocap source calls :meth:`Recorder._on_mocap` from
+its own receive thread: that path only fills the pose buffers and a queue, and the tick thread is the
+only one that touches the store.
+
+Frames are aligned a little after they are read: the mocap sample *after* a frame's capture time has
+usually not arrived at the moment the frame is read, so frames wait (at most ``align_wait_s``) until
+both bodies have a sample past the frame time. Frame listeners (the dashboard) get every frame once it
+is aligned, each on its own thread with a one-slot mailbox, so a slow listener only misses frames and
+never slows the recording.
+
+Faults: a :class:`~hardware.errors.DeviceDisconnected` from the sensor ends the episode cleanly (all
+frames written so far are committed; the episode is tagged ``sensor_disconnected``); a silent or
+restarted mocap server makes ``pose_valid`` false and shows in :meth:`Recorder.status`; a wall-clock
+step is detected (wall minus monotonic changes), logged and tagged ``clock_jump`` on the episode.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import queue
+import shutil
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from hardware.errors import DeviceDisconnected, HardwareError, ReadTimeout, UnknownRigidBody
+from hardware.mocap import MocapFrame, MocapSource
+from hardware.sensor import TactileFrame, TactileSensor
+from unit_collect.conventions import (
+    DEFAULT_RATE_HZ,
+    DEFAULT_TARGET_MINUTES,
+    POSE3D_KEY,
+    POSE6D_KEY,
+    POSE_VALID_KEY,
+    SHEAR_KEY,
+    TACTILE_KEY,
+    TIMESTAMP_KEY,
+    TRUE_POSE6D_KEY,
+)
+from unit_collect.store import EpisodeMeta, EpisodeStore, EpisodeWriter, FrameError
+from unit_collect.sync import PoseBuffer, align_pose
+
+if TYPE_CHECKING:
+    from hardware.sim import Scenario
+
+log = logging.getLogger(__name__)
+
+RecorderState = Literal["idle", "countdown", "recording"]
+MocapState = Literal["none", "waiting", "ok", "silent"]
+
+TAG_SENSOR_DISCONNECTED = "sensor_disconnected"
+TAG_CLOCK_JUMP = "clock_jump"
+TAG_MOCAP_SILENT = "mocap_silent"
+
+
+class RecorderConfig(BaseModel):
+    """How to record; the same model drives the CLI, the dashboard form and the episode metadata."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    rate_hz: float = Field(DEFAULT_RATE_HZ, gt=0, le=60, description="Tick rate (Hz), at most the sensor's.")
+    countdown_s: float = Field(0.0, ge=0, le=60, description="Countdown before an episode starts (s).")
+    max_gap_s: float = Field(0.05, gt=0, le=1, description="Longest mocap gap that is interpolated (s).")
+    latency_offset_s: float = Field(
+        0.0, ge=-1, le=1, description="Added to each frame time before looking up the poses (s)."
+    )
+    sensor_body: str | None = Field(
+        "sensor", min_length=1, description="Mocap rigid body of the sensor; None: single-body mode."
+    )
+    object_body: str = Field("usb_plug", min_length=1, description="Mocap rigid body of the object.")
+    target_minutes: float = Field(DEFAULT_TARGET_MINUTES, gt=0, description="Minutes wanted per object.")
+    buffer_s: float = Field(10.0, ge=1, le=600, description="Pose history kept for alignment (s).")
+    align_wait_s: float = Field(
+        0.25, ge=0, le=2, description="How long a frame waits for the mocap sample after it (s)."
+    )
+    max_frame_age_ms: float = Field(500.0, gt=0, description="A newer frame than this is required (ms).")
+    mocap_silent_s: float = Field(0.5, gt=0, description="No mocap frame for this long: 'silent' (s).")
+    clock_jump_s: float = Field(0.2, gt=0, description="A wall-clock step larger than this is logged (s).")
+    raw_stream: str = Field("mocap", min_length=1, description="Name of the raw mocap stream in the store.")
+
+
+class RecorderStatus(BaseModel):
+    """The health line: what a researcher at the rig needs to see while recording."""
+
+    state: RecorderState
+    object_name: str | None = None
+    countdown_left_s: float = 0.0
+    episode_frames: int = 0
+    episode_s: float = 0.0
+    measured_rate_hz: float = 0.0
+    rate_hz: float
+    dropped_frames: int = Field(0, description="Ticks of this episode that wrote no new frame.")
+    late_ticks: int = Field(0, description="Ticks of this episode that ran more than half a period late.")
+    pose_valid_fraction: float | None = None
+    mocap: MocapState = "none"
+    mocap_rate_hz: float = 0.0
+    mocap_latency_ms: float | None = Field(None, description="Receive time minus exposure time (ms).")
+    mocap_restarts: int = 0
+    tracking: dict[str, bool] = Field(default_factory=dict, description="Body name -> tracked now.")
+    disk_free_gb: float | None = None
+    minutes_recorded: float = Field(0.0, description="Committed minutes for this object + current episode.")
+    target_minutes: float
+    clock_jumps: int = 0
+    sensor_error: str | None = None
+    last_episode: int | None = Field(None, description="Index of the last committed episode.")
+
+    def line(self) -> str:
+        """One line for a terminal."""
+        parts = [self.state]
+        if self.state == "countdown":
+            parts.append(f"starts in {self.countdown_left_s:.1f}s")
+        if self.state == "recording":
+            parts.append(f"{self.episode_frames} frames {self.episode_s:.1f}s")
+        parts.append(f"{self.measured_rate_hz:.1f}/{self.rate_hz:g} Hz")
+        parts.append(f"dropped {self.dropped_frames}")
+        if self.mocap == "none":
+            parts.append("mocap none")
+        else:
+            lat = f" {self.mocap_latency_ms:.1f}ms" if self.mocap_latency_ms is not None else ""
+            parts.append(f"mocap {self.mocap} {self.mocap_rate_hz:.0f}Hz{lat}")
+            parts.append(" ".join(f"{k}:{'ok' if v else 'LOST'}" for k, v in self.tracking.items()))
+            if self.pose_valid_fraction is not None:
+                parts.append(f"valid {100 * self.pose_valid_fraction:.0f}%")
+        if self.disk_free_gb is not None:
+            parts.append(f"disk {self.disk_free_gb:.1f}GB")
+        if self.object_name:
+            parts.append(f"{self.object_name} {self.minutes_recorded:.1f}/{self.target_minutes:g} min")
+        if self.clock_jumps:
+            parts.append(f"clock jumps {self.clock_jumps}")
+        if self.sensor_error:
+            parts.append(f"SENSOR: {self.sensor_error}")
+        return " | ".join(parts)
+
+
+@dataclass(frozen=True)
+class LiveFrame:
+    """What frame listeners receive: one aligned frame (written to the store when ``recording``)."""
+
+    image: np.ndarray
+    timestamp: float
+    index: int
+    pose: np.ndarray | None
+    pose_valid: bool
+    true_pose: np.ndarray | None
+    shear: np.ndarray | None
+    recording: bool
+    episode_frame: int | None
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """How an episode ended: its store index (``None`` when cancelled in the countdown), frames, tags."""
+
+    index: int | None
+    frames: int
+    duration_s: float
+    tags: tuple[str, ...]
+    reason: str
+
+
+FrameListener = Callable[[LiveFrame], None]
+
+
+class _Listener:
+    """Runs one frame listener on its own thread; a new frame replaces one not yet taken."""
+
+    def __init__(self, fn: FrameListener) -> None:
+        self.fn = fn
+        self.missed = 0
+        self._slot: LiveFrame | None = None
+        self._cond = threading.Condition()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=f"frame-listener-{fn!r}", daemon=True)
+        self._thread.start()
+
+    def offer(self, frame: LiveFrame) -> None:
+        with self._cond:
+            if self._slot is not None:
+                self.missed += 1
+            self._slot = frame
+            self._cond.notify()
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._slot is None and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                frame, self._slot = self._slot, None
+            try:
+                self.fn(frame)
+            except Exception:
+                log.exception("frame listener %r failed", self.fn)
+
+
+@dataclass
+class _Pending:
+    frame: TactileFrame
+    recording: bool
+
+
+class _DiskWriter:
+    """Feeds the store's episode writer from a queue on its own thread, so a slow disk (a flush, a
+    compression burst) never delays a tick. Only this thread touches the writer until :meth:`finish`."""
+
+    def __init__(self, writer: EpisodeWriter) -> None:
+        self.writer = writer
+        self.error: BaseException | None = None
+        self.rejected = 0
+        self._queue: queue.SimpleQueue[tuple[str, Any] | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
+        self._thread.start()
+
+    def append(self, row: dict[str, Any]) -> None:
+        self._queue.put(("", row))
+
+    def append_raw(self, stream: str, sample: dict[str, Any]) -> None:
+        self._queue.put((stream, sample))
+
+    def finish(self) -> None:
+        """Wait until everything queued is handed to the writer."""
+        self._queue.put(None)
+        self._thread.join()
+
+    def _run(self) -> None:
+        while (item := self._queue.get()) is not None:
+            if self.error is not None:
+                continue  # the episode is lost; drain the queue so finish() returns
+            stream, data = item
+            try:
+                if stream:
+                    self.writer.append_raw(stream, data)
+                else:
+                    self.writer.append(data)
+            except FrameError as e:  # a bad frame from a device: skip it, keep the episode
+                self.rejected += 1
+                log.warning("not written: %s", e)
+            except Exception as e:  # disk full, I/O error: the store has rolled the episode back
+                self.error = e
+                log.error("writing the episode failed: %s", e)
+
+
+class _Episode:
+    """The live episode: the store's writer plus what the health line and the final metadata need."""
+
+    def __init__(self, writer: EpisodeWriter, duration_s: float | None, t_mono: float) -> None:
+        self.writer = writer
+        self.disk = _DiskWriter(writer)
+        self.duration_s = duration_s
+        self.t_start = t_mono
+        self.ticks = 0
+        self.frames = 0
+        self.valid = 0
+        self.dropped = 0
+        self.late = 0
+        self.tags: list[str] = []
+        self.notes: list[str] = []
+        self.keys: frozenset[str] | None = None
+        self.first_t: float | None = None
+        self.last_t: float | None = None
+
+    def mark(self, tag: str, note: str) -> None:
+        if tag not in self.tags:
+            self.tags.append(tag)
+        self.notes.append(note)
+
+
+class Recorder:
+    """Records episodes from one tactile sensor and an optional mocap source into an episode store.
+
+    Use as a context manager (or :meth:`connect` / :meth:`close`). Between episodes the tick thread keeps
+    running, so listeners see live frames; :meth:`start_episode` begins recording (after the optional
+    countdown), :meth:`stop` ends and commits it. All public methods are thread-safe.
+    """
+
+    def __init__(
+        self,
+        store: EpisodeStore,
+        sensor: TactileSensor,
+        mocap: MocapSource | None,
+        config: RecorderConfig | None = None,
+        *,
+        wall_clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.store = store
+        self.sensor = sensor
+        self.mocap = mocap
+        self.config = config or RecorderConfig()
+        self._wall = wall_clock
+        cfg = self.config
+        self._bodies: tuple[str, ...] = tuple(b for b in (cfg.sensor_body, cfg.object_body) if b)
+        self._buffers = {b: PoseBuffer(b, horizon_s=cfg.buffer_s) for b in self._bodies}
+        self._lock = threading.RLock()
+        self._wake = threading.Event()
+        self._closing = False
+        self._thread: threading.Thread | None = None
+        self._listeners: list[_Listener] = []
+        self._owned: list[Any] = []  # devices that connect() connected (and close() disconnects)
+        # Commands from other threads, carried out by the tick thread.
+        self._start_req: tuple[EpisodeMeta, float | None, float] | None = None  # (meta, duration_s, due_mono)
+        self._stop_req: str | None = None
+        self._ended = threading.Condition(self._lock)
+        self._episode: _Episode | None = None
+        self._results: list[EpisodeResult] = []
+        self._object_name: str | None = None
+        self._committed_minutes = 0.0
+        self._pending: collections.deque[_Pending] = collections.deque()
+        self._raw: collections.deque[MocapFrame] = collections.deque(maxlen=int(cfg.buffer_s * 400))
+        self._last_index: int | None = None
+        self._frame_times: collections.deque[float] = collections.deque(maxlen=int(2 * cfg.rate_hz) + 1)
+        self._sensor_error: str | None = None
+        self._clock_jumps = 0
+        self._tick_lateness: list[float] = []
+        # Mocap side, updated from the receive thread.
+        self._mocap_latency: collections.deque[float] = collections.deque(maxlen=400)
+        self._mocap_last_mono: float | None = None
+        self._mocap_last_frame: int | None = None
+        self._mocap_restarts = 0
+        self._tracked: dict[str, bool] = dict.fromkeys(self._bodies, False)
+        self._check_rate()
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def connect(self) -> Recorder:
+        """Connect the devices (if needed), check the rigid body names and start the tick thread."""
+        with self._lock:
+            if self._thread is not None:
+                return self
+            if not self.sensor.is_connected:
+                self.sensor.connect()
+                self._owned.append(self.sensor)
+            if self.mocap is not None:
+                if not self.mocap.is_connected:
+                    self.mocap.connect()
+                    self._owned.append(self.mocap)
+                self._check_bodies()
+                self.mocap.add_listener(self._on_mocap)
+            self._closing = False
+            self._thread = threading.Thread(target=self._run, name="recorder-ticks", daemon=True)
+            self._thread.start()
+        return self
+
+    def close(self) -> None:
+        """End any episode (committing it), stop the tick thread and the listeners, and disconnect the
+        devices that :meth:`connect` connected. Safe to call twice."""
+        with self._lock:
+            thread = self._thread
+            if thread is None:
+                return
+        if self.state != "idle":
+            self.stop(reason="recorder closed")
+        with self._lock:
+            self._closing = True
+            self._wake.set()
+        thread.join(timeout=10)
+        with self._lock:
+            self._thread = None
+            self._wake.clear()
+            for listener in self._listeners:
+                listener.close()
+            self._listeners.clear()
+        if self.mocap is not None:
+            self.mocap.remove_listener(self._on_mocap)
+        while self._owned:  # disconnect what connect() connected, newest first
+            self._owned.pop().disconnect()
+
+    def __enter__(self) -> Recorder:
+        return self.connect()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ episodes
+
+    def start_episode(self, meta: EpisodeMeta, *, duration_s: float | None = None) -> None:
+        """Start recording an episode described by ``meta`` (an ``EpisodeMeta``).
+
+        Recording begins on the first tick after ``config.countdown_s`` and, with ``duration_s``, stops
+        by itself after ``round(duration_s * rate_hz)`` ticks. Raises ``RuntimeError`` when an episode is already running.
+        """
+        if duration_s is not None and not round(duration_s * self.config.rate_hz) >= 1:
+            raise ValueError(
+                f"duration_s must last at least one tick (1/{self.config.rate_hz:g} s), got {duration_s}"
+            )
+        self.connect()
+        with self._lock:
+            if self._start_req is not None or self._episode is not None:
+                raise RuntimeError("an episode is already being recorded: call stop() first")
+            self._stop_req = None
+            self._object_name = meta.object
+            self._committed_minutes = self._minutes_for(self._object_name)
+            self._start_req = (meta, duration_s, time.monotonic() + self.config.countdown_s)
+        log.info("episode requested for %r (countdown %.1f s)", self._object_name, self.config.countdown_s)
+
+    def stop(self, *, reason: str = "stopped", timeout_s: float = 30.0) -> EpisodeResult | None:
+        """End the current episode (or cancel its countdown) and wait until it is committed.
+
+        Returns how it ended, or ``None`` when nothing was running.
+        """
+        with self._lock:
+            if self._start_req is None and self._episode is None:
+                return None
+            self._stop_req = reason
+            self._wake.set()
+            n = len(self._results)
+            if not self._ended.wait_for(lambda: len(self._results) > n, timeout=timeout_s):
+                raise TimeoutError(f"the recorder did not end the episode within {timeout_s} s")
+            return self._results[-1]
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Block until no episode is running or counting down (``True``), or ``timeout_s`` passed."""
+        with self._lock:
+            return self._ended.wait_for(lambda: self._start_req is None and self._episode is None, timeout_s)
+
+    @property
+    def last_result(self) -> EpisodeResult | None:
+        """How the last episode ended (``None`` before the first one)."""
+        with self._lock:
+            return self._results[-1] if self._results else None
+
+    def discard_last(self) -> None:
+        """Discard the last committed episode (re-record it). Not allowed while recording."""
+        with self._lock:
+            if self._start_req is not None or self._episode is not None:
+                raise RuntimeError("cannot discard while an episode is being recorded: stop() first")
+            self.store.discard_last()
+            self._committed_minutes = self._minutes_for(self._object_name)
+
+    @property
+    def state(self) -> RecorderState:
+        """``idle``, ``countdown`` or ``recording``."""
+        with self._lock:
+            if self._episode is not None:
+                return "recording"
+            return "countdown" if self._start_req is not None else "idle"
+
+    @property
+    def tick_lateness_s(self) -> list[float]:
+        """Lateness of every tick of the current (or last) episode against its schedule (s)."""
+        with self._lock:
+            return list(self._tick_lateness)
+
+    # ------------------------------------------------------------------ listeners and health
+
+    def add_frame_listener(self, fn: FrameListener) -> Callable[[], None]:
+        """Call ``fn(LiveFrame)`` for every aligned frame, on a thread of its own; returns a remover."""
+        listener = _Listener(fn)
+        with self._lock:
+            self._listeners.append(listener)
+
+        def remove() -> None:
+            with self._lock:
+                if listener in self._listeners:
+                    self._listeners.remove(listener)
+            listener.close()
+
+        return remove
+
+    def status(self) -> RecorderStatus:
+        """The health line now (cheap; safe to poll from any thread)."""
+        cfg = self.config
+        now = time.monotonic()
+        with self._lock:
+            ep = self._episode
+            state = self.state
+            countdown = max(0.0, self._start_req[2] - now) if self._start_req and ep is None else 0.0
+            times = list(self._frame_times)
+            rate = (
+                (len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 and times[-1] > times[0] else 0.0
+            )
+            if times and now - times[-1] > 2.0 / cfg.rate_hz + 0.5:
+                rate = 0.0
+            episode_s = (now - ep.t_start) if ep else 0.0
+            minutes = self._committed_minutes + episode_s / 60.0
+            return RecorderStatus(
+                state=state,
+                object_name=self._object_name,
+                countdown_left_s=countdown,
+                episode_frames=ep.frames if ep else 0,
+                episode_s=episode_s,
+                measured_rate_hz=rate,
+                rate_hz=cfg.rate_hz,
+                dropped_frames=ep.dropped if ep else 0,
+                late_ticks=ep.late if ep else 0,
+                pose_valid_fraction=(ep.valid / ep.frames) if ep and ep.frames and self.mocap else None,
+                mocap=self._mocap_state(now),
+                mocap_rate_hz=self.mocap.stats().rate_hz if self.mocap is not None else 0.0,
+                mocap_latency_ms=(1e3 * float(np.median(self._mocap_latency)))
+                if self._mocap_latency
+                else None,
+                mocap_restarts=self._mocap_restarts,
+                tracking=dict(self._tracked) if self.mocap is not None else {},
+                disk_free_gb=self._disk_free_gb(),
+                minutes_recorded=minutes,
+                target_minutes=cfg.target_minutes,
+                clock_jumps=self._clock_jumps,
+                sensor_error=self._sensor_error,
+                last_episode=next((r.index for r in reversed(self._results) if r.index is not None), None),
+            )
+
+    # ------------------------------------------------------------------ mocap side (receive thread)
+
+    def _on_mocap(self, frame: MocapFrame) -> None:
+        """Mocap listener: fill the pose buffers and the raw queue. Never raises, never blocks long."""
+        try:
+            now = time.monotonic()
+            number = int(frame.frame_number)
+            with self._lock:
+                if self._mocap_last_frame is not None and number < self._mocap_last_frame:
+                    self._mocap_restarts += 1
+                    log.warning(
+                        "mocap frame numbers restarted (%d after %d): server restarted?",
+                        number,
+                        self._mocap_last_frame,
+                    )
+                self._mocap_last_frame = number
+                self._mocap_last_mono = now
+                self._mocap_latency.append(float(frame.t_received) - float(frame.t_exposure))
+                for body in self._bodies:
+                    sample = frame.bodies.get(body)
+                    self._tracked[body] = bool(sample is not None and sample.valid)
+            for body in self._bodies:
+                sample = frame.bodies.get(body)
+                if sample is not None:
+                    self._buffers[body].add(float(frame.t_exposure), sample.pose, bool(sample.valid))
+            self._raw.append(frame)
+        except Exception:
+            log.exception("bad mocap frame ignored")
+
+    def _mocap_state(self, now: float) -> MocapState:
+        if self.mocap is None:
+            return "none"
+        if self._mocap_last_mono is None:
+            return "waiting"
+        return "silent" if now - self._mocap_last_mono > self.config.mocap_silent_s else "ok"
+
+    # ------------------------------------------------------------------ tick thread
+
+    def _run(self) -> None:
+        period = 1.0 / self.config.rate_hz
+        t0 = time.monotonic()
+        clock_base = self._wall() - t0
+        k = 0
+        while True:
+            k += 1
+            due = t0 + k * period
+            delay = due - time.monotonic()
+            if delay > 0:
+                self._wake.wait(delay)
+            with self._lock:
+                self._wake.clear()
+                if self._closing:
+                    return
+            now = time.monotonic()
+            if now < due:  # woken early by stop(): handle it, keep the schedule
+                k -= 1
+                self._commands(now, on_tick=False)
+                continue
+            lateness = now - due
+            missed = int(lateness // period)
+            k += missed  # skip ticks that are already past rather than bursting to catch up
+            clock_base = self._check_clock(now, clock_base)
+            try:
+                self._tick(now, lateness, missed)
+            except Exception:
+                log.exception("recorder tick failed")
+                self._end_episode("recorder error (see the log)", tag="recorder_error")
+
+    def _tick(self, now: float, lateness: float, missed: int) -> None:
+        self._commands(now)
+        ep = self._episode
+        if ep is not None and ep.disk.error is not None:
+            self._end_episode("store write failed")
+            ep = None
+        if ep is not None and self._mocap_state(now) == "silent" and TAG_MOCAP_SILENT not in ep.tags:
+            ep.mark(TAG_MOCAP_SILENT, f"no mocap frame for over {self.config.mocap_silent_s} s")
+            log.warning("mocap is silent: poses of the coming frames are not valid")
+        if ep is not None:
+            ep.ticks += 1 + missed
+            self._tick_lateness.append(lateness)
+            ep.dropped += missed
+            if lateness % (1.0 / self.config.rate_hz) > 0.5 / self.config.rate_hz or missed:
+                ep.late += 1
+        frame = self._read_frame()
+        if frame is not None:
+            self._frame_times.append(now)
+            self._pending.append(_Pending(frame, recording=ep is not None))
+        elif ep is not None:
+            ep.dropped += 1
+        self._flush_pending(force=False)
+        self._drain_raw()
+
+    def _commands(self, now: float, *, on_tick: bool = True) -> None:
+        """Carry out stop requests (at once) and starts and duration ends (on a tick, so an episode
+        of ``duration_s`` has exactly ``round(duration_s * rate_hz)`` ticks)."""
+        with self._lock:
+            reason, self._stop_req = self._stop_req, None
+            ep = self._episode
+            if reason is not None and ep is None and self._start_req is not None:
+                self._start_req = None
+                self._results.append(EpisodeResult(None, 0, 0.0, (), f"cancelled: {reason}"))
+                self._ended.notify_all()
+                return
+        if reason is not None and ep is not None:
+            self._end_episode(reason)
+            return
+        if not on_tick:
+            return
+        if (
+            ep is not None
+            and ep.duration_s is not None
+            and ep.ticks >= round(ep.duration_s * self.config.rate_hz)
+        ):
+            self._end_episode("duration reached")
+            return
+        start = self._start_req
+        if start is not None and now >= start[2]:
+            self._begin(start[0], start[1], now)
+
+    def _begin(self, meta: EpisodeMeta, duration_s: float | None, now: float) -> None:
+        writer = self.store.begin_episode(meta)
+        with self._lock:
+            self._episode = _Episode(writer, duration_s, now)
+            self._start_req = None
+            self._tick_lateness = []
+            self._pending.clear()  # frames read before the start belong to no episode
+            # Keep a little raw history before the first frame: its pose is interpolated from it.
+            horizon = self._wall() - 0.5
+            while self._raw and float(self._raw[0].t_exposure) < horizon:
+                self._raw.popleft()
+        log.info("recording %r", meta.object)
+
+    def _end_episode(self, reason: str, *, tag: str | None = None, note: str | None = None) -> None:
+        ep = self._episode
+        if ep is None:
+            return
+        if tag:
+            ep.mark(tag, note or reason)
+        self._flush_pending(force=True, wait_s=self.config.align_wait_s)
+        self._drain_raw()
+        duration = (ep.last_t - ep.first_t) if ep.first_t is not None and ep.last_t is not None else 0.0
+        ep.disk.finish()
+        index: int | None = None
+        try:
+            if ep.disk.error is not None:
+                raise ep.disk.error
+            self._finalize_meta(ep)
+            index = ep.writer.commit()
+        except Exception as e:
+            log.error("episode not committed: %s", e)
+            ep.writer.abort()
+            reason = f"{reason}; not committed: {e}"
+        result = EpisodeResult(
+            index, ep.writer.n_frames if index is not None else 0, duration, tuple(ep.tags), reason
+        )
+        with self._lock:
+            self._episode = None
+            self._committed_minutes = self._minutes_for(self._object_name)
+            self._results.append(result)
+            self._ended.notify_all()
+        log.info(
+            "episode %s ended (%s): %d frames, %.1f s, tags %s", index, reason, ep.frames, duration, ep.tags
+        )
+
+    def _read_frame(self) -> TactileFrame | None:
+        """The sensor's newest frame if it is new since the last tick, else ``None``."""
+        try:
+            frame = self.sensor.read_latest(self.config.max_frame_age_ms)
+        except ReadTimeout as e:
+            log.debug("no fresh frame: %s", e)
+            return None
+        except DeviceDisconnected as e:
+            if self._sensor_error is None:
+                log.error("sensor disconnected: %s", e)
+            self._sensor_error = str(e)
+            if self._episode is not None:
+                self._end_episode("sensor disconnected", tag=TAG_SENSOR_DISCONNECTED, note=str(e))
+            return None
+        except HardwareError as e:
+            log.warning("sensor read failed: %s", e)
+            return None
+        if self._sensor_error is not None:
+            log.info("sensor delivers frames again")
+            self._sensor_error = None
+        if frame is None or frame.index == self._last_index:
+            return None
+        self._last_index = frame.index
+        return frame
+
+    def _ready(self, t: float) -> bool:
+        """Whether every body has a mocap sample past ``t``, so that ``t`` is bracketed."""
+        tq = t + self.config.latency_offset_s
+        for buf in self._buffers.values():
+            latest = buf.latest()
+            if latest is None or latest.t < tq:
+                return False
+        return True
+
+    def _flush_pending(self, *, force: bool, wait_s: float = 0.0) -> None:
+        """Align and emit the pending frames, oldest first, that can be aligned (or waited long enough)."""
+        deadline = time.monotonic() + wait_s
+        while self._pending:
+            head = self._pending[0]
+            t = float(head.frame.timestamp)
+            if self.mocap is not None and not self._ready(t):
+                waited_out = self._wall() - t > self.config.align_wait_s
+                if not (waited_out or (force and time.monotonic() >= deadline)):
+                    if force:
+                        time.sleep(0.005)
+                        continue
+                    return
+            self._pending.popleft()
+            self._emit(head)
+
+    def _emit(self, item: _Pending) -> None:
+        cfg = self.config
+        frame = item.frame
+        pose: np.ndarray | None = None
+        valid = False
+        if self.mocap is not None:
+            sensor_buf = self._buffers[cfg.sensor_body] if cfg.sensor_body else None
+            pose, valid = align_pose(
+                float(frame.timestamp),
+                sensor_buf,
+                self._buffers[cfg.object_body],
+                max_gap_s=cfg.max_gap_s,
+                latency_offset_s=cfg.latency_offset_s,
+            )
+        ep = self._episode if item.recording else None
+        episode_frame = None
+        if ep is not None:
+            self._write(ep, frame, pose, valid)
+            episode_frame = ep.frames - 1
+        live = LiveFrame(
+            image=frame.image,
+            timestamp=float(frame.timestamp),
+            index=int(frame.index),
+            pose=pose,
+            pose_valid=valid,
+            true_pose=frame.true_pose,
+            shear=frame.shear,
+            recording=ep is not None,
+            episode_frame=episode_frame,
+        )
+        with self._lock:
+            listeners = list(self._listeners)
+        for listener in listeners:
+            listener.offer(live)
+
+    def _write(self, ep: _Episode, frame: TactileFrame, pose: np.ndarray | None, valid: bool) -> None:
+        row: dict[str, Any] = {
+            TACTILE_KEY: frame.image,
+            TIMESTAMP_KEY: np.float64(frame.timestamp),
+        }
+        if pose is not None:
+            row[POSE6D_KEY] = pose.astype(np.float32)
+            row[POSE3D_KEY] = pose[3:].astype(np.float32)
+            row[POSE_VALID_KEY] = np.bool_(valid)
+        if frame.shear is not None:
+            row[SHEAR_KEY] = np.asarray(frame.shear, dtype=np.float32)
+        if frame.true_pose is not None:
+            row[TRUE_POSE6D_KEY] = np.asarray(frame.true_pose, dtype=np.float32)
+        keys = frozenset(row)
+        if ep.keys is None:
+            ep.keys = keys
+        elif keys != ep.keys:
+            # A stream that comes and goes (markers lost for a frame): keep the episode's columns.
+            if SHEAR_KEY in ep.keys and SHEAR_KEY not in row:
+                row[SHEAR_KEY] = np.full_like(self._zero_shear(ep), np.nan)
+            row = {k: v for k, v in row.items() if k in ep.keys}
+            if frozenset(row) != ep.keys:
+                log.warning("frame %s lacks %s: skipped", frame.index, sorted(ep.keys - frozenset(row)))
+                ep.dropped += 1
+                return
+        ep.disk.append(row)
+        ep.frames += 1
+        ep.valid += int(valid)
+        t = float(frame.timestamp)
+        ep.first_t = t if ep.first_t is None else ep.first_t
+        ep.last_t = t
+
+    @staticmethod
+    def _zero_shear(ep: _Episode) -> np.ndarray:
+        from unit_collect.conventions import MARKER_GRID
+
+        return np.zeros((*MARKER_GRID, 2), dtype=np.float32)
+
+    def _drain_raw(self) -> None:
+        """Write the queued mocap frames to the raw stream (only during an episode)."""
+        ep = self._episode
+        if ep is None:
+            return
+        stream = self.config.raw_stream
+        while self._raw:
+            frame = self._raw.popleft()
+            sample: dict[str, Any] = {
+                TIMESTAMP_KEY: np.float64(frame.t_exposure),
+                "t_received": np.float64(frame.t_received),
+                "frame_number": np.int64(frame.frame_number),
+            }
+            for body in self._bodies:
+                s = frame.bodies.get(body)
+                sample[f"{body}_pose"] = np.asarray(
+                    s.pose if s is not None else np.full(7, np.nan), np.float32
+                )
+                sample[f"{body}_valid"] = np.bool_(s is not None and s.valid)
+            ep.disk.append_raw(stream, sample)
+
+    def _check_clock(self, now: float, base: float) -> float:
+        """Detect a wall-clock step (wall minus monotonic changed); returns the new base."""
+        new_base = self._wall() - now
+        step = new_base - base
+        if abs(step) > self.config.clock_jump_s:
+            self._clock_jumps += 1
+            note = f"wall clock stepped by {step:+.3f} s"
+            log.warning(
+                "%s (ticks keep their monotonic schedule; frame timestamps follow the wall clock)", note
+            )
+            if self._episode is not None:
+                self._episode.mark(TAG_CLOCK_JUMP, note)
+        return new_base
+
+    def _check_rate(self) -> None:
+        fps = self.sensor.info.rate_hz
+        if fps and self.config.rate_hz > float(fps) + 1e-6:
+            raise ValueError(
+                f"rate_hz {self.config.rate_hz} exceeds the frame rate of {self.sensor.info.spec} ({fps} Hz)"
+            )
+
+    def _check_bodies(self) -> None:
+        names = list(self.mocap.rigid_bodies)
+        missing = [b for b in self._bodies if b not in names]
+        if names and missing:
+            raise UnknownRigidBody(
+                f"rigid bodies {missing} are not streamed by the mocap server (it has {names}); "
+                "check the names in Motive or pass --sensor-body / --object-body"
+            )
+
+    # ------------------------------------------------------------------ store side
+
+    def _finalize_meta(self, ep: _Episode) -> None:
+        """Put the recorder's marks (tags, notes) and counters in the episode's metadata."""
+        meta = ep.writer.meta
+        tags = [*meta.tags, *(t for t in ep.tags if t not in meta.tags)]
+        notes = "\n".join(n for n in (meta.notes, *ep.notes) if n)
+        stats = {
+            "frames": ep.writer.n_frames,
+            "dropped_frames": ep.dropped + ep.disk.rejected,
+            "late_ticks": ep.late,
+            "pose_valid_fraction": (ep.valid / ep.frames) if ep.frames and self.mocap is not None else None,
+            "clock_jumps": self._clock_jumps,
+            "mocap_restarts": self._mocap_restarts,
+        }
+        ep.writer.meta = meta.model_copy(
+            update={"tags": tags, "notes": notes, "extra": {**meta.extra, "recording": stats}}
+        )
+
+    def _minutes_for(self, object_name: str | None) -> float:
+        """Minutes of active committed episodes of ``object_name`` in the store."""
+        if object_name is None:
+            return 0.0
+        metas = self.store.episode_metas()
+        return sum((m.duration_s or 0.0) for m in metas if m.object == object_name and m.is_active) / 60.0
+
+    def _disk_free_gb(self) -> float | None:
+        try:
+            return shutil.disk_usage(self.store.path).free / 1e9
+        except OSError:
+            return None
+
+
+@dataclass
+class Rig:
+    """The devices of one recording: a sensor, a mocap source (or ``None``) and, in simulation, the
+    scenario both follow (``None`` with real hardware)."""
+
+    sensor: TactileSensor
+    mocap: MocapSource | None
+    scenario: Scenario | None
+
+
+def open_rig(
+    sensor_spec: str,
+    mocap_spec: str,
+    *,
+    object_name: str,
+    sensor_body: str | None = "sensor",
+    object_body: str = "usb_plug",
+    seed: int = 0,
+    motion: str = "pose",
+    mocap_rate_hz: float = 120.0,
+    start_time: float | None = None,
+) -> Rig:
+    """Open (not connect) the sensor and mocap source named on the command line.
+
+    ``sensor_spec``: ``sim``, ``sim:OBJECT``, ``gelsight[:SERIAL]``, ``video:PATH``; ``mocap_spec``:
+    ``none``, ``sim``, ``natnet://HOST[:PORT]``. In simulation one :class:`hardware.sim.Scenario`
+    (object, ``seed``, ``motion``, ``start_time``, default now) drives both the simulated Mini and the
+    simulated Motive, which runs in this process and is reached over real UDP on loopback. The sim
+    object is the one in ``sim:OBJECT``, else ``object_name`` (which must then be a library object).
+    """
+    from hardware.mocap import open_mocap
+    from hardware.sensor import open_sensor
+
+    kind, _, arg = sensor_spec.partition(":")
+    sim_sensor = kind.strip().lower() == "sim"
+    sim_mocap = mocap_spec.strip() == "sim"
+    scenario = None
+    if sim_sensor or sim_mocap:
+        from hardware.sim import OBJECT_NAMES, Scenario, UnknownObject
+
+        sim_object = arg or object_name
+        if sim_object not in OBJECT_NAMES:
+            raise UnknownObject(
+                f"the simulator has no object {sim_object!r} (known: {', '.join(OBJECT_NAMES)}); "
+                "pass --object with one of them or --sensor sim:OBJECT"
+            )
+        scenario = Scenario(sim_object, seed, motion, time.time() if start_time is None else start_time)  # type: ignore[arg-type]
+    sensor = open_sensor(sensor_spec, scenario=scenario) if sim_sensor else open_sensor(sensor_spec)
+    bodies = [b for b in (sensor_body, object_body) if b]
+    if sim_mocap:
+        from hardware.natnet.sim_motive import SimMotiveConfig
+
+        sc = scenario.config  # type: ignore[union-attr]  (set above whenever the mocap is simulated)
+        sim = SimMotiveConfig(
+            rate_hz=mocap_rate_hz,
+            sensor_body=sensor_body or "sensor",
+            object_body=object_body,
+            object=sc.object_name,
+            seed=sc.seed,
+            motion=sc.motion,
+            start_time=sc.start_time,
+        )
+        mocap = open_mocap("sim", bodies=bodies, sim=sim)
+    else:
+        mocap = open_mocap(mocap_spec, bodies=bodies)
+    return Rig(sensor, mocap, scenario)

@@ -1,0 +1,69 @@
+"""Opening the sensor and the mocap source named by ``--sensor`` / ``--mocap`` for the service.
+
+With ``--sensor sim[:OBJECT] --mocap sim`` both simulators follow one scenario (same object, seed, motion
+and start time), so the simulated Motive streams exactly the poses the simulated Mini is pressed with;
+their rigid body names are the recorder's. A device that cannot be opened does not stop the service:
+the error is kept and shown by ``/api/health`` and the Collect page.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+from unit_collect.recorder import RecorderConfig
+
+logger = logging.getLogger(__name__)
+
+SIM_MOTION = "random"
+
+
+def default_object(sensor_spec: str) -> str:
+    """The object a spec presses (``sim:nut`` -> ``nut``; ``sim`` -> the simulator's default)."""
+    kind, _, arg = sensor_spec.partition(":")
+    if kind.strip().lower() == "sim":
+        return arg or "ball"
+    return "object"
+
+
+def open_devices(
+    sensor_spec: str, mocap_spec: str, config: RecorderConfig
+) -> tuple[Any | None, Any | None, str | None, str | None]:
+    """Connected ``(sensor, mocap, sensor_error, mocap_error)``; a device that failed is None + its error."""
+    from hardware.mocap import open_mocap
+    from hardware.sensor import open_sensor
+
+    sensor_options: dict[str, Any] = {}
+    mocap_options: dict[str, Any] = {}
+    if sensor_spec.split(":", 1)[0].strip().lower() == "sim" and mocap_spec.strip() == "sim":
+        from hardware.natnet.sim_motive import SimMotiveConfig
+        from hardware.sim import Scenario
+
+        obj = default_object(sensor_spec)
+        start = time.time()
+        sensor_options["scenario"] = Scenario(obj, 0, SIM_MOTION, start)
+        mocap_options["sim"] = SimMotiveConfig(
+            object=obj,
+            motion=SIM_MOTION,
+            start_time=start,
+            sensor_body=config.sensor_body or "sensor",
+            object_body=config.object_body,
+        )
+    sensor = mocap = None
+    sensor_error = mocap_error = None
+    try:
+        sensor = open_sensor(sensor_spec, **sensor_options)
+        sensor.connect()
+    except Exception as exc:  # any device failure is reported, not fatal
+        logger.error("sensor %s: %s", sensor_spec, exc)
+        sensor, sensor_error = None, f"{type(exc).__name__}: {exc}"
+    try:
+        bodies = [b for b in (config.sensor_body, config.object_body) if b]
+        mocap = open_mocap(mocap_spec, bodies=bodies, **mocap_options)
+        if mocap is not None:
+            mocap.connect()
+    except Exception as exc:
+        logger.error("mocap %s: %s", mocap_spec, exc)
+        mocap, mocap_error = None, f"{type(exc).__name__}: {exc}"
+    return sensor, mocap, sensor_error, mocap_error

@@ -1,0 +1,1 @@
+"""One router per resource: health, datasets, episodes, recording, splits, jobs, viewer, live."""

@@ -1,0 +1,104 @@
+// Splits page: make (preview), view and freeze an episode-level split, see each episode's side, and
+// run the leakage audit on the frozen split.
+
+import { ApiError, api, attempt, clear, datasetPicker, el, toast } from "./api.js";
+
+const ui = {};
+let dataset = null;
+
+const base = () => `/api/datasets/${encodeURIComponent(dataset)}`;
+
+function config() {
+  const body = {
+    mode: ui.mode.value,
+    val_ratio: Number(ui.val.value),
+    test_ratio: Number(ui.test.value),
+    seed: Number(ui.seed.value),
+    group_by: ui.group.value || null,
+  };
+  if (ui.maxTrain.value) body.max_train_episodes = Number(ui.maxTrain.value);
+  return body;
+}
+
+async function showSplit(view, heading) {
+  const episodes = await api("GET", `${base()}/episodes`);
+  const sideOf = {};
+  for (const [side, indices] of Object.entries(view.indices)) for (const i of indices) sideOf[i] = side;
+  const excluded = Object.fromEntries(view.split.excluded.map((e) => [e.index, e.reason]));
+  const s = view.split;
+  clear(ui.result,
+    el("h3", {}, heading, " ", view.frozen ? el("span", { class: "badge valid", id: "frozen-badge" }, "frozen") : el("span", { class: "badge" }, "preview")),
+    el("p", { class: "mono" }, `mode ${s.mode}, seed ${s.seed}, val ${s.val_ratio}, test ${s.test_ratio}, group by ${s.group_by ?? "episode"}; ` +
+      `train ${s.train.length} / val ${s.val.length} / test ${s.test.length} episodes, ${s.excluded.length} excluded` + (s.digest ? `; digest ${s.digest.slice(0, 12)}` : "")),
+    el("table", { class: "data", id: "split-table" },
+      el("thead", {}, el("tr", {}, ["#", "object", "side"].map((h) => el("th", {}, h)))),
+      el("tbody", {}, episodes.map((ep) => el("tr", {},
+        el("td", {}, String(ep.index)), el("td", {}, ep.object ?? "–"),
+        el("td", { class: "side" }, sideOf[ep.index] ?? `excluded (${excluded[ep.index] ?? "not in split"})`))))));
+}
+
+async function loadFrozen() {
+  clear(ui.result);
+  clear(ui.audit);
+  try {
+    await showSplit(await api("GET", `${base()}/split`), "Frozen split");
+  } catch (err) {
+    if (err instanceof ApiError && err.status === 404) ui.result.append(el("p", { class: "muted" }, "This dataset has no frozen split yet."));
+    else throw err;
+  }
+}
+
+async function preview() {
+  await attempt(async () => showSplit(await api("POST", `${base()}/split/preview`, config()), "Preview"));
+}
+
+async function freeze() {
+  await attempt(async () => {
+    await showSplit(await api("PUT", `${base()}/split`, config()), "Frozen split");
+    toast("Split frozen into the dataset");
+  });
+}
+
+async function audit() {
+  await attempt(async () => {
+    clear(ui.audit, el("p", { class: "muted" }, "Auditing…"));
+    const r = await api("GET", `${base()}/split/audit`);
+    clear(ui.audit,
+      el("h3", {}, "Leakage audit"),
+      el("p", { id: "audit-result", class: r.n_pairs ? "" : "ok" },
+        r.n_pairs ? `${r.n_pairs} near-duplicate frame pairs across sides (${Object.entries(r.pairs_by_sides).map(([k, v]) => `${k}: ${v}`).join(", ")})`
+          : `clean: no near-duplicate frames across sides (${r.frames_compared} frames compared)`),
+      r.pairs.length ? el("table", { class: "data" },
+        el("thead", {}, el("tr", {}, ["side A", "episode/frame", "side B", "episode/frame", "distance"].map((h) => el("th", {}, h)))),
+        el("tbody", {}, r.pairs.slice(0, 20).map((p) => el("tr", {}, el("td", {}, p.side_a), el("td", {}, `${p.episode_a}/${p.frame_a}`), el("td", {}, p.side_b), el("td", {}, `${p.episode_b}/${p.frame_b}`), el("td", {}, String(p.distance)))))) : null);
+  });
+}
+
+export async function show(page) {
+  ui.picker = await datasetPicker("splits.dataset", (name) => { dataset = name; attempt(loadFrozen); });
+  dataset = ui.picker.value || null;
+  ui.mode = el("select", { name: "mode" }, el("option", { value: "unit" }, "unit (diffusion_policy)"), el("option", { value: "stable" }, "stable (hash of uuid)"));
+  ui.val = el("input", { type: "number", name: "val_ratio", min: 0, max: 0.99, step: 0.05, value: 0.1 });
+  ui.test = el("input", { type: "number", name: "test_ratio", min: 0, max: 0.99, step: 0.05, value: 0 });
+  ui.seed = el("input", { type: "number", name: "seed", min: 0, step: 1, value: 42 });
+  ui.group = el("select", { name: "group_by" }, ["", "object", "session", "split_group", "operator"].map((g) => el("option", { value: g }, g || "episode")));
+  ui.maxTrain = el("input", { type: "number", name: "max_train_episodes", min: 1, step: 1, placeholder: "all" });
+  ui.result = el("div", { class: "panel", id: "split-result" });
+  ui.audit = el("div", { id: "split-audit" });
+  clear(page,
+    el("div", { class: "toolbar" }, el("label", {}, "Dataset", ui.picker)),
+    el("div", { class: "panel toolbar" },
+      el("label", {}, "Mode", ui.mode), el("label", {}, "Val ratio", ui.val), el("label", {}, "Test ratio", ui.test),
+      el("label", {}, "Seed", ui.seed), el("label", {}, "Group by", ui.group), el("label", {}, "Max train episodes", ui.maxTrain),
+      el("button", { id: "preview-split", onclick: preview }, "Preview"),
+      el("button", { class: "primary", id: "freeze-split", onclick: freeze }, "Freeze"),
+      el("button", { id: "audit-split", onclick: audit }, "Audit leakage")),
+    el("div", { class: "row" }, ui.result, ui.audit));
+  if (dataset) await attempt(loadFrozen);
+}
+
+export function hide() {}
+
+export function onKey() {
+  return false;
+}
