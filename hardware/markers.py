@@ -41,7 +41,7 @@ def draw_markers(
     reach = int(np.ceil(radius_px + 1.5))
     offsets = np.arange(-reach, reach + 1)
     for x, y in positions_px.reshape(-1, 2):
-        cx, cy = int(round(x)), int(round(y))
+        cx, cy = round(x), round(y)
         x0, x1 = max(cx - reach, 0), min(cx + reach + 1, w)
         y0, y1 = max(cy - reach, 0), min(cy + reach + 1, h)
         if x0 >= x1 or y0 >= y1:
@@ -124,7 +124,9 @@ class MarkerTracker:
             self._current = matched.copy()
             self.found_fraction = float(found.mean())
             if self.found_fraction < 0.5:
-                log.warning("marker tracker: only %.0f %% of the 7x9 markers found", 100 * self.found_fraction)
+                log.warning(
+                    "marker tracker: only %.0f %% of the 7x9 markers found", 100 * self.found_fraction
+                )
             return np.zeros((*MARKER_GRID, 2), np.float32)
         matched, found = self._match(self._current, blobs, self.max_step_px)
         self._current = matched

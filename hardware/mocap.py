@@ -24,6 +24,7 @@ from hardware.errors import DeviceNotFound
 
 if TYPE_CHECKING:
     from hardware.natnet.sim_motive import SimMotiveConfig
+    from hardware.sim.scenario import Scenario
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,6 +138,7 @@ def open_mocap(
     *,
     bodies: list[str] | None = None,
     sim: SimMotiveConfig | None = None,
+    scenario: Scenario | None = None,
     connect_timeout_s: float = 2.0,
 ) -> MocapSource | None:
     """The mocap source named by ``spec`` (not yet connected), or ``None`` for ``"none"``.
@@ -145,7 +147,8 @@ def open_mocap(
       ``multicast=1`` (default unicast), ``up=y`` (Motive's default; ``z`` if Motive streams Z up),
       ``local=IP`` (this host's interface for multicast).
     - ``"sim"``: a simulated Motive on loopback (ephemeral ports) configured by ``sim``, started and
-      stopped with the returned client, which talks to it over real UDP.
+      stopped with the returned client, which talks to it over real UDP. Pass the ``scenario`` that
+      the simulated sensor follows so both share one truth (else one is built from ``sim``).
 
     ``bodies`` are rigid body names that must exist: ``connect`` raises ``UnknownRigidBody`` if not.
     """
@@ -158,7 +161,8 @@ def open_mocap(
         from hardware.natnet.sim_motive import SimMotive, SimMotiveConfig
 
         config = (sim or SimMotiveConfig()).model_copy(update={"command_port": 0, "data_port": 0})
-        return NatNetClient.for_server(SimMotive(config), bodies=bodies, connect_timeout_s=connect_timeout_s)
+        server = SimMotive(config, scenario=scenario)
+        return NatNetClient.for_server(server, bodies=bodies, connect_timeout_s=connect_timeout_s)
     if spec.startswith("natnet://"):
         url = urlsplit(spec)
         if not url.hostname:

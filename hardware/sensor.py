@@ -89,6 +89,8 @@ class TactileSensor(abc.ABC):
     :class:`~hardware.errors.HardwareError` when the device fails.
     """
 
+    FAILURE_WINDOW_S = 30.0
+
     def __init__(self, *, reconnect_attempts: int = 3, reconnect_delay_s: float = 0.5) -> None:
         self.reconnect_attempts = reconnect_attempts
         self.reconnect_delay_s = reconnect_delay_s
@@ -100,6 +102,7 @@ class TactileSensor(abc.ABC):
         self._thread: threading.Thread | None = None
         self._stats = SensorStats()
         self._recent: list[float] = []
+        self._failures: list[float] = []  # monotonic times of recent device failures
 
     # --- to implement -----------------------------------------------------------------------------
     @property
@@ -177,7 +180,9 @@ class TactileSensor(abc.ABC):
             raise ReadTimeout(f"{self._name()}: no frame captured yet")
         age_ms = (time.time() - frame.timestamp) * 1000.0
         if age_ms > max_age_ms:
-            raise ReadTimeout(f"{self._name()}: newest frame is {age_ms:.0f} ms old (limit {max_age_ms:.0f} ms)")
+            raise ReadTimeout(
+                f"{self._name()}: newest frame is {age_ms:.0f} ms old (limit {max_age_ms:.0f} ms)"
+            )
         return frame
 
     def stats(self) -> SensorStats:
@@ -238,10 +243,19 @@ class TactileSensor(abc.ABC):
                 self._cond.notify_all()
 
     def _reconnect(self, exc: HardwareError) -> bool:
-        """Reopen the device after ``exc``; False (and the error kept for readers) when it stays away."""
+        """Reopen the device after ``exc``; False (and the error kept for readers) when it stays away.
+
+        A device that keeps failing (more than ``reconnect_attempts`` failures within
+        ``FAILURE_WINDOW_S``, e.g. a stream that freezes again right after each reopen) is given up too.
+        """
+        now = time.monotonic()
         with self._cond:
             self._stats.errors += 1
             self._stats.last_error = str(exc)
+            self._failures = [t for t in self._failures if now - t < self.FAILURE_WINDOW_S] + [now]
+            repeated = len(self._failures) > self.reconnect_attempts
+        if repeated:
+            return self._give_up(exc, f"failed {len(self._failures)} times in {self.FAILURE_WINDOW_S:.0f} s")
         for attempt in range(1, self.reconnect_attempts + 1):
             log.warning(
                 "%s: %s; reconnecting (attempt %d/%d)", self._name(), exc, attempt, self.reconnect_attempts
@@ -258,9 +272,11 @@ class TactileSensor(abc.ABC):
                 self._stats.reconnects += 1
             log.warning("%s: reconnected after %s", self._name(), type(exc).__name__)
             return True
-        kind = type(exc).__name__
+        return self._give_up(exc, f"{self.reconnect_attempts} reconnect attempts failed")
+
+    def _give_up(self, exc: HardwareError, why: str) -> bool:
         error = DeviceDisconnected(
-            f"{self._name()}: gave up after {self.reconnect_attempts} reconnect attempts ({kind}: {exc}); "
+            f"{self._name()}: gave up ({why}; last error {type(exc).__name__}: {exc}); "
             "check the cable and run `unit-collect devices`"
         )
         log.error("%s", error)
@@ -279,7 +295,7 @@ class FrozenDetector:
         self._since = 0.0
 
     def check(self, image: np.ndarray, timestamp: float, name: str) -> None:
-        """Raise :class:`~hardware.errors.FrozenStream` if ``image`` has not changed for ``frozen_after_s``."""
+        """Raise :class:`~hardware.errors.FrozenStream` if ``image`` is unchanged for ``frozen_after_s``."""
         signature = image[::8, ::8].tobytes()  # sensor noise changes real frames in every pixel block
         if signature != self._signature:
             self._signature = signature
@@ -335,11 +351,18 @@ def open_sensor(spec: str, **options: Any) -> TactileSensor:
     raise SensorSpecError(f"unknown sensor spec {spec!r}; use one of: {SPEC_FORMS}")
 
 
-def find_sensors(*, include_sim: bool = True, sysfs_root: str = "/sys/class/video4linux") -> list[SensorInfo]:
+def find_sensors(
+    *,
+    include_sim: bool = True,
+    sysfs_root: str = "/sys/class/video4linux",
+    by_id_root: str = "/dev/v4l/by-id",
+    dev_root: str = "/dev",
+) -> list[SensorInfo]:
     """The GelSight Minis attached to this machine (and the simulator, which is always there)."""
     from hardware.gelsight import find_gelsight_cameras
 
-    found = [cam.to_info() for cam in find_gelsight_cameras(sysfs_root=sysfs_root) if cam.is_gelsight]
+    cameras = find_gelsight_cameras(sysfs_root=sysfs_root, by_id_root=by_id_root, dev_root=dev_root)
+    found = [cam.to_info() for cam in cameras if cam.is_gelsight]
     if include_sim:
         from hardware.sim.sensor import sim_info
 

@@ -267,13 +267,15 @@ PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {
         "model": {
             "ch": 32,
-            "ch_mult": [1, 2],
+            "ch_mult": [1, 1],
             "num_res_blocks": 1,
             "attn_resolutions": [],
             "n_embed": 64,
             "image_size": [32, 40],
         },
         "disc": {"ndf": 8, "n_layers": 2, "disc_start": 50},
+        # A 0.2 M-parameter model learns far faster than the paper's lr per sample allows.
+        "optim": {"base_lr": 1e-4},
         "trainer": {"batch_size": 8, "steps": 200, "log_every": 10, "checkpoint_every": 50},
         "image_every": 100,
     },

@@ -55,14 +55,36 @@ def _is_image(shape: tuple[int, ...], dtype: np.dtype) -> bool:
     return shape[0] >= 32 and shape[1] >= 32 and (len(shape) == 2 or shape[2] in (1, 3, 4))
 
 
+def images_to_chw(
+    images: np.ndarray, hw: tuple[int, int] | None = cv.MODEL_INPUT_HW, out: np.ndarray | None = None
+) -> np.ndarray:
+    """uint8 ``(N, H, W[, C])`` frames -> float32 ``(N, C, h, w)`` in ``[0, 1]``, bilinear, stored channels.
+
+    Plain numpy/OpenCV on purpose: torch ops on small tensors fight the training process's intra-op
+    threads (measured ~35x slower on a busy 2-core machine), and DataLoader workers gain nothing.
+    """
+    n, height, width = images.shape[:3]
+    channels = images.shape[3] if images.ndim == 4 else 1
+    h, w = hw if hw is not None else (height, width)
+    if out is None:
+        out = np.empty((n, channels, h, w), dtype=np.float32)
+    for k in range(n):
+        img = images[k].astype(np.float32)
+        if (h, w) != (height, width):
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
+        img = img.reshape(h, w, channels)
+        np.multiply(img.transpose(2, 0, 1), np.float32(1.0 / 255.0), out=out[k])
+    return out
+
+
 def image_to_tensor(image: np.ndarray, hw: tuple[int, int] | None = cv.MODEL_INPUT_HW) -> torch.Tensor:
-    """One uint8 ``(H, W[, C])`` frame -> float32 ``(C, h, w)`` in ``[0, 1]``, bilinear, stored channels."""
-    img = image.astype(np.float32) * np.float32(1.0 / 255.0)
-    if hw is not None and img.shape[:2] != tuple(hw):
-        img = cv2.resize(img, (hw[1], hw[0]), interpolation=cv2.INTER_LINEAR)
-    if img.ndim == 2:
-        img = img[:, :, None]
-    return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
+    """One uint8 ``(H, W[, C])`` frame -> float32 ``(C, h, w)`` tensor (see :func:`images_to_chw`)."""
+    return torch.from_numpy(images_to_chw(image[None], hw)[0])
+
+
+def collate_samples(samples: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """Stack samples into a batch with numpy (same result as ``default_collate`` for these dicts)."""
+    return {k: torch.from_numpy(np.stack([s[k].numpy() for s in samples])) for k in samples[0]}
 
 
 class TactileDataset(Dataset):
@@ -255,16 +277,16 @@ class TactileDataset(Dataset):
             values = np.empty_like(read)
             values[order] = read
             if key in self.image_keys:
-                tensors = [image_to_tensor(v, self.image_hw) for v in values]
-                stacked = torch.stack(tensors).reshape(*frames.shape, *tensors[0].shape)
-            else:
-                stacked = torch.from_numpy(values).reshape(*frames.shape, *values.shape[1:])
+                values = images_to_chw(values, self.image_hw)
+            batch = torch.from_numpy(values.reshape(*frames.shape, *values.shape[1:]))  # (B, T, ...)
             for b, sample in enumerate(samples):
-                sample[key] = stacked[b] if self.horizon is not None else stacked[b, 0]
+                sample[key] = batch[b] if self.horizon is not None else batch[b, 0]
         if self.with_index:
             for b, (i, sample) in enumerate(zip(indices, samples, strict=True)):
                 sample["episode"] = torch.tensor(int(self._ep[int(i)]), dtype=torch.int64)
-                sample["frame"] = torch.as_tensor(frames[b] if self.horizon is not None else frames[b, 0])
+                sample["frame"] = torch.from_numpy(
+                    frames[b] if self.horizon is not None else frames[b, 0, ...]
+                )
         return samples
 
     def close(self) -> None:
@@ -309,6 +331,7 @@ def make_dataloader(
         drop_last=drop_last,
         generator=generator,
         worker_init_fn=seed_worker,
+        collate_fn=collate_samples,
         pin_memory=torch.cuda.is_available() if pin_memory is None else pin_memory,
         prefetch_factor=prefetch_factor if num_workers > 0 else None,
         persistent_workers=(num_workers > 0) if persistent_workers is None else persistent_workers,

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 import queue
 import shutil
 import threading
@@ -84,7 +85,7 @@ class RecorderConfig(BaseModel):
     target_minutes: float = Field(DEFAULT_TARGET_MINUTES, gt=0, description="Minutes wanted per object.")
     buffer_s: float = Field(10.0, ge=1, le=600, description="Pose history kept for alignment (s).")
     align_wait_s: float = Field(
-        0.25, ge=0, le=2, description="How long a frame waits for the mocap sample after it (s)."
+        0.5, ge=0, le=2, description="How long a frame waits for the mocap sample after it (s)."
     )
     max_frame_age_ms: float = Field(500.0, gt=0, description="A newer frame than this is required (ms).")
     mocap_silent_s: float = Field(0.5, gt=0, description="No mocap frame for this long: 'silent' (s).")
@@ -175,12 +176,15 @@ FrameListener = Callable[[LiveFrame], None]
 
 
 class _Listener:
-    """Runs one frame listener on its own thread; a new frame replaces one not yet taken."""
+    """Runs one frame listener on its own thread with a small mailbox: when the listener falls
+    behind, the oldest waiting frames are dropped (counted in ``missed``), never the recording."""
+
+    MAILBOX = 4
 
     def __init__(self, fn: FrameListener) -> None:
         self.fn = fn
         self.missed = 0
-        self._slot: LiveFrame | None = None
+        self._box: collections.deque[LiveFrame] = collections.deque()
         self._cond = threading.Condition()
         self._closed = False
         self._thread = threading.Thread(target=self._run, name=f"frame-listener-{fn!r}", daemon=True)
@@ -188,9 +192,10 @@ class _Listener:
 
     def offer(self, frame: LiveFrame) -> None:
         with self._cond:
-            if self._slot is not None:
+            if len(self._box) >= self.MAILBOX:
+                self._box.popleft()
                 self.missed += 1
-            self._slot = frame
+            self._box.append(frame)
             self._cond.notify()
 
     def close(self) -> None:
@@ -201,11 +206,11 @@ class _Listener:
     def _run(self) -> None:
         while True:
             with self._cond:
-                while self._slot is None and not self._closed:
+                while not self._box and not self._closed:
                     self._cond.wait()
                 if self._closed:
                     return
-                frame, self._slot = self._slot, None
+                frame = self._box.popleft()
             try:
                 self.fn(frame)
             except Exception:
@@ -555,10 +560,30 @@ class Recorder:
 
     # ------------------------------------------------------------------ tick thread
 
+    def _first_tick(self) -> float:
+        """Monotonic time of tick 0. When the sensor's nominal rate is a multiple of ours (the simulator,
+        a replayed video), ticks fall half a sensor period after its frames: jitter on either side then
+        never makes a tick take the same frame twice or skip one. Otherwise any phase is as good."""
+        now = time.monotonic()
+        fps = self.sensor.info.rate_hz
+        ratio = fps / self.config.rate_hz if fps else 0.0
+        if ratio < 1 or abs(ratio - round(ratio)) > 1e-3:
+            return now
+        deadline = now + 2.0
+        while time.monotonic() < deadline and not self._closing:
+            try:
+                frame = self.sensor.read_latest(self.config.max_frame_age_ms)
+            except HardwareError:
+                time.sleep(0.02)
+                continue
+            mid = frame.timestamp + 0.5 / fps - self._wall() + time.monotonic()  # wall -> monotonic
+            return mid - math.ceil((mid - time.monotonic()) * self.config.rate_hz) / self.config.rate_hz
+        return time.monotonic()
+
     def _run(self) -> None:
         period = 1.0 / self.config.rate_hz
-        t0 = time.monotonic()
-        clock_base = self._wall() - t0
+        t0 = self._first_tick()
+        clock_base = self._wall() - time.monotonic()
         k = 0
         while True:
             k += 1
@@ -909,6 +934,7 @@ def open_rig(
     motion: str = "pose",
     mocap_rate_hz: float = 120.0,
     start_time: float | None = None,
+    sensor_options: dict[str, Any] | None = None,
 ) -> Rig:
     """Open (not connect) the sensor and mocap source named on the command line.
 
@@ -917,6 +943,7 @@ def open_rig(
     (object, ``seed``, ``motion``, ``start_time``, default now) drives both the simulated Mini and the
     simulated Motive, which runs in this process and is reached over real UDP on loopback. The sim
     object is the one in ``sim:OBJECT``, else ``object_name`` (which must then be a library object).
+    ``sensor_options`` go to the sensor's constructor (e.g. ``render_size=(120, 160)`` for the sim).
     """
     from hardware.mocap import open_mocap
     from hardware.sensor import open_sensor
@@ -935,7 +962,10 @@ def open_rig(
                 "pass --object with one of them or --sensor sim:OBJECT"
             )
         scenario = Scenario(sim_object, seed, motion, time.time() if start_time is None else start_time)  # type: ignore[arg-type]
-    sensor = open_sensor(sensor_spec, scenario=scenario) if sim_sensor else open_sensor(sensor_spec)
+    options = dict(sensor_options or {})
+    if sim_sensor:
+        options["scenario"] = scenario
+    sensor = open_sensor(sensor_spec, **options)
     bodies = [b for b in (sensor_body, object_body) if b]
     if sim_mocap:
         from hardware.natnet.sim_motive import SimMotiveConfig

@@ -75,6 +75,7 @@ class NatNetClient(MocapSource):
         keepalive_s: float = 1.0,
         silence_s: float = 1.0,
         clock_window_s: float = 10.0,
+        clock_warmup_frames: int = 12,
     ) -> None:
         super().__init__()
         self.host = host
@@ -87,6 +88,7 @@ class NatNetClient(MocapSource):
         self.keepalive_s = keepalive_s
         self.silence_s = silence_s
         self._clock_window_s = clock_window_s
+        self._clock_warmup_frames = clock_warmup_frames
         self._server: SimMotive | None = None
         self._cmd: socket.socket | None = None
         self._data: socket.socket | None = None
@@ -112,6 +114,7 @@ class NatNetClient(MocapSource):
     def _reset_state(self) -> None:
         self._info: nn.ServerInfo | None = None
         self._ids: dict[int, str] | None = None  # streaming id -> name; None while stale
+        self._previous_ids: dict[int, str] = {}
         self._names: list[str] = []
         self._clock: ClockSync | None = None
         self._latest: MocapFrame | None = None
@@ -141,6 +144,11 @@ class NatNetClient(MocapSource):
     @property
     def rigid_bodies(self) -> list[str]:
         return list(self._names)
+
+    @property
+    def sim_server(self) -> SimMotive | None:
+        """The simulated Motive this client starts and stops (``open_mocap("sim")``), else ``None``."""
+        return self._server
 
     @property
     def local_address(self) -> tuple[str, int] | None:
@@ -381,9 +389,13 @@ class NatNetClient(MocapSource):
     def _on_model_defs(self, defs: nn.ModelDefs) -> None:
         ids = {rb.id: rb.name for rb in defs.rigid_bodies}
         with self._cond:
-            if self._ids is not None and ids != self._ids:
-                logger.info("Motive's rigid bodies changed: %s", ", ".join(ids.values()) or "none")
-            self._ids = ids
+            if ids != self._previous_ids:
+                logger.info(
+                    "rigid bodies streamed by %s: %s",
+                    self.address,
+                    ", ".join(f"{name} (id {i})" for i, name in ids.items()) or "none",
+                )
+            self._ids = self._previous_ids = ids
             self._names = list(ids.values())
             self._tracking = {name: self._tracking.get(name, False) for name in self._names}
             self._cond.notify_all()
@@ -424,6 +436,8 @@ class NatNetClient(MocapSource):
                 self._drops += n - last - 1
             self._last_number = n
             clock.observe(frame.stamp_transmit, t_received)
+            if clock.samples <= self._clock_warmup_frames:
+                return  # the first packets only feed the clock estimate: no frame carries its start-up error
             frame_out = self._mocap_frame(frame, ids, clock, t_received)
             f = clock.frequency_hz
             now = time.monotonic()

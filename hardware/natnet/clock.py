@@ -34,6 +34,7 @@ class ClockSync:
         self.jump_s = jump_s
         self.confirm = confirm
         self.resets = 0
+        self.samples = 0  # packets observed since the last (re)start of the estimate
         self._window: deque[tuple[float, float]] = deque()  # (monotonic s, offset s), offsets increasing
         self._above = 0  # consecutive samples far above the minimum
 
@@ -61,6 +62,7 @@ class ClockSync:
                 self._restart(f"offset rose by {sample - current:.3f} s")
             else:
                 self._above = 0
+        self.samples += 1
         while self._window and self._window[-1][1] >= sample:
             self._window.pop()
         self._window.append((now, sample))
@@ -82,9 +84,11 @@ class ClockSync:
             self.frequency_hz = int(frequency_hz)
         self._window.clear()
         self._above = 0
+        self.samples = 0
 
     def _restart(self, why: str) -> None:
         logger.warning("clock jump: %s; restarting the clock-offset estimate", why)
         self.resets += 1
         self._window.clear()
         self._above = 0
+        self.samples = 0

@@ -86,6 +86,13 @@ class ServerInfo:
         """The NatNet (major, minor) that the server's frames and model definitions follow."""
         return self.natnet_version[0], self.natnet_version[1]
 
+    def __str__(self) -> str:
+        mode = f"multicast {self.multicast_group}:{self.data_port}" if self.multicast else "unicast"
+        return (
+            f"{self.app_name} {'.'.join(map(str, self.app_version))}, "
+            f"NatNet {self.version[0]}.{self.version[1]}, {mode}, clock {self.clock_frequency_hz} Hz"
+        )
+
 
 @dataclass(frozen=True)
 class MarkerSetDef:

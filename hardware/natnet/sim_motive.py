@@ -124,11 +124,11 @@ class SimMotive:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._last_packet = b""
-        self._rng = np.random.default_rng([c.seed, 11])
         # The server's tick clock starts at an arbitrary "uptime", unrelated to this host's epoch.
-        self._tick0 = int(self._rng.uniform(1e3, 1e5) * c.clock_frequency_hz)
-        self._mono0 = 0.0
-        self._epoch0 = 0.0
+        uptime_s = np.random.default_rng([c.seed, 13]).uniform(1e3, 1e5)
+        self._tick0 = int(uptime_s * c.clock_frequency_hz)
+        self._rng = np.random.default_rng([c.seed, 11])
+        self._mono0, self._epoch0 = time.monotonic(), time.time()  # restarted by start()
 
     # --- lifecycle ----------------------------------------------------------------------------------
     @property
@@ -147,7 +147,7 @@ class SimMotive:
 
     @property
     def running(self) -> bool:
-        return bool(self._threads) and not self._stop.is_set()
+        return bool(self._threads) and all(t.is_alive() for t in self._threads) and not self._stop.is_set()
 
     @property
     def clients(self) -> list[tuple[str, int]]:
@@ -193,6 +193,7 @@ class SimMotive:
         cmd.settimeout(0.1)
         self._cmd, self._data = cmd, data
         self._stop.clear()
+        self._rng = np.random.default_rng([c.seed, 11])  # the faults of a run depend on the seed only
         self._mono0, self._epoch0 = time.monotonic(), time.time()
         self._threads = [
             threading.Thread(target=self._command_loop, name="sim-motive-commands", daemon=True),
@@ -251,6 +252,10 @@ class SimMotive:
         """Host epoch seconds at host monotonic time ``mono`` (the scenario's time axis)."""
         return self._epoch0 + (mono - self._mono0)
 
+    def exposure_time(self, frame_number: int) -> float:
+        """The true camera mid-exposure time of a frame (host epoch s): what a client should recover."""
+        return self.epoch_of(self._mono0 + frame_number / self.config.rate_hz)
+
     # --- commands -------------------------------------------------------------------------------------
     def _command_loop(self) -> None:
         cmd = self._cmd
@@ -298,6 +303,12 @@ class SimMotive:
 
     # --- streaming ------------------------------------------------------------------------------------
     def _stream_loop(self) -> None:
+        try:
+            self._stream()
+        except Exception:  # say why the stream stopped; serve() then returns
+            logger.exception("simulated Motive stopped streaming")
+
+    def _stream(self) -> None:
         c = self.config
         period = 1.0 / c.rate_hz
         block = max(1, math.ceil(c.rate_hz / 8))  # scenario evaluated in blocks: vectorised, cheap
@@ -329,7 +340,7 @@ class SimMotive:
             if late > 0.25:  # this process stalled: skip frames as a busy Motive would
                 self.frames_lost += 1
                 continue
-            packet = self._pack(k, poses[i], tracked, mid, received)
+            packet = self._pack(k, poses[i], tracked, mid, received, time.monotonic())
             self._last_packet = packet
             if lose:
                 self.frames_lost += 1
@@ -337,13 +348,17 @@ class SimMotive:
             self._send(packet)
 
     def frame_packet(self, k: int) -> bytes:
-        """The datagram of frame ``k`` (1-based), every body tracked, as the stream would send it."""
+        """The datagram of frame ``k`` (1-based), every body tracked, sent 0.5 ms after data received."""
         mid = self._mono0 + k * (1.0 / self.config.rate_hz)
         world = self.scenario.world_poses(np.array([self.epoch_of(mid)]))
         poses = _to_motive_world(np.concatenate(world, axis=0), self.config.up_axis)
-        return self._pack(k, poses, np.ones(len(self.bodies), bool), mid, mid + self.config.latency_ms * 1e-3)
+        received = mid + self.config.latency_ms * 1e-3
+        return self._pack(k, poses, np.ones(len(self.bodies), bool), mid, received, received + 0.0005)
 
-    def _pack(self, k: int, poses: np.ndarray, tracked: np.ndarray, mid: float, received: float) -> bytes:
+    def _pack(
+        self, k: int, poses: np.ndarray, tracked: np.ndarray, mid: float, received: float, transmit: float
+    ) -> bytes:
+        """Frame ``k``'s datagram; ``mid``/``received``/``transmit`` are host monotonic times."""
         c = self.config
         bodies = []
         marker_sets = []
@@ -372,7 +387,7 @@ class SimMotive:
             timestamp=k / c.rate_hz,
             stamp_camera_mid_exposure=self.ticks(mid),
             stamp_data_received=self.ticks(received),
-            stamp_transmit=self.ticks(time.monotonic()),
+            stamp_transmit=self.ticks(transmit),
             precision_timestamp_s=int(exposure_epoch),
             precision_timestamp_frac=min(int(frac * 2**32), 2**32 - 1),
         )

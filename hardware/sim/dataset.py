@@ -117,7 +117,10 @@ def write_sim_dataset(
     renderer = renderer or SimRenderer(markers=config.markers, batch_size=4)
     t_start = time.perf_counter()
     taxim0, hits0 = renderer.stats["taxim_frames"], renderer.stats["cache_hits"]
-    store = EpisodeStore.create(dataset_dir, image_codec=config.image_codec, exist_ok=config.append)
+    # No fsync per commit: a simulated dataset is regenerated, not irreplaceable (sync costs seconds).
+    store = EpisodeStore.create(
+        dataset_dir, image_codec=config.image_codec, exist_ok=config.append, durable=False
+    )
     written = 0
     with store:
         for name in config.objects:
@@ -157,7 +160,9 @@ def write_sim_dataset(
                 )
                 store.add_episode(arrays, meta)
                 written += 1
-                log.info("sim dataset: %s episode %d/%d (%d frames)", name, ep + 1, config.episodes, config.frames)
+                log.info(
+                    "sim dataset: %s episode %d/%d (%d frames)", name, ep + 1, config.episodes, config.frames
+                )
     seconds = time.perf_counter() - t_start
     return SimDatasetSummary(
         path=str(Path(dataset_dir)),
@@ -168,4 +173,3 @@ def write_sim_dataset(
         taxim_frames=renderer.stats["taxim_frames"] - taxim0,
         cache_hits=renderer.stats["cache_hits"] - hits0,
     )
-

@@ -51,7 +51,7 @@ class TactileObject:
     roll_radius_mm: float  # radius the object rolls or rocks about (its centre of rotation above the tip)
 
     def sample(self, x_mm: np.ndarray, y_mm: np.ndarray) -> np.ndarray:
-        """Height (mm) of the lower surface at object-frame points ``x_mm``, ``y_mm`` (same shape), bilinear."""
+        """Height (mm) of the lower surface at object-frame points ``x_mm``, ``y_mm`` (bilinear)."""
         h, w = self.height_mm.shape
         map_x = (np.asarray(x_mm, np.float32) / self.pixel_mm + (w - 1) / 2).astype(np.float32)
         map_y = (np.asarray(y_mm, np.float32) / self.pixel_mm + (h - 1) / 2).astype(np.float32)
@@ -68,7 +68,7 @@ class TactileObject:
     def surface_points_mm(self) -> np.ndarray:
         """``(P, 3)`` points (mm, object frame) of the part of the surface near the tip plane (subsampled)."""
         h, w = self.height_mm.shape
-        step = max(1, int(round(0.25 / self.pixel_mm)))  # one point per 0.25 mm
+        step = max(1, round(0.25 / self.pixel_mm))  # one point per 0.25 mm
         rows, cols = np.mgrid[0:h:step, 0:w:step]
         z = self.height_mm[rows, cols]
         keep = z < 3.0  # only the part that can come near the gel under small tilts
@@ -78,7 +78,7 @@ class TactileObject:
 
 
 def _grid(pixel_mm: float) -> tuple[np.ndarray, np.ndarray]:
-    n = int(round(MAP_SIZE_MM / pixel_mm)) | 1  # odd, so the origin is a pixel centre
+    n = round(MAP_SIZE_MM / pixel_mm) | 1  # odd, so the origin is a pixel centre
     c = (np.arange(n) - (n - 1) / 2) * pixel_mm
     return np.meshgrid(c, c, indexing="xy")  # x along columns, y along rows
 
@@ -195,7 +195,7 @@ def object_label(name: str) -> int:
     return OBJECT_NAMES.index(name)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def get_object(name: str, pixel_mm: float = PIXEL_MM) -> TactileObject:
     """The library object ``name`` with its height map rasterised at ``pixel_mm`` (cached)."""
     label = object_label(name)

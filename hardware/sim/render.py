@@ -47,9 +47,12 @@ def default_cache_dir() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "unit_collect"
 
 
-@functools.lru_cache(maxsize=4)
-def get_taxim(cache_dir: str | None = None):  # -> taxim TaximJax (typed loosely: jax is optional)
-    """The process-wide taxim simulator on the GelSight Mini calibration (jax CPU), made once."""
+@functools.lru_cache(maxsize=1)
+def get_taxim():  # -> taxim's TaximJax (left untyped: jax is an optional dependency)
+    """The process-wide taxim simulator on the GelSight Mini calibration (jax CPU), made once.
+
+    jax's compiled programs are cached under ``default_cache_dir() / "jax"`` (shared by all renderers).
+    """
     try:
         import jax
         import taxim
@@ -57,8 +60,7 @@ def get_taxim(cache_dir: str | None = None):  # -> taxim TaximJax (typed loosely
         raise ImportError(
             "the simulated GelSight Mini needs taxim and jax: pip install 'unit-collect[sim]'"
         ) from exc
-    root = Path(cache_dir) if cache_dir else default_cache_dir()
-    jax_cache = root / "jax"
+    jax_cache = default_cache_dir() / "jax"
     jax_cache.mkdir(parents=True, exist_ok=True)
     # Persist compiled programs: taxim compiles ~60 small programs at start-up and one per batch shape.
     jax.config.update("jax_compilation_cache_dir", str(jax_cache))
@@ -141,7 +143,8 @@ class SimRenderer:
     """Renders contacts of library objects through taxim, with markers, batching and a disk cache.
 
     ``render_size`` is the resolution taxim works at (``(240, 320)`` default; ``(480, 640)`` is the
-    calibration's own and about 2-4x slower); output frames are always 240x320.
+    calibration's own and about 2-4x slower); output frames are always 240x320. Rendered frames are
+    cached under ``cache_dir / "sim_frames"`` (default :func:`default_cache_dir`).
     """
 
     def __init__(
@@ -232,7 +235,7 @@ class SimRenderer:
 
     def _taxim(self, heights: list[np.ndarray]) -> list[np.ndarray]:
         """taxim on a padded batch: RGB [0, 1] -> BGR uint8 at 240x320."""
-        sim = get_taxim(str(self.cache_root))
+        sim = get_taxim()
         n = len(heights)
         batch = self.batch_size if n > 1 else 1  # fixed shapes: jax compiles each shape once
         stack = np.full((max(batch, n), *self.render_size), NO_SURFACE, np.float32)
@@ -250,7 +253,9 @@ class SimRenderer:
 
     def _key(self, obj: TactileObject, pose: np.ndarray) -> str:
         q = np.round(np.concatenate([pose[:3] * 1e6, geo.canonical_quat(pose[3:]) * 1e6])).astype(np.int64)
-        text = f"{RENDER_VERSION}|{obj.name}|{obj.pixel_mm}|{self.render_size}|{self.with_shadow}|{q.tolist()}"
+        text = (
+            f"{RENDER_VERSION}|{obj.name}|{obj.pixel_mm}|{self.render_size}|{self.with_shadow}|{q.tolist()}"
+        )
         return hashlib.sha1(text.encode()).hexdigest()
 
     def _path(self, key: str) -> Path:

@@ -267,7 +267,7 @@ class Scenario:
         return np.array([self._params(int(k))["depth_mm"] for k in ks], np.float64)
 
     def _contact_pose(self, ks: np.ndarray, v: np.ndarray, depth_mm: np.ndarray) -> np.ndarray:
-        """``T_sensor_object`` (N, 7) in cycle(s) ``ks`` at contact progress ``v`` in [0, 1], pressed ``depth_mm``."""
+        """``T_sensor_object`` (N, 7) in cycles ``ks`` at contact progress ``v`` (0-1), ``depth_mm`` deep."""
         c = self.config
         n = len(ks)
         params = [self._params(int(k)) for k in ks]

@@ -46,7 +46,9 @@ class SimSensorConfig(BaseModel):
     disk_cache: bool = Field(True, description="keep rendered frames on disk")
 
 
-def sim_info(spec: str = "sim", config: SimSensorConfig | None = None, object_name: str = "ball") -> SensorInfo:
+def sim_info(
+    spec: str = "sim", config: SimSensorConfig | None = None, object_name: str = "ball"
+) -> SensorInfo:
     """The :class:`SensorInfo` of a simulated Mini."""
     config = config or SimSensorConfig()
     return SensorInfo(
@@ -70,7 +72,7 @@ def sim_info(spec: str = "sim", config: SimSensorConfig | None = None, object_na
 def render_at(
     scenario: Scenario, times: np.ndarray, renderer: SimRenderer
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Frames ``(N, 240, 320, 3)``, shear ``(N, 7, 9, 2)`` and true ``T_sensor_object`` ``(N, 7)`` at ``times``."""
+    """Frames ``(N, 240, 320, 3)``, shear ``(N, 7, 9, 2)``, true poses ``(N, 7)`` at ``times``."""
     contact = scenario.contact(np.asarray(times, np.float64).reshape(-1))
     images, shear = renderer.render(scenario.object, contact.T_sensor_object, contact.anchor)
     return images, shear, contact.T_sensor_object
@@ -141,7 +143,11 @@ class SimSensor(TactileSensor):
         name = self.scenario.config.object_name
         info = sim_info(f"sim:{name}", self.config, name)
         info.settings.update(
-            {"seed": self.scenario.config.seed, "motion": self.scenario.config.motion, "dropped": self.dropped}
+            {
+                "seed": self.scenario.config.seed,
+                "motion": self.scenario.config.motion,
+                "dropped": self.dropped,
+            }
         )
         return info
 
@@ -181,7 +187,7 @@ class SimSensor(TactileSensor):
         return math.floor((time.time() - self.scenario.config.start_time) / self.period_s)
 
     def _render_loop(self) -> None:
-        ahead = max(1, int(round(self.config.lookahead_s * self.config.rate_hz)))
+        ahead = max(1, round(self.config.lookahead_s * self.config.rate_hz))
         batch = self.config.batch_size
         while not self._render_stop.is_set():
             with self._ready:

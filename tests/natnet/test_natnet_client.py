@@ -43,20 +43,25 @@ def test_poses_match_the_truth_at_exposure_time(version: tuple[int, int], up: st
     with mocap:
         frames = _collect(mocap, 0.5)
         stats = mocap.stats()
-        scenario = mocap._server.scenario  # the truth both simulators follow
+        motive = mocap.sim_server  # knows the truth: the scenario and each frame's exposure time
     assert len(frames) >= 20, "the stream should deliver most of 60 frames even on a loaded machine"
     assert stats.natnet_version == f"{version[0]}.{version[1]}" and stats.frames >= len(frames)
     assert sorted(mocap.rigid_bodies) == ["sensor", "usb_plug"]
+    time_errors = []
     for f in frames:
-        sensor, obj = scenario.world_poses(f.t_exposure)
+        t_true = motive.exposure_time(f.frame_number)
+        sensor, obj = motive.scenario.world_poses(t_true)
         assert f.bodies["sensor"].valid and f.bodies["usb_plug"].valid
-        assert np.abs(f.bodies["sensor"].pose[:3] - sensor[:3]).max() < 1e-4  # 0.1 mm
-        assert np.abs(f.bodies["usb_plug"].pose[:3] - obj[:3]).max() < 1e-4
-        assert geo.quat_angle(f.bodies["usb_plug"].pose[3:], obj[3:]) < 1e-3
+        for sample, truth in ((f.bodies["sensor"], sensor), (f.bodies["usb_plug"], obj)):
+            assert np.abs(sample.pose[:3] - truth[:3]).max() < 1e-6  # float32 on the wire
+            assert geo.quat_angle(sample.pose[3:], truth[3:]) < 1e-5
         # the pose time is the cameras' mid-exposure, a few ms before the packet arrived
         assert 0.0 < f.t_received - f.t_exposure < 0.2
-        if version >= (4, 1):  # the sim's precision timestamp is the true exposure time
-            assert abs(f.t_exposure - f.precision_timestamp) < 2e-3
+        time_errors.append(f.t_exposure - t_true)
+        if version >= (4, 1):  # the sim stamps the true exposure time as its precision timestamp
+            assert abs(f.precision_timestamp - t_true) < 1e-6
+    # the clock conversion is off by the least network delay seen: well under a millisecond here
+    assert 0.0 <= np.median(time_errors) < 1e-3 and np.max(np.abs(time_errors)) < 5e-3
     assert stats.software_latency_ms is not None and 0 < stats.system_latency_ms < 100
     assert stats.clock_offset_s is not None and stats.tracking == {"sensor": True, "usb_plug": True}
 
@@ -150,13 +155,16 @@ def test_unknown_rigid_body_lists_the_known_names(start_motive) -> None:
 
 
 def test_tracking_dropouts_and_packet_loss_are_reported(start_motive, connect_client) -> None:
-    motive = start_motive(rate_hz=240, dropout_prob=0.05, dropout_s=0.05, loss_prob=0.2, seed=1)
+    motive = start_motive(
+        rate_hz=240, dropout_prob=0.05, dropout_s=0.05, loss_prob=0.2, jitter_ms=4.0, seed=1
+    )
     client = connect_client(motive)
     frames = _collect(client, 0.6)
     stats = client.stats()
     numbers = [f.frame_number for f in frames]
     assert numbers == sorted(numbers)
     assert stats.drops > 0 and motive.frames_lost > 0
+    assert stats.software_latency_ms >= 1.0, "a uniform 0-4 ms send jitter shows in the software latency"
     invalid = [s for f in frames for s in f.bodies.values() if not s.valid]
     assert invalid, "drop-outs must show up as untracked samples"
     assert all(np.isnan(s.pose).all() for s in invalid)
@@ -167,7 +175,7 @@ def test_tracking_dropouts_and_packet_loss_are_reported(start_motive, connect_cl
 def test_motive_restart_is_followed(start_motive, connect_client, caplog) -> None:
     first = start_motive(seed=1)
     client = connect_client(first, silence_s=0.3, keepalive_s=0.1)
-    before = client.wait_frame(2.0)
+    client.wait_frame(2.0)
     ports = {"command_port": first.command_port, "data_port": first.data_port}
     first.stop()
     assert _until(lambda: client.stats().silent, 2.0), "a silent server must show in the stats"
@@ -175,7 +183,7 @@ def test_motive_restart_is_followed(start_motive, connect_client, caplog) -> Non
     second = start_motive(seed=9, first_body_id=20, **ports)
     assert _until(lambda: client.stats().reconnects >= 1 and not client.stats().silent, 4.0)
     after = client.wait_frame(2.0)
-    assert after.frame_number < before.frame_number + 200
+    # the new streaming ids (20, 21) were learnt from the new model definitions: the names still resolve
     assert set(after.bodies) == {"sensor", "usb_plug"} and after.bodies["sensor"].valid
     sensor, _ = second.scenario.world_poses(after.t_exposure)
     assert np.abs(after.bodies["sensor"].pose[:3] - sensor[:3]).max() < 1e-4
@@ -259,3 +267,41 @@ def test_wait_frame_times_out_when_frames_stop(start_motive, connect_client) -> 
     with pytest.raises(ReadTimeout, match=r"no NatNet frame from 127\.0\.0\.1"):
         client.wait_frame(0.3)
     assert client.stats().last_frame_age_s > 0.3
+
+
+def test_frame_numbers_going_back_mean_a_restart() -> None:
+    """A quick Motive restart (no silence): frame numbers reset, the model definitions are reloaded."""
+    from hardware.natnet.sim_motive import SimMotive
+
+    motive = SimMotive(SimMotiveConfig(command_port=0, data_port=0))
+    client = NatNetClient(clock_warmup_frames=0)  # fed packets directly, as its receive thread would
+    client.handle_packet(nn.pack_server_info(motive.server_info), time.time())
+    client.handle_packet(nn.pack_model_defs(motive.model_defs, (4, 1)), time.time())
+    for k in (100, 101, 103, 102):  # 102 arrives late: a reordered datagram is ignored, not a restart
+        client.handle_packet(motive.frame_packet(k), time.time())
+    assert client.stats().drops == 1 and client.latest.frame_number == 103
+    client.handle_packet(motive.frame_packet(1), time.time())
+    assert client.stats().reconnects == 1
+    client.handle_packet(motive.frame_packet(2), time.time())  # no model definitions yet: held back
+    assert client.latest.frame_number == 103
+    client.handle_packet(nn.pack_model_defs(motive.model_defs, (4, 1)), time.time())
+    client.handle_packet(motive.frame_packet(3), time.time())
+    assert client.latest.frame_number == 3 and client.stats().frames == 4
+
+
+def test_host_clock_jump_restarts_the_estimate(caplog) -> None:
+    """NTP steps this host's clock 5 s forward mid-stream: pose times follow once the jump is confirmed."""
+    from hardware.natnet.sim_motive import SimMotive
+
+    motive = SimMotive(SimMotiveConfig(command_port=0, data_port=0))
+    client = NatNetClient(clock_warmup_frames=0)
+    t0 = time.time()
+    client.handle_packet(nn.pack_server_info(motive.server_info), t0)
+    client.handle_packet(nn.pack_model_defs(motive.model_defs, (4, 1)), t0)
+    latency = 0.0035  # mid-exposure to arrival
+    for k in range(1, 41):
+        jump = 5.0 if k > 20 else 0.0
+        client.handle_packet(motive.frame_packet(k), motive.exposure_time(k) + latency + jump)
+    assert client.stats().clock_resets == 1 and "clock jump" in caplog.text
+    last = client.latest
+    assert abs(last.t_exposure - (motive.exposure_time(40) + 5.0)) < 2e-3

@@ -116,12 +116,13 @@ class FakeMocap(MocapSource):
 
     def _run(self) -> None:
         k = 0
-        t0 = time.monotonic()
+        t0, wall0 = time.monotonic(), time.time()
         while not self._stop.wait(max(0.0, t0 + k / self.rate_hz - time.monotonic())):
+            # Cameras expose on their own schedule even when this thread runs late (a loaded host).
+            t = wall0 + k / self.rate_hz - 0.002
             k += 1
             if self.silent:
                 continue
-            t = time.time() - 0.002  # exposure a little before arrival, as with real cameras
             world_sensor, world_object = self.scenario.world_poses(t)
             poses = {"sensor": world_sensor, "usb_plug": world_object}
             bodies = {

@@ -26,6 +26,15 @@ def _body(name: str) -> str | None:
     return None if name.strip().lower() in ("", "none") else name
 
 
+def _size(text: str) -> tuple[int, int]:
+    """``"120x160"`` -> ``(120, 160)`` (height x width)."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise typer.BadParameter(f"expected HEIGHTxWIDTH such as 120x160, got {text!r}") from None
+    return h, w
+
+
 @contextlib.contextmanager
 def _stop_on_signals(event: threading.Event) -> Iterator[None]:
     """Set ``event`` on SIGINT/SIGTERM for the duration of the block (restoring the old handlers)."""
@@ -61,6 +70,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         seed: int = typer.Option(0, min=0, help="Seed of the simulated scenario (sim only)."),
         motion: str = typer.Option("pose", help="Simulated motion: press|roll|slide|twist|random|pose."),
         mocap_rate: float = typer.Option(120.0, help="Camera rate of the simulated Motive (Hz)."),
+        sim_render_size: str | None = typer.Option(
+            None, help="Simulated Mini: taxim resolution HxW, e.g. 120x160 (cheaper; output stays 240x320)."
+        ),
         latency_offset: float = typer.Option(0.0, help="Added to frame times before the pose lookup (s)."),
         max_gap: float = typer.Option(0.05, help="Longest mocap gap that is interpolated (s)."),
         target_minutes: float = typer.Option(20.0, help="Minutes wanted for this object (health line)."),
@@ -98,6 +110,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 seed=seed,
                 motion=motion,
                 mocap_rate_hz=mocap_rate,
+                sensor_options={"render_size": _size(sim_render_size)} if sim_render_size else None,
             )
         except (ValueError, KeyError, HardwareError) as e:
             typer.echo(f"error: {e}", err=True)
@@ -217,17 +230,168 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
     @bench.command("capture")
     def bench_capture(
-        minutes: float = typer.Option(0.5, min=0.05, help="Length of the simulated recording (minutes)."),
+        minutes: float = typer.Option(0.5, min=0.02, help="Length of the simulated recording (minutes)."),
         rate: float = typer.Option(10.0, help="Recording rate (Hz)."),
         mocap_rate: float = typer.Option(120.0, help="Simulated Motive camera rate (Hz)."),
         seed: int = typer.Option(0, help="Scenario seed."),
+        motion: str = typer.Option("random", help="Scenario motion (random: press/slide/twist/roll)."),
+        sim_render_size: str | None = typer.Option(None, help="Simulated Mini taxim resolution HxW."),
+        decode: bool = typer.Option(True, help="Run the decode benchmark."),
+        record: bool = typer.Option(True, help="Run the simulated recording."),
+        parse: bool = typer.Option(True, help="Run the NatNet parse benchmark."),
         json_out: Path | None = typer.Option(None, "--json", help="Also write the figures as JSON here."),
     ) -> None:
-        """Decode speed, a simulated 10 Hz recording over UDP (jitter, loss, alignment error, CPU), NatNet parse rate."""
-        from unit_collect.capture_bench import run_capture_bench
+        """Decode speed, a simulated recording over UDP (jitter, loss, alignment error, CPU), NatNet parsing."""
+        import json
 
-        report = run_capture_bench(minutes=minutes, rate_hz=rate, mocap_rate_hz=mocap_rate, seed=seed)
-        for line in report.lines():
-            typer.echo(line)
+        figures: dict[str, Any] = {}
+        if decode:
+            from hardware.bench import bench_decode
+
+            d = figures["decode"] = bench_decode()
+            typer.echo(
+                f"decode+crop+resize 3280x2464 MJPG ({d['frame_bytes'] / 1e6:.2f} MB, 1 core): full "
+                f"{d['full_ms']:.1f} ms, reduced ({d['reduction']}) {d['reduced_ms']:.1f} ms, {d['speedup']:.1f}x"
+            )
+        if record:
+            r = figures["recording"] = _bench_recording(
+                minutes=minutes,
+                rate_hz=rate,
+                mocap_rate_hz=mocap_rate,
+                seed=seed,
+                motion=motion,
+                render_size=_size(sim_render_size) if sim_render_size else None,
+            )
+            for line in _recording_lines(r):
+                typer.echo(line)
+        if parse:
+            from hardware.natnet.bench import bench_parse
+
+            p = figures["natnet_parse"] = bench_parse()
+            theirs = p.get("natnet_pkg_frames_per_s")
+            typer.echo(
+                f"NatNet {p['natnet_version']} frames parsed ({p['packet_bytes']} B): ours "
+                f"{p['ours_frames_per_s']:,.0f}/s, client path {p['client_frames_per_s']:,.0f}/s, natnet pkg "
+                + (f"{theirs:,.0f}/s" if theirs else f"n/a ({p.get('natnet_pkg_error')})")
+            )
         if json_out is not None:
-            json_out.write_text(report.model_dump_json(indent=1))
+            json_out.write_text(json.dumps(figures, indent=1))
+
+
+def _percentiles(values: Any, scale: float = 1.0) -> dict[str, float | None]:
+    import numpy as np
+
+    v = np.asarray(values, dtype=np.float64) * scale
+    if v.size == 0:
+        return {"p50": None, "p99": None, "max": None}
+    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}
+
+
+#: Frames whose true relative speed is below this are left out of the time error (it divides by speed).
+_MIN_SPEED_M_S = 0.002
+
+
+def _bench_recording(
+    *,
+    minutes: float,
+    rate_hz: float,
+    mocap_rate_hz: float,
+    seed: int,
+    motion: str,
+    render_size: tuple[int, int] | None,
+) -> dict[str, Any]:
+    """Record ``minutes`` with the simulated Mini and the simulated Motive (real UDP, real client, real
+    store in a temporary folder) and measure it against the simulator's truth.
+
+    Alignment error per frame: position ``|p - p_true|`` (mm) and rotation angle (rad) of ``6Dpose``
+    against ``true_6Dpose``; as a time error, the position error projected on the true relative velocity
+    divided by the speed (``e . v / |v|^2``: how far in time the recorded pose is from the true one along
+    the motion), over frames moving faster than 2 mm/s. CPU: this process's CPU time (recorder, store,
+    simulated Mini renderer, simulated Motive and NatNet client: everything) over the wall time.
+    """
+    import tempfile
+
+    import numpy as np
+
+    from unit_collect import geometry as geo
+    from unit_collect.conventions import POSE6D_KEY, POSE_VALID_KEY, TIMESTAMP_KEY, TRUE_POSE6D_KEY
+    from unit_collect.recorder import Recorder, RecorderConfig, open_rig
+    from unit_collect.store import EpisodeMeta, EpisodeStore
+
+    rig = open_rig(
+        "sim",
+        "sim",
+        object_name="usb_plug",
+        seed=seed,
+        motion=motion,
+        mocap_rate_hz=mocap_rate_hz,
+        sensor_options={"render_size": render_size} if render_size else None,
+    )
+    duration_s = minutes * 60.0
+    with tempfile.TemporaryDirectory(prefix="unit-collect-bench-") as tmp:
+        with EpisodeStore.create(Path(tmp) / "bench") as store:
+            with Recorder(store, rig.sensor, rig.mocap, RecorderConfig(rate_hz=rate_hz)) as rec:
+                cpu0, wall0 = time.process_time(), time.monotonic()
+                rec.start_episode(EpisodeMeta(object="usb_plug"), duration_s=duration_s)
+                rec.wait(duration_s + 60.0)
+                cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+                lateness = rec.tick_lateness_s
+                mocap_stats = rig.mocap.stats() if rig.mocap is not None else None
+            sim_dropped = int(rig.sensor.info.settings.get("dropped", 0))
+            ep, meta = store.episode(0), store.episode_meta(0)
+            t = ep[TIMESTAMP_KEY]
+            valid = ep[POSE_VALID_KEY]
+            pose = ep[POSE6D_KEY].astype(np.float64)
+            truth = ep[TRUE_POSE6D_KEY].astype(np.float64)
+    stats = meta.extra["recording"]
+    pos_err = np.linalg.norm(pose[:, :3] - truth[:, :3], axis=1)[valid]
+    rot_err = geo.quat_angle(pose[:, 3:], truth[:, 3:])[valid]
+    # True relative velocity by central differences of the scenario (1 ms apart).
+    h = 1e-3
+    vel = (rig.scenario.relative_pose(t + h)[:, :3] - rig.scenario.relative_pose(t - h)[:, :3]) / (2 * h)
+    speed = np.linalg.norm(vel, axis=1)
+    moving = valid & (speed > _MIN_SPEED_M_S)
+    err = pose[:, :3] - truth[:, :3]
+    time_err = np.einsum("ij,ij->i", err[moving], vel[moving]) / speed[moving] ** 2
+    return {
+        "minutes": minutes,
+        "rate_hz": rate_hz,
+        "mocap_rate_hz": mocap_rate_hz,
+        "motion": motion,
+        "render_size": list(render_size or (240, 320)),
+        "ticks": stats["frames"] + stats["dropped_frames"],
+        "frames": stats["frames"],
+        "frames_lost": stats["dropped_frames"],
+        "late_ticks": stats["late_ticks"],
+        "sim_sensor_late_frames": sim_dropped,
+        "tick_jitter_ms": _percentiles(lateness, 1e3),
+        "pose_valid_fraction": float(valid.mean()) if len(valid) else 0.0,
+        "position_error_mm": _percentiles(pos_err, 1e3),
+        "rotation_error_rad": _percentiles(rot_err),
+        "time_error_ms": _percentiles(np.abs(time_err), 1e3),
+        "time_error_frames": int(moving.sum()),
+        "mean_time_shift_ms": float(time_err.mean() * 1e3) if moving.any() else None,
+        "cpu_fraction_of_one_core": cpu / wall,
+        "mocap_frames": mocap_stats.frames if mocap_stats else 0,
+        "mocap_drops": mocap_stats.drops if mocap_stats else 0,
+    }
+
+
+def _recording_lines(r: dict[str, Any]) -> list[str]:
+    def pc(d: dict[str, float | None], unit: str, fmt: str = ".2f") -> str:
+        if d["p50"] is None:
+            return "n/a"
+        return f"p50 {d['p50']:{fmt}} {unit}, p99 {d['p99']:{fmt}} {unit}"
+
+    return [
+        f"recording: sim Mini {r['render_size'][0]}x{r['render_size'][1]} + sim Motive {r['mocap_rate_hz']:g} Hz "
+        f"over UDP, {r['rate_hz']:g} Hz for {r['minutes']:g} min ({r['motion']})",
+        f"  ticks {r['ticks']}, frames {r['frames']}, lost {r['frames_lost']} (sim renderer late "
+        f"{r['sim_sensor_late_frames']}), late ticks {r['late_ticks']}; tick jitter {pc(r['tick_jitter_ms'], 'ms')}",
+        f"  alignment vs truth ({100 * r['pose_valid_fraction']:.1f}% valid): position "
+        f"{pc(r['position_error_mm'], 'mm', '.4f')}; rotation {pc(r['rotation_error_rad'], 'rad', '.5f')}",
+        f"  as time: {pc(r['time_error_ms'], 'ms', '.3f')} over {r['time_error_frames']} moving frames "
+        f"(mean shift {r['mean_time_shift_ms'] or 0:+.3f} ms)",
+        f"  CPU {100 * r['cpu_fraction_of_one_core']:.0f}% of one core (everything in this process); mocap frames "
+        f"{r['mocap_frames']}, drops {r['mocap_drops']}",
+    ]

@@ -20,6 +20,7 @@ def run_server(
     viewer_port: int | None = None,
     job_slots: int = 1,
     gpus: list[str] | None = None,
+    sim_render_size: tuple[int, int] | None = None,
 ) -> None:
     """Validate the settings, print the URL (and the token), and serve until Ctrl-C."""
     import socket
@@ -70,6 +71,16 @@ def run_server(
     server.run(sockets=[sock])
 
 
+def parse_size(text: str | None) -> tuple[int, int] | None:
+    """``"120x160"`` -> ``(120, 160)`` (height x width)."""
+    if text is None:
+        return None
+    h, sep, w = text.lower().partition("x")
+    if not sep or not h.isdigit() or not w.isdigit() or int(h) < 8 or int(w) < 8:
+        raise typer.BadParameter(f"{text!r}: give HEIGHTxWIDTH in pixels, e.g. 120x160")
+    return int(h), int(w)
+
+
 def register(app: typer.Typer, bench: typer.Typer) -> None:
     """Add this module's commands to the root app and the bench group."""
 
@@ -89,6 +100,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         viewer_port: int | None = typer.Option(None, help="viser port (default: API port + 1)."),
         job_slots: int = typer.Option(1, min=1, help="Training jobs at once (one per GPU)."),
         gpu: list[str] = typer.Option([], "--gpu", help="GPU id for a job slot (repeat: one slot each)."),
+        sim_render_size: str | None = typer.Option(
+            None, help="Simulated Mini render size HxW, e.g. 120x160 (faster than 240x320 on a busy CPU)."
+        ),
     ) -> None:
         """Start the dashboard: REST API, live view, 3D viewer and the training job queue."""
         run_server(
@@ -102,6 +116,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             viewer_port=viewer_port,
             job_slots=job_slots,
             gpus=gpu,
+            sim_render_size=parse_size(sim_render_size),
         )
 
     @bench.command("dashboard")

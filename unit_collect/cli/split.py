@@ -93,12 +93,11 @@ def split_command(
     ),
     dry_run: bool = typer.Option(False, "--dry-run", help="Compute and print the split without saving it."),
     audit: bool = typer.Option(False, "--audit", help="Also look for near-duplicate frames across sides."),
-    audit_threshold: int = typer.Option(
-        4,
+    audit_threshold: float = typer.Option(
+        0.25,
         "--audit-threshold",
-        min=0,
-        max=64,
-        help="Hamming distance (of 64 bits) counted as a near-duplicate.",
+        min=0.0,
+        help="Relative distance counted as a near-duplicate (0 = identical, ~1.4 = unrelated frames).",
     ),
     show: bool = typer.Option(False, "--show", help="Print the split saved in the store; make no new one."),
 ) -> None:

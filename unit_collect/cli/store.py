@@ -1,9 +1,137 @@
-"""`unit-collect` commands: store (placeholder until its owner fills it in)."""
+"""`unit-collect store info|verify|compact|merge` and `unit-collect bench store`.
+
+Errors a user can cause (a path that is not a store, a store locked by a recorder, incompatible
+stores) print one line and exit with status 2; a store that fails ``verify`` exits with status 1.
+"""
 
 from __future__ import annotations
 
+import json
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
 import typer
+
+EXIT_PROBLEMS = 1
+EXIT_BAD_INPUT = 2
+
+DatasetArg = typer.Argument(..., help="Dataset directory (holds replay_buffer.zarr) or the .zarr itself.")
+
+
+@contextmanager
+def _user_errors() -> Iterator[None]:
+    """Turn store errors into one line on stderr and exit status 2 (no traceback)."""
+    from unit_collect.store import StoreError
+
+    try:
+        yield
+    except (StoreError, OSError, ValueError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(EXIT_BAD_INPUT) from None
+
+
+def info(
+    dataset: Path = DatasetArg, as_json: bool = typer.Option(False, "--json", help="Print JSON.")
+) -> None:
+    """Summarise a store: episodes, frames, keys, codecs, size on disk."""
+    from unit_collect.store import EpisodeStore
+
+    with _user_errors(), EpisodeStore.open(dataset, mode="r") as store:
+        summary = store.info()
+    typer.echo(summary.model_dump_json(indent=2) if as_json else summary.summary())
+
+
+def verify(
+    dataset: Path = DatasetArg,
+    quick: bool = typer.Option(
+        False, "--quick", help="Skip decoding every chunk (checks lengths and records)."
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
+) -> None:
+    """Check a store: episode ends, array lengths, metadata, and that every chunk decodes.
+
+    Exit status 0 when sound, 1 when any error is found (each one names the array and chunk).
+    """
+    from unit_collect.store import EpisodeStore
+
+    with _user_errors(), EpisodeStore.open(dataset, mode="r") as store:
+        report = store.verify(decode=not quick)
+    typer.echo(report.model_dump_json(indent=2) if as_json else report.summary())
+    if not report.ok:
+        raise typer.Exit(EXIT_PROBLEMS)
+
+
+def compact(
+    dataset: Path = DatasetArg,
+    drop_rejected: bool = typer.Option(
+        False, "--drop-rejected", help="Also remove episodes marked rejected."
+    ),
+) -> None:
+    """Remove soft-deleted episodes for good and apply trims (rewrites the store; needs the writer lock)."""
+    from unit_collect.store import EpisodeStore
+
+    with _user_errors(), EpisodeStore.open(dataset, mode="a") as store:
+        before = store.n_frames
+        removed = store.compact(drop_rejected=drop_rejected)
+        typer.echo(
+            f"compacted {store.zarr_path}: removed {removed} episodes, frames {before} -> {store.n_frames}, "
+            f"{store.n_episodes} episodes left"
+        )
+
+
+def merge(
+    dst: Path = typer.Argument(..., help="Dataset to merge into (created if it does not exist)."),
+    sources: list[Path] = typer.Argument(..., help="Datasets whose episodes are appended."),
+) -> None:
+    """Append the episodes of SOURCES to DST (skips soft-deleted ones and uuids DST already has)."""
+    from unit_collect.store import EpisodeStore, NotAStoreError
+
+    with _user_errors():
+        for src in sources:  # fail before writing anything if a source is not a store
+            EpisodeStore.open(src, mode="r").close()
+        try:
+            store = EpisodeStore.open(dst, mode="a")
+        except NotAStoreError:
+            if (Path(dst) / "replay_buffer.zarr").exists() or (
+                Path(dst).exists() and any(Path(dst).iterdir())
+            ):
+                raise
+            store = EpisodeStore.create(dst)
+        with store:
+            for src in sources:
+                report = store.merge(src)
+                typer.echo(
+                    f"{src}: added {len(report.added)} episodes, skipped {len(report.skipped_duplicates)} "
+                    f"already present and {report.skipped_deleted} deleted"
+                )
+            typer.echo(f"{store.zarr_path}: {store.n_episodes} episodes, {store.n_frames} frames")
+
+
+def bench_store(
+    frames: int = typer.Option(600, "--frames", min=10, help="Frames written per layout."),
+    reads: int = typer.Option(1000, "--reads", min=10, help="Random single-frame reads per measurement."),
+    workdir: Path | None = typer.Option(None, "--workdir", help="Where to write the temporary stores."),
+    as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
+) -> None:
+    """Live-write rate, random-read rate vs diffusion_policy's layout, and bytes per frame (one core)."""
+    from unit_collect.store.bench import run_store_bench
+
+    with _user_errors():
+        result = run_store_bench(frames, reads, workdir=workdir)
+    typer.echo(json.dumps(result.model_dump(), indent=2) if as_json else result.summary())
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
     """Add this module's commands to the root app and the bench group."""
+    store_app = typer.Typer(help="Inspect, check and maintain episode stores.", no_args_is_help=True)
+    commands: list[tuple[str, Callable[..., None]]] = [
+        ("info", info),
+        ("verify", verify),
+        ("compact", compact),
+        ("merge", merge),
+    ]
+    for name, fn in commands:
+        store_app.command(name)(fn)
+    app.add_typer(store_app, name="store")
+    bench.command("store")(bench_store)

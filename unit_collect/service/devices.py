@@ -27,16 +27,35 @@ def default_object(sensor_spec: str) -> str:
     return "object"
 
 
+def is_sim(sensor_spec: str) -> bool:
+    return sensor_spec.split(":", 1)[0].strip().lower() == "sim"
+
+
+def is_sim_pair(sensor_spec: str, mocap_spec: str) -> bool:
+    """Both simulated: they share a scenario, and the object's rigid body is named after the object."""
+    return is_sim(sensor_spec) and mocap_spec.strip() == "sim"
+
+
 def open_devices(
-    sensor_spec: str, mocap_spec: str, config: RecorderConfig
+    sensor_spec: str,
+    mocap_spec: str,
+    config: RecorderConfig,
+    *,
+    sim_render_size: tuple[int, int] | None = None,
 ) -> tuple[Any | None, Any | None, str | None, str | None]:
-    """Connected ``(sensor, mocap, sensor_error, mocap_error)``; a device that failed is None + its error."""
+    """Connected ``(sensor, mocap, sensor_error, mocap_error)``; a device that failed is None + its error.
+
+    ``sim_render_size`` (H, W) renders the simulated Mini smaller (then resized to 240x320): faster on a
+    loaded machine.
+    """
     from hardware.mocap import open_mocap
     from hardware.sensor import open_sensor
 
     sensor_options: dict[str, Any] = {}
     mocap_options: dict[str, Any] = {}
-    if sensor_spec.split(":", 1)[0].strip().lower() == "sim" and mocap_spec.strip() == "sim":
+    if is_sim(sensor_spec) and sim_render_size is not None:
+        sensor_options["render_size"] = tuple(sim_render_size)
+    if is_sim_pair(sensor_spec, mocap_spec):
         from hardware.natnet.sim_motive import SimMotiveConfig
         from hardware.sim import Scenario
 

@@ -14,6 +14,7 @@ from collections.abc import Callable
 from typing import Any
 
 from unit_collect.recorder import EpisodeResult, LiveFrame, Recorder, RecorderConfig
+from unit_collect.service import devices
 from unit_collect.service.datasets import DatasetRegistry
 from unit_collect.service.errors import Conflict, Unavailable
 from unit_collect.service.models import EpisodeEnd, RecordingStart, RecordingStatus
@@ -46,13 +47,14 @@ class Rig:
 
     def open(self) -> None:
         """Connect the devices and bind the recorder to the most recent dataset (or ``default``)."""
-        from unit_collect.service import devices
-
         if self.settings.sensor == "none":
             self.sensor_error = "no sensor (started with --sensor none)"
         else:
             self.sensor, self.mocap, self.sensor_error, self.mocap_error = devices.open_devices(
-                self.settings.sensor, self.settings.mocap, self.recorder_config()
+                self.settings.sensor,
+                self.settings.mocap,
+                self.recorder_config(),
+                sim_render_size=self.settings.sim_render_size,
             )
         if self.sensor is not None:
             names = self.datasets.names()
@@ -72,7 +74,13 @@ class Rig:
             self.sensor = self.mocap = None
 
     def recorder_config(self) -> RecorderConfig:
-        return RecorderConfig(target_minutes=self.settings.target_minutes, rate_hz=self.settings.live_rate_hz)
+        """Recording settings; with both simulators the object's rigid body is named after the object."""
+        config = RecorderConfig(
+            target_minutes=self.settings.target_minutes, rate_hz=self.settings.live_rate_hz
+        )
+        if devices.is_sim_pair(self.settings.sensor, self.settings.mocap):
+            config = config.model_copy(update={"object_body": devices.default_object(self.settings.sensor)})
+        return config
 
     # --- recording ------------------------------------------------------------------------------------------
 

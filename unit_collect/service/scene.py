@@ -6,8 +6,9 @@ Two views share one scene (viser has a single scene for all its clients):
   meshes (a box the size of a GelSight Mini, the object as a sphere or box), updated at most 20 times a
   second from the mocap stream. Without mocap the sensor sits at the origin and the object at the
   aligned (or simulated) ``T_sensor_object`` of each frame.
-- **episode**: a recorded episode in the sensor frame: the object's trajectory as a line, and the object
-  at the frame the Episodes page's scrubber points to.
+- **episode**: a recorded episode in the sensor frame (placed where the live sensor was first seen, so
+  the same camera shows it): the object's trajectory as a line, and the object at the frame the
+  Episodes page's scrubber points to.
 
 viser speaks scalar-first quaternions (``wxyz``); poses here are ``xyzw`` (:mod:`unit_collect.conventions`)
 and are converted with :func:`unit_collect.geometry.xyzw_to_wxyz`.
@@ -58,6 +59,7 @@ class LiveScene:
         self._lock = threading.Lock()
         self._last_update = 0.0
         self._episode_poses: np.ndarray | None = None
+        self._anchor: tuple[float, float, float] | None = None  # where the sensor was last seen
         scene = server.scene
         scene.add_grid("/grid", width=2.0, height=2.0, cell_size=0.1, section_size=0.5)
         self._live = scene.add_frame("/live", show_axes=False)
@@ -87,8 +89,7 @@ class LiveScene:
         else:
             port = settings.port + 1 if settings.port else 0
         server = viser.ViserServer(host=settings.host, port=port, label="UniT Collect", verbose=False)
-        server.initial_camera.position = (0.65, -0.35, 0.45)
-        server.initial_camera.look_at = (0.45, 0.0, 0.2)
+        server.gui.configure_theme(control_layout="collapsible", show_logo=False, show_share_button=False)
         logger.info("3D viewer on port %d", server.get_port())
         return cls(server, rig)
 
@@ -122,6 +123,18 @@ class LiveScene:
                 if sample is not None and sample.valid and np.all(np.isfinite(sample.pose)):
                     handle.position = tuple(sample.pose[:3])
                     handle.wxyz = tuple(xyzw_to_wxyz(sample.pose[3:]))
+                    if handle is self._sensor:
+                        self._look_at(tuple(float(v) for v in sample.pose[:3]))
+
+    def _look_at(self, point: tuple[float, float, float]) -> None:
+        """Aim new browsers' cameras at the sensor the first time it is seen (objects are centimetres)."""
+        first = self._anchor is None
+        self._anchor = point
+        if first:
+            x, y, z = point
+            self.server.initial_camera.look_at = point
+            self.server.initial_camera.position = (x + 0.09, y - 0.09, z + 0.07)
+            self._episode.position = point
 
     def _on_frame(self, frame: LiveFrame) -> None:
         """Without mocap: sensor at the origin, object at the frame's relative pose."""
@@ -132,6 +145,7 @@ class LiveScene:
             return
         with self._lock, self.server.atomic():
             self._sensor.position = (0.0, 0.0, 0.0)
+            self._look_at((0.0, 0.0, 0.0))
             self._object.position = tuple(pose[:3])
             self._object.wxyz = tuple(xyzw_to_wxyz(pose[3:]))
 

@@ -18,8 +18,12 @@ logger = logging.getLogger(__name__)
 LOOPBACK_NAMES = frozenset({"localhost", "localhost.localdomain", "ip6-localhost"})
 
 
-class UnsafeSettings(ValueError):
-    """The settings would expose the rig to the network without an access token."""
+class UnsafeSettings(Exception):
+    """The settings would expose the rig to the network without an access token.
+
+    Not a ValueError on purpose: pydantic passes it through unchanged instead of folding it into a
+    ValidationError, so callers can tell an unsafe setup from a typo.
+    """
 
 
 def is_loopback(host: str) -> bool:
@@ -52,6 +56,9 @@ class ServiceSettings(BaseSettings):
     job_slots: int = Field(1, ge=1, le=64, description="Training jobs that may run at once (one per GPU).")
     gpus: list[str] = Field(
         default_factory=list, description="GPU ids, one job each (CUDA_VISIBLE_DEVICES); overrides job_slots."
+    )
+    sim_render_size: tuple[int, int] | None = Field(
+        None, description="Render the simulated Mini at (H, W) instead of 240x320 (faster; sim only)."
     )
     live_rate_hz: float = Field(10.0, gt=0, le=60, description="Rate of the live view (frames per second).")
     live_jpeg_quality: int = Field(80, ge=10, le=100, description="JPEG quality of live frames.")

@@ -93,8 +93,8 @@ class StoreBenchResult(BaseModel):
 
         return "\n".join(
             [
-                f"store benchmark: {self.frames} frames of 240x320x3 tactile-like images, {self.reads} reads, "
-                f"one core, {self.seconds:.1f} s",
+                f"store benchmark: {self.frames} frames of 240x320x3 tactile-like images, "
+                f"{self.reads} reads, one core, {self.seconds:.1f} s",
                 f"(a) live write, default codec:            {self.write_fps:8.0f} frames/s  "
                 f"(target >= {WRITE_TARGET_FPS:.0f}: {verdict(self.write_fps >= WRITE_TARGET_FPS)})",
                 f"(b) random read + resize 128x160:         {self.read_per_s:8.0f} samples/s "
@@ -103,8 +103,9 @@ class StoreBenchResult(BaseModel):
                 f"(c) reference layout (lz4, ~2 MB chunks): {self.baseline_read_per_s:8.0f} samples/s "
                 f"-> speed-up {self.speedup:.1f}x "
                 f"(target >= {READ_TARGET_SPEEDUP:.0f}x: {verdict(self.speedup >= READ_TARGET_SPEEDUP)})",
-                f"(d) bytes/frame: default {self.bytes_per_frame:,.0f}, reference {self.baseline_bytes_per_frame:,.0f}, "
-                f"jpeg q95 {self.jpeg_bytes_per_frame:,.0f}, raw {self.raw_bytes_per_frame:,}",
+                f"(d) bytes/frame: default {self.bytes_per_frame:,.0f}, "
+                f"reference {self.baseline_bytes_per_frame:,.0f}, jpeg q95 {self.jpeg_bytes_per_frame:,.0f}, "
+                f"raw {self.raw_bytes_per_frame:,}",
             ]
         )
 

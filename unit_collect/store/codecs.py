@@ -15,7 +15,6 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-import cv2
 import numcodecs
 import numpy as np
 from numcodecs.abc import Codec
@@ -60,6 +59,8 @@ class JpegCodec(Codec):
         arr = np.asarray(buf)
         if arr.dtype != np.uint8 or arr.ndim not in (3, 4) or arr.shape[0] != 1:
             raise ValueError(f"JpegCodec encodes one uint8 image per chunk, got {arr.dtype} {arr.shape}")
+        import cv2  # imported here: opening a store should not pay for OpenCV unless JPEG is used
+
         img = arr[0]
         ok, enc = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
         if not ok:
@@ -69,6 +70,8 @@ class JpegCodec(Codec):
         return header + enc.tobytes()
 
     def decode(self, buf: Any, out: Any = None) -> Any:
+        import cv2
+
         data = ensure_contiguous_ndarray(buf).view(np.uint8)
         height, width, channels = (int(v) for v in data[:12].view("<u4"))
         flag = cv2.IMREAD_COLOR if channels else cv2.IMREAD_GRAYSCALE

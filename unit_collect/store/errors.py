@@ -36,7 +36,18 @@ class WriterStateError(StoreError):
 
 
 class StoreWriteError(StoreError, OSError):
-    """Writing to disk failed; the episode in progress was not committed, committed episodes are intact."""
+    """Writing to disk failed; the episode in progress was not committed, committed episodes are intact.
+
+    ``errno`` is the operating system's error number (e.g. ``errno.ENOSPC``), ``str(exc)`` the message.
+    """
+
+    def __init__(self, error_number: int, message: str):
+        super().__init__(message)
+        self.errno = error_number
+        self.strerror = message
+
+    def __str__(self) -> str:
+        return self.strerror
 
 
 class DiskFullError(StoreWriteError):

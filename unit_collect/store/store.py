@@ -39,7 +39,8 @@ import logging
 import os
 import shutil
 import uuid as uuid_lib
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -51,6 +52,7 @@ import zarr
 from unit_collect import conventions as cv
 from unit_collect.store import codecs
 from unit_collect.store.chunks import (
+    PARTIAL_SUFFIX,
     ArrayHandle,
     open_handle,
     remove_partial_files,
@@ -288,15 +290,15 @@ class EpisodeStore:
     # ------------------------------------------------------------------ loading state
     def _load(self) -> None:
         """Read attributes, committed episode ends and array handles from disk."""
-        self._root = zarr.open_group(
-            str(self._zarr_dir), mode="r" if self._mode == "r" else "r+", zarr_format=2
-        )
         try:
             self._attrs: dict[str, Any] = json.loads((self._zarr_dir / ".zattrs").read_text())
         except FileNotFoundError:
             self._attrs = {}
         except ValueError as exc:
             raise CorruptStoreError(f"{self._zarr_dir / '.zattrs'} is not valid JSON: {exc}") from exc
+        self._root = zarr.open_group(
+            str(self._zarr_dir), mode="r" if self._mode == "r" else "r+", zarr_format=2
+        )
         self._native = isinstance(self._attrs.get("unit_collect"), dict)
         self._arrays: dict[str, ArrayHandle] = {}
         if "data" in self._root:
@@ -531,16 +533,19 @@ class EpisodeStore:
             json.dumps(value)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"attribute {key!r} is not JSON-serialisable: {exc}") from exc
-        self._attrs[key] = value
-        self._write_attrs()
+        with self._editing():
+            self._attrs[key] = value
+            self._write_attrs()
 
     def del_attr(self, key: str) -> None:
         """Remove a user attribute (no error if absent)."""
         self._require_writable()
         if key in RESERVED_ATTRS:
             raise ValueError(f"attribute {key!r} is managed by the store")
-        if self._attrs.pop(key, None) is not None:
-            self._write_attrs()
+        if key in self._attrs:
+            with self._editing():
+                self._attrs.pop(key)
+                self._write_attrs()
 
     def _require_writable(self) -> None:
         if self._closed:
@@ -693,6 +698,17 @@ class EpisodeStore:
         except OSError as exc:
             raise write_error(exc, f"recording write progress in {self._writing_path}") from exc
 
+    @contextmanager
+    def _editing(self) -> Iterator[None]:
+        """Mark an edit in flight so a crash during it gets its temporary files cleaned on the next
+        open. The marker stays if the edit fails (the next open repairs); it is removed on success."""
+        if self._writing_path.exists():  # inside a tracked write already (e.g. repair, a live episode)
+            yield
+            return
+        self._write_progress({"kind": "edit", "pid": os.getpid()})
+        yield
+        self._write_progress(None)
+
     def _commit(self, meta: EpisodeMeta) -> int:
         """Append ``meta`` (with ``n_frames``/``raw_samples`` set) to the records: the commit point."""
         if self._durable:
@@ -739,6 +755,9 @@ class EpisodeStore:
             except ValueError:
                 record = {}
             removed = remove_partial_files(self._zarr_dir)
+            removed += sum(
+                1 for p in self._dataset_dir.glob(f"{WRITING_NAME}.*{PARTIAL_SUFFIX}") if _unlink(p)
+            )
             if removed:
                 logger.info("removed %d temporary files left by an interrupted write", removed)
         if record:
@@ -752,10 +771,11 @@ class EpisodeStore:
         """Commit the flushed frames of a live episode whose writer died, marked ``recovered``."""
         frames = int(record.get("frames", 0))
         start = int(record.get("start", -1))
-        if record.get("kind") != "live" or frames <= 0 or start != self.n_frames:
-            logger.warning(
-                "dropping an interrupted %s write in %s", record.get("kind", "unknown"), self._zarr_dir
-            )
+        kind = record.get("kind")
+        if kind == "edit":
+            return  # a metadata edit: its commit point is atomic, only temporary files were left
+        if kind != "live" or frames <= 0 or start != self.n_frames:
+            logger.warning("dropping an interrupted %s write in %s", kind or "unknown", self._zarr_dir)
             return
         short = [k for k, a in self._arrays.items() if a.shape[0] < start + frames]
         raw_counts = {s: int(v["samples"]) for s, v in record.get("raw", {}).items()}
@@ -906,15 +926,16 @@ class EpisodeStore:
         self._require_no_writer()
         if not self._metas:
             raise EpisodeNotFoundError(f"{self._zarr_dir} has no episodes to discard")
-        meta = self._metas.pop()
-        try:
-            self._write_attrs()
-        except StoreWriteError:
-            self._metas.append(meta)
-            raise
-        self._ends = self._ends[:-1]
-        self._write_zarr_ends()
-        self._truncate()
+        with self._editing():
+            meta = self._metas.pop()
+            try:
+                self._write_attrs()
+            except StoreWriteError:
+                self._metas.append(meta)
+                raise
+            self._ends = self._ends[:-1]
+            self._write_zarr_ends()
+            self._truncate()
         logger.info("discarded episode %s (%s frames)", meta.uuid, meta.n_frames)
         return meta
 
@@ -929,7 +950,8 @@ class EpisodeStore:
             new[i] = EpisodeMeta.model_validate(merged)
         self._metas = new
         try:
-            self._write_attrs()
+            with self._editing():
+                self._write_attrs()
         except StoreWriteError:
             self._metas = old
             raise
@@ -1010,6 +1032,11 @@ class EpisodeStore:
         from unit_collect.store.maintenance import store_info
 
         return store_info(self)
+
+
+def _unlink(path: Path) -> bool:
+    path.unlink(missing_ok=True)
+    return True
 
 
 def _as_meta(meta: EpisodeMeta | Mapping[str, Any] | None) -> EpisodeMeta:

@@ -56,6 +56,8 @@ class EpisodeWriter:
         self._last_ts: float | None = None
         self._index: int | None = None
         self._state = "open"  # open -> committed | aborted | failed
+        # Recorded before anything is written, so a crash at any point is noticed by the next open.
+        store._write_progress(self._progress_record())
 
     # ------------------------------------------------------------------ state
     @property
@@ -152,7 +154,11 @@ class EpisodeWriter:
             self._guard(lambda s=stream, b=block, a=at: store._write_raw_rows(s, a, b, f"writing raw {s!r}"))
             self._raw_flushed[stream] += len(rows)
             rows.clear()
-        record = {
+        self._guard(lambda: store._write_progress(self._progress_record()))
+
+    def _progress_record(self) -> dict[str, Any]:
+        """What the next open needs to recover this episode's flushed frames after a crash."""
+        return {
             "kind": "live",
             "uuid": self.meta.uuid,
             "pid": os.getpid(),
@@ -161,19 +167,18 @@ class EpisodeWriter:
             "raw": {s: {"start": self._raw_start[s], "samples": n} for s, n in self._raw_flushed.items()},
             "meta": self.meta.to_json(),
         }
-        self._guard(lambda: store._write_progress(record))
 
     def _guard(self, fn: Any) -> Any:
         """Run a write; on a disk error abort the episode and say that committed data is intact."""
         try:
             return fn()
         except StoreWriteError as exc:
-            self._fail()
-            raise type(exc)(
-                exc.errno,
+            message = (
                 f"{exc.strerror}; episode {self.meta.uuid} ({self.n_frames} frames) was not committed, "
-                f"the {self._store.n_episodes} committed episodes in {self._store.zarr_path} are intact",
-            ) from exc
+                f"the {self._store.n_episodes} committed episodes in {self._store.zarr_path} are intact"
+            )
+            self._fail()
+            raise type(exc)(exc.errno, message) from exc
 
     def _fail(self) -> None:
         self._state = "failed"

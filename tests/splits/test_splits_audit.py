@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from conftest import gel_frames
+from splits_helpers import gel_frames
 
 from unit_collect.splits import SplitConfig, audit_leakage, make_split, unit_val_mask
 from unit_collect.store import EpisodeStore

@@ -109,8 +109,7 @@ def test_stable_split_survives_recording_more_episodes(make_store) -> None:
     with EpisodeStore.open(path, mode="a") as store:
         before = make_split(store, cfg)
         for _ in range(12):
-            store.add_episode({"tactile_image": np.zeros((5, 240, 320, 3), np.uint8),
-                               "6Dpose": np.zeros((5, 7), np.float32)}, EpisodeMeta())  # fmt: skip
+            store.add_episode({"6Dpose": np.zeros((5, 7), np.float32)}, EpisodeMeta())
         after = make_split(store, cfg)
     for side in ("train", "val", "test"):
         assert set(before.side(side)) <= set(after.side(side))

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import gel_frames
+from splits_helpers import gel_frames
 from typer.testing import CliRunner
 
 from unit_collect.cli import app

@@ -1,0 +1,57 @@
+"""Fixtures of the browser tests: one real `unit-collect serve` (simulated Mini + simulated Motive) per
+module, and Debian's Chromium driven by Playwright (headless, fresh profile, no network services)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from unit_collect.service.launch import ServerProcess, start_server
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+]
+# Small renders keep the simulated Mini at 10 Hz on a busy machine (frames are still 240x320).
+SERVER_ARGS = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80"]
+SCREENSHOTS = Path(__file__).resolve().parents[2] / "docs" / "img"
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
+    data = tmp_path_factory.mktemp("dashboard-data")
+    with start_server(data, args=SERVER_ARGS) as proc:
+        yield proc
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory: pytest.TempPathFactory) -> Iterator[object]:
+    from playwright.sync_api import sync_playwright
+
+    profile = tmp_path_factory.mktemp("chromium-profile")
+    with sync_playwright() as pw:
+        context = pw.chromium.launch_persistent_context(
+            str(profile), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS,
+            viewport={"width": 1400, "height": 1000},
+        )
+        yield context
+        context.close()
+
+
+@pytest.fixture
+def page(browser: object, server: ServerProcess) -> Iterator[object]:
+    page = browser.new_page()  # type: ignore[attr-defined]
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.errors = errors
+    yield page
+    page.close()
+    assert not errors, f"JavaScript errors on the page: {errors}"

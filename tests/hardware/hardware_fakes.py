@@ -1,0 +1,116 @@
+"""Fakes of the tactile-sensor tests (hardware that is not attached): a fake sysfs tree, fake V4L2 captures, real JPEG frames.
+
+Only the hardware that is not attached is faked (the /sys and /dev trees of GelSight Minis, the OpenCV
+capture object); frames are real 3280x2464 MJPG bytes, decoded by the real frame path.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import threading
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from hardware.bench import synthetic_mjpg
+
+
+@functools.lru_cache(maxsize=4)
+def mini_jpeg(seed: int) -> bytes:
+    """A realistic 3280x2464 MJPG frame (about 1 MB), made once per seed."""
+    return synthetic_mjpg(seed=seed)
+
+
+class FakeSysfs:
+    """A /sys/class/video4linux + /dev/v4l/by-id tree in a temporary folder."""
+
+    def __init__(self, root: Path) -> None:
+        self.sysfs = root / "sys" / "class" / "video4linux"
+        self.dev = root / "dev"
+        self.by_id = self.dev / "v4l" / "by-id"
+        self.sysfs.mkdir(parents=True)
+        self.by_id.mkdir(parents=True)
+
+    def add_node(self, number: int, name: str, index: int, by_id: str | None = None) -> str:
+        node = self.sysfs / f"video{number}"
+        node.mkdir()
+        (node / "name").write_text(name + "\n")
+        (node / "index").write_text(f"{index}\n")
+        dev = self.dev / f"video{number}"
+        dev.write_text("")  # stands in for the character device
+        if by_id:
+            os.symlink(f"../../video{number}", self.by_id / by_id)
+        return str(dev)
+
+    def add_mini(self, first: int, serial: str) -> None:
+        """A GelSight Mini: its video node and its metadata node, as the uvcvideo driver makes them."""
+        name = f"GelSight Mini R0B {serial}"
+        link = f"usb-GelSight_GelSight_Mini_R0B_{serial}_{serial}-video-index"
+        self.add_node(first, name, 0, link + "0")
+        self.add_node(first + 1, name, 1, link + "1")
+
+    def remove(self, number: int) -> None:
+        """Unplug: the sysfs node and the device file disappear."""
+        node = self.sysfs / f"video{number}"
+        for f in node.iterdir():
+            f.unlink()
+        node.rmdir()
+        (self.dev / f"video{number}").unlink()
+
+
+class FakeCapture:
+    """Stands in for ``cv2.VideoCapture`` on a V4L2 Mini: MJPG bytes out, properties in, failure on demand."""
+
+    def __init__(self, frames: list[bytes], *, fps: float = 50.0) -> None:
+        self.frames = [np.frombuffer(f, np.uint8).reshape(1, -1) for f in frames]
+        self.props: dict[int, float] = {}
+        self.grabs = 0
+        self.fail = threading.Event()  # grab() returns False from now on
+        self.frozen = False  # keep returning the same frame
+        self.period = 1.0 / fps
+        self.opened = True
+        self.released = False
+
+    def isOpened(self) -> bool:  # noqa: N802 (OpenCV's name)
+        return self.opened
+
+    def set(self, prop: int, value: float) -> bool:
+        self.props[prop] = value
+        return True
+
+    def get(self, prop: int) -> float:
+        if prop == cv2.CAP_PROP_FOURCC:
+            return float(cv2.VideoWriter_fourcc(*"MJPG"))
+        return float(self.props.get(prop, 0.0))
+
+    def grab(self) -> bool:
+        threading.Event().wait(self.period)
+        if self.fail.is_set():
+            return False
+        self.grabs += 1
+        return True
+
+    def retrieve(self) -> tuple[bool, np.ndarray]:
+        i = 0 if self.frozen else self.grabs % len(self.frames)
+        return True, self.frames[i]
+
+    def release(self) -> None:
+        self.released = True
+
+
+class FakeControls:
+    """Stands in for v4l2-ctl: remembers what was set, reads it back (optionally ignoring a control)."""
+
+    applied: list[dict] = []
+
+    def __init__(self, device: str, ignore: tuple[str, ...] = ()) -> None:
+        self.device = device
+        self.ignore = ignore
+
+    available = True
+
+    def apply(self, wanted: dict[str, int]) -> dict:
+        FakeControls.applied.append(dict(wanted))
+        return {k: (v + 1 if k in self.ignore else v) for k, v in wanted.items()}

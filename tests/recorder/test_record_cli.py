@@ -1,0 +1,81 @@
+"""End to end: `unit-collect record` in a subprocess, simulated Mini + simulated Motive over real UDP."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from unit_collect import geometry as g
+from unit_collect.conventions import POSE6D_KEY, POSE_VALID_KEY, TIMESTAMP_KEY, TRUE_POSE6D_KEY
+from unit_collect.store import EpisodeStore
+
+CLI = str(Path(sys.executable).with_name("unit-collect"))
+# taxim at half resolution keeps the simulated Mini at 10 Hz on a shared 2-core machine.
+SIM = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "120x160"]
+
+
+def test_record_writes_aligned_episode_and_raw_mocap(tmp_path: Path) -> None:
+    dataset = tmp_path / "plug"
+    run = subprocess.run(
+        [CLI, "record", str(dataset), "--object", "usb_plug", "--duration", "3", "--seed", "4", *SIM],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "recording |" in run.stdout and "mocap ok" in run.stdout  # the health line
+    assert "episode 0 committed" in run.stdout
+    store = EpisodeStore.open(dataset)
+    assert store.n_episodes == 1
+    ep, meta = store.episode(0), store.episode_meta(0)
+    stats = meta.extra["recording"]
+    # Every one of the 30 ticks either wrote a new frame or was counted as dropped.
+    assert stats["frames"] + stats["dropped_frames"] == 30
+    assert len(ep) == stats["frames"] >= 24
+    assert meta.object == "usb_plug" and meta.sensor_serial == "sim"
+    assert np.all(np.diff(ep[TIMESTAMP_KEY]) > 0)
+    valid = ep[POSE_VALID_KEY]
+    assert valid.mean() > 0.9
+    pose = ep[POSE6D_KEY][valid].astype(np.float64)
+    truth = ep[TRUE_POSE6D_KEY][valid].astype(np.float64)
+    assert np.linalg.norm(pose[:, :3] - truth[:, :3], axis=1).max() < 1e-3  # 1 mm
+    assert g.quat_angle(pose[:, 3:], truth[:, 3:]).max() < 0.01  # rad
+    raw = store.raw("mocap", 0)
+    t_raw = raw[TIMESTAMP_KEY]
+    assert abs((len(t_raw) - 1) / (t_raw[-1] - t_raw[0]) - 120) < 12
+    assert set(raw) >= {"sensor_pose", "usb_plug_pose", "sensor_valid", "usb_plug_valid", "frame_number"}
+
+
+def test_sigint_ends_the_episode_cleanly(tmp_path: Path) -> None:
+    dataset = tmp_path / "plug"
+    cmd = [CLI, "record", str(dataset), "--object", "usb_plug", "--duration", "60", "--health-every", "0.3", *SIM]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        lines = []
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            lines.append(line)
+            if "frames" in line and line.startswith("recording |") and " 0 frames" not in line:
+                break
+            if not line and proc.poll() is not None:
+                break
+        time.sleep(0.8)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err[-3000:]
+    out = "".join(lines) + out
+    assert "interrupted (SIGINT)" in out and "episode 0 committed" in out
+    store = EpisodeStore.open(dataset)
+    assert store.n_episodes == 1
+    meta = store.episode_meta(0)
+    assert meta.n_frames is not None and 5 <= meta.n_frames < 100
+    assert store.verify().ok

@@ -1,0 +1,156 @@
+"""The job queue: SQLite persistence, argv launch, slots, cancel (SIGTERM), failure reasons, resume,
+streaming reads, and recovery of jobs orphaned by a server that died."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from unit_collect.jobs import JobQueue, JobState, build_job_config
+
+STAND_IN = [sys.executable, str(Path(__file__).with_name("stand_in_trainer.py"))]
+
+
+@pytest.fixture
+def queue(tmp_path: Path):
+    q = JobQueue(tmp_path / "jobs.sqlite", tmp_path / "runs", command=STAND_IN, cancel_grace_s=5, poll_s=0.05)
+    q.start()
+    yield q
+    q.close()
+
+
+def _config(tmp_path: Path):
+    return build_job_config("pretrain", dataset=tmp_path / "ds", overrides={"trainer": {"steps": 3}})
+
+
+def test_job_runs_with_validated_config_file_and_argv(queue: JobQueue, tmp_path: Path) -> None:
+    job = queue.submit("pretrain", _config(tmp_path), dataset=tmp_path / "ds", name="first")
+    done = queue.wait(job.id, timeout_s=30)
+    assert done.state == JobState.SUCCEEDED and done.returncode == 0 and done.attempts == 1
+    run = Path(done.run_dir)
+    written = json.loads((run / "job_config.json").read_text())
+    assert written["trainer"]["steps"] == 3 and written["data"]["dataset"] == str(tmp_path / "ds")
+    argv = queue.argv(done)
+    assert argv[len(STAND_IN) :] == [
+        "train",
+        "pretrain",
+        str(tmp_path / "ds"),
+        "--out",
+        str(run),
+        "--config",
+        str(run / "job_config.json"),
+    ]
+    records, offset = queue.read_metrics(job.id)
+    assert [r["step"] for r in records] == [1, 2, 3, 4, 5]
+    assert queue.read_metrics(job.id, offset) == ([], offset)  # streaming: nothing new after the end
+    text, _ = queue.read_log(job.id)
+    assert "stand-in pretrain" in text
+    assert queue.read_progress(job.id).state == "done"
+
+
+def test_one_job_per_slot_in_submission_order(queue: JobQueue, tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setenv("STAND_IN_STEP_S", "0.2")
+    a = queue.submit("pretrain", _config(tmp_path), dataset=tmp_path / "ds")
+    b = queue.submit("pretrain", _config(tmp_path), dataset=tmp_path / "ds")
+    deadline = time.monotonic() + 20
+    while queue.get(a.id).state != JobState.RUNNING and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert queue.get(b.id).state == JobState.QUEUED  # one slot: b waits for a
+    a_done = queue.wait(a.id, 30)
+    b_done = queue.wait(b.id, 30)
+    assert a_done.state == b_done.state == JobState.SUCCEEDED
+    assert b_done.started_at >= a_done.finished_at
+
+
+def test_cancel_sends_sigterm_and_resume_continues(queue: JobQueue, tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setenv("STAND_IN_STEPS", "200")
+    monkeypatch.setenv("STAND_IN_STEP_S", "0.05")
+    job = queue.submit("pretrain", _config(tmp_path), dataset=tmp_path / "ds")
+    deadline = time.monotonic() + 20
+    while len(queue.read_metrics(job.id)[0]) < 3 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    queue.cancel(job.id)
+    cancelled = queue.wait(job.id, 20)
+    assert cancelled.state == JobState.CANCELLED and cancelled.returncode == 3  # the trainer's SIGTERM code
+    steps_before = queue.read_progress(job.id).step
+    assert 3 <= steps_before < 200
+    monkeypatch.setenv("STAND_IN_STEPS", str(steps_before + 3))
+    queue.resume(job.id)
+    resumed = queue.wait(job.id, 30)
+    assert resumed.state == JobState.SUCCEEDED and resumed.attempts == 2
+    assert queue.argv(resumed)[-1] != "--resume"  # the flag was used once and cleared
+    log, _ = queue.read_log(job.id)
+    assert f"from step {steps_before} (resume=True)" in log
+
+
+def test_failed_job_reports_the_trainers_error(queue: JobQueue, tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setenv("STAND_IN_FAIL_AT", "2")
+    job = queue.submit("pretrain", _config(tmp_path), dataset=tmp_path / "ds")
+    failed = queue.wait(job.id, 30)
+    assert failed.state == JobState.FAILED and failed.error == "loss is NaN"
+    with pytest.raises(Exception, match="only queued or running"):
+        queue.cancel(job.id)
+
+
+def test_cancel_a_queued_job_never_starts_it(tmp_path: Path) -> None:
+    q = JobQueue(tmp_path / "jobs.sqlite", tmp_path / "runs", command=STAND_IN)  # not started
+    job = q.submit("pretrain", _config(tmp_path), dataset=tmp_path / "ds")
+    assert q.cancel(job.id).state == JobState.CANCELLED
+    q.close()
+
+
+def test_history_survives_and_orphans_are_marked_interrupted(tmp_path: Path) -> None:
+    db, runs = tmp_path / "jobs.sqlite", tmp_path / "runs"
+    # A server with a long job is killed (SIGKILL): its job stays 'running' in the database.
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            (
+                "import sys, time\n"
+                "from pathlib import Path\n"
+                "from unit_collect.jobs import JobQueue, build_job_config\n"
+                f"q = JobQueue(Path({str(db)!r}), Path({str(runs)!r}), command={STAND_IN!r}, poll_s=0.05)\n"
+                f"cfg = build_job_config('pretrain', dataset=Path({str(tmp_path)!r}))\n"
+                f"job = q.submit('pretrain', cfg, dataset=Path({str(tmp_path)!r}))\n"
+                "q.start()\n"
+                "while q.get(job.id).state.value != 'running': time.sleep(0.05)\n"
+                "print(job.id, q.get(job.id).pid, flush=True)\n"
+                "time.sleep(60)\n"
+            ),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "STAND_IN_STEPS": "100000", "STAND_IN_STEP_S": "0.05"},
+    )
+    job_id, pid = server.stdout.readline().split()
+    server.send_signal(signal.SIGKILL)
+    server.wait()
+    assert _alive(int(pid))  # the orphaned trainer still runs
+    q = JobQueue(db, runs, command=STAND_IN)
+    job = q.get(job_id)
+    assert job.state == JobState.INTERRUPTED and "resume" in job.error
+    deadline = time.monotonic() + 10
+    while _alive(int(pid)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(int(pid))  # stopped, so a resume never races it
+    assert q.resume(job_id).state == JobState.QUEUED
+    q.close()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie (exited, not yet reaped by init) counts as gone
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False

@@ -1,0 +1,34 @@
+"""Property-based requests from the OpenAPI schema (schemathesis): never a 500, errors are JSON, and
+successful responses match the schema. Bounded: a few examples per operation."""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import schemathesis
+from hypothesis import HealthCheck, settings
+from schemathesis.specs.openapi.checks import response_schema_conformance
+from service_helpers import make_dataset
+
+from unit_collect.service.app import create_app
+from unit_collect.service.settings import ServiceSettings
+
+# The schema is loaded at collection time, so the app (and its data) are made at import.
+_DATA = tempfile.TemporaryDirectory(prefix="unit-collect-fuzz-")
+make_dataset(Path(_DATA.name) / "datasets" / "ds", ["ball", "nut", "ball"])
+_APP = create_app(ServiceSettings(data_dir=Path(_DATA.name), sensor="none", mocap="none", viewer=False))
+schema = schemathesis.openapi.from_asgi("/openapi.json", _APP)
+
+
+@schema.parametrize()
+@settings(max_examples=5, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
+def test_api_never_fails_with_a_server_error(case: schemathesis.Case) -> None:
+    response = case.call(headers={"Host": "localhost"})
+    where = f"{case.method} {case.formatted_path}"
+    # 503 is the documented answer of a recording request when no sensor is connected.
+    assert response.status_code < 500 or response.status_code == 503, f"{where}: {response.text[:300]}"
+    if response.status_code >= 400:
+        assert "detail" in response.json(), f"{where}: error without a JSON detail: {response.text[:200]}"
+    else:
+        case.validate_response(response, checks=[response_schema_conformance])

@@ -1,0 +1,128 @@
+"""Access control: token for the API and the WebSocket, loopback-only Host without a token, no
+cross-origin state changes, settings that refuse an exposed interface without a token, and names that
+cannot leave the data directory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from starlette.testclient import WebSocketDenialResponse
+
+from unit_collect.service.app import create_app
+from unit_collect.service.paths import UnsafePath, safe_child
+from unit_collect.service.settings import ServiceSettings, UnsafeSettings
+
+TOKEN = "t0ken-for-the-tests-0123456789"
+
+
+@pytest.fixture(scope="module")
+def token_client(data_dir: Path) -> TestClient:
+    settings = ServiceSettings(
+        data_dir=data_dir, sensor="none", mocap="none", viewer=False, host="0.0.0.0", token=TOKEN
+    )
+    with TestClient(create_app(settings), base_url="http://rig.lab:8000") as c:
+        yield c
+
+
+@pytest.mark.parametrize("host", ["0.0.0.0", "192.168.1.20", "rig.lab", "::"])
+def test_exposed_interface_needs_a_token(host: str) -> None:
+    with pytest.raises(UnsafeSettings, match="access token"):
+        ServiceSettings(host=host, sensor="none")
+    assert ServiceSettings(host=host, sensor="none", token=TOKEN).auth_required
+
+
+@pytest.mark.parametrize("host", ["127.0.0.1", "localhost", "::1", "127.0.0.2"])
+def test_loopback_needs_no_token(host: str) -> None:
+    assert not ServiceSettings(host=host, sensor="none").auth_required
+
+
+def test_api_refuses_without_or_with_a_wrong_token(token_client: TestClient) -> None:
+    for headers in ({}, {"Authorization": "Bearer wrong-token-wrong-token"}):
+        response = token_client.get("/api/datasets", headers=headers)
+        assert response.status_code == 401 and "access token" in response.json()["detail"]
+    assert token_client.get("/api/datasets", headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 200
+
+
+def test_query_token_sets_a_cookie_that_then_suffices(data_dir: Path) -> None:
+    settings = ServiceSettings(
+        data_dir=data_dir, sensor="none", mocap="none", viewer=False, host="::", token=TOKEN
+    )
+    with TestClient(create_app(settings), base_url="http://rig.lab:8000") as c:
+        assert c.get("/?token=not-the-token-at-all").status_code == 200  # the page itself is public
+        assert c.get("/api/health").status_code == 401  # ... and a wrong token set no cookie
+        first = c.get(f"/?token={TOKEN}")
+        assert "HttpOnly" in first.headers["set-cookie"]
+        assert c.get("/api/health").status_code == 200  # the cookie carries the token from now on
+
+
+def test_websocket_refuses_without_token(token_client: TestClient) -> None:
+    token_client.cookies.clear()
+    with pytest.raises(WebSocketDenialResponse) as info, token_client.websocket_connect("/ws/live"):
+        pass
+    assert info.value.status_code == 401 and "access token" in info.value.json()["detail"]
+
+
+def test_websocket_accepts_the_token(token_client: TestClient) -> None:
+    with token_client.websocket_connect(f"/ws/live?token={TOKEN}") as ws:
+        message = ws.receive_json()
+    assert message["type"] == "status"
+
+
+def test_loopback_server_refuses_foreign_host_header(client: TestClient) -> None:
+    # DNS rebinding: a page on evil.example resolving to 127.0.0.1 sends Host: evil.example.
+    response = client.get("/api/health", headers={"Host": "evil.example"})
+    assert response.status_code == 403 and "localhost" in response.json()["detail"]
+
+
+def test_cross_origin_post_and_websocket_are_refused(client: TestClient) -> None:
+    response = client.post("/api/recording/stop", headers={"Origin": "http://evil.example"})
+    assert response.status_code == 403 and "cross-origin" in response.json()["detail"]
+    with (
+        pytest.raises(WebSocketDenialResponse) as info,
+        client.websocket_connect("/ws/live", headers={"Origin": "http://evil.example"}),
+    ):
+        pass
+    assert info.value.status_code == 403
+    same = client.post("/api/recording/stop", headers={"Origin": "http://127.0.0.1"})
+    assert same.status_code != 403
+
+
+@pytest.mark.parametrize("name", ["..", "../etc", "a/b", ".hidden", "/abs", "a\\b", "", "x" * 65, "a\0b"])
+def test_names_cannot_escape_the_data_dir(tmp_path: Path, name: str) -> None:
+    with pytest.raises(UnsafePath):
+        safe_child(tmp_path, name)
+
+
+def test_symlink_out_of_the_data_dir_is_refused(tmp_path: Path) -> None:
+    (tmp_path / "root").mkdir()
+    (tmp_path / "root" / "evil").symlink_to(tmp_path)
+    with pytest.raises(UnsafePath, match="outside"):
+        safe_child(tmp_path / "root", "evil")
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        "/api/datasets/../../etc/episodes",
+        "/api/datasets/%2e%2e/episodes",
+        "/api/datasets/..%2F..%2Fetc/episodes",
+        "/api/datasets/.ssh/episodes",
+        "/api/jobs/..%2F..%2Fjobs.sqlite/log",
+        "/api/jobs/x/image?name=../../jobs.sqlite",
+    ],
+)
+def test_traversal_through_the_api_is_refused(client: TestClient, path: str) -> None:
+    response = client.get(path)
+    assert 400 <= response.status_code < 500
+    assert "jobs.sqlite" not in response.text or response.headers["content-type"].startswith(
+        "application/json"
+    )
+
+
+def test_traversal_in_request_bodies_is_refused(client: TestClient) -> None:
+    for body in ({"name": "../outside"}, {"name": "..."}, {"name": "a/../../b"}):
+        assert client.post("/api/datasets", json=body).status_code == 422
+    job = client.post("/api/jobs", json={"kind": "pretrain", "dataset": "../../etc"})
+    assert job.status_code == 422

@@ -1,0 +1,101 @@
+"""`unit-collect store info|verify|compact|merge` and `unit-collect bench store`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from unit_collect.cli import app
+from unit_collect.store import EpisodeStore
+
+runner = CliRunner()
+CLI = Path(sys.executable).with_name("unit-collect")  # the installed console script
+
+
+def test_info_text_and_json(filled, dataset: Path) -> None:
+    store = filled(3, 2)
+    store.delete(1)
+    store.close()
+    result = runner.invoke(app, ["store", "info", str(dataset)])
+    assert result.exit_code == 0, result.output
+    assert "episodes: 2 (1 active, 1 deleted" in result.output and "data/tactile_image" in result.output
+    result = runner.invoke(app, ["store", "info", str(dataset), "--json"])
+    info = json.loads(result.output)
+    assert info["n_frames"] == 5 and info["episodes"][1]["deleted"] is True
+    assert info["arrays"]["tactile_image"]["chunks"] == [1, 240, 320, 3]
+
+
+def test_verify_exit_codes(filled, dataset: Path) -> None:
+    filled(3).close()
+    ok = runner.invoke(app, ["store", "verify", str(dataset)])
+    assert ok.exit_code == 0 and ok.output.startswith("OK")
+    (dataset / "replay_buffer.zarr" / "data" / "tactile_image" / "1.0.0.0").write_bytes(b"broken")
+    bad = runner.invoke(app, ["store", "verify", str(dataset)])
+    assert bad.exit_code == 1 and "data/tactile_image/1.0.0.0" in bad.output
+    quick = runner.invoke(app, ["store", "verify", str(dataset), "--quick", "--json"])
+    assert quick.exit_code == 0 and json.loads(quick.output)["chunks_checked"] == 0
+
+
+def test_compact_and_merge(filled, dataset: Path, tmp_path: Path) -> None:
+    store = filled(3, 2, 4)
+    store.delete(0)
+    store.close()
+    result = runner.invoke(app, ["store", "compact", str(dataset)])
+    assert result.exit_code == 0 and "removed 1 episodes, frames 9 -> 6" in result.output
+    merged = tmp_path / "merged"
+    result = runner.invoke(app, ["store", "merge", str(merged), str(dataset), str(dataset)])
+    assert result.exit_code == 0, result.output
+    assert "added 2 episodes" in result.output and "skipped 2 already present" in result.output
+    assert EpisodeStore.open(merged).n_frames == 6
+
+
+def test_merge_checks_every_source_before_writing(filled, dataset: Path, tmp_path: Path) -> None:
+    filled(2).close()
+    result = runner.invoke(
+        app, ["store", "merge", str(tmp_path / "new"), str(dataset), str(tmp_path / "nope")]
+    )
+    assert result.exit_code == 2 and "does not exist" in result.output
+    assert not (tmp_path / "new").exists()
+
+
+def test_locked_store_is_a_clear_error(filled, dataset: Path) -> None:
+    store = filled(2)
+    result = runner.invoke(app, ["store", "compact", str(dataset)])
+    assert result.exit_code == 2 and "being written by another process" in result.output
+    store.close()
+
+
+@pytest.mark.parametrize("command", ["info", "verify", "compact"])
+def test_bad_path_exits_2_without_traceback(tmp_path: Path, command: str) -> None:
+    proc = subprocess.run(
+        [str(CLI), "store", command, str(tmp_path / "missing")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    assert "does not exist" in proc.stderr and "Traceback" not in proc.stderr + proc.stdout
+
+
+def test_help_on_every_command() -> None:
+    for args in (["store"], ["store", "info"], ["store", "verify"], ["store", "compact"], ["store", "merge"]):
+        result = runner.invoke(app, [*args, "--help"])
+        assert result.exit_code == 0 and "Usage" in result.output
+    assert "--frames" in runner.invoke(app, ["bench", "store", "--help"]).output
+
+
+def test_bench_store_runs_small(tmp_path: Path) -> None:
+    result = runner.invoke(
+        app, ["bench", "store", "--frames", "12", "--reads", "12", "--json", "--workdir", str(tmp_path)]
+    )
+    assert result.exit_code == 0, result.output
+    figures = json.loads(result.output)
+    assert figures["write_fps"] > 0 and figures["read_per_s"] > 0 and figures["baseline_read_per_s"] > 0
+    assert 0 < figures["bytes_per_frame"] < figures["raw_bytes_per_frame"]
+    assert figures["jpeg_bytes_per_frame"] < figures["bytes_per_frame"]
+    assert list(tmp_path.iterdir()) == []  # cleaned up

@@ -1,0 +1,57 @@
+// The page shell: hash routing between the four pages, global keyboard shortcuts, the health line.
+
+import { api, attempt, isTyping } from "./api.js";
+import * as collect from "./collect.js";
+import * as episodes from "./episodes.js";
+import * as jobs from "./jobs.js";
+import * as splits from "./splits.js";
+
+const PAGES = { collect, episodes, splits, jobs };
+const ORDER = ["collect", "episodes", "splits", "jobs"];
+let active = null;
+
+async function route() {
+  const name = location.hash.slice(1).split("/")[0] || "collect";
+  const page = PAGES[name] ? name : "collect";
+  if (active === page) return;
+  if (active) {
+    PAGES[active].hide();
+    document.getElementById(`page-${active}`).hidden = true;
+  }
+  active = page;
+  for (const a of document.querySelectorAll("nav a")) a.classList.toggle("active", a.dataset.page === page);
+  const section = document.getElementById(`page-${page}`);
+  section.hidden = false;
+  document.body.dataset.page = page;
+  delete document.body.dataset.ready;
+  await attempt(() => PAGES[page].show(section));
+  document.body.dataset.ready = page; // tests and screenshots wait for this
+}
+
+async function health() {
+  if (active === "collect") return; // the Collect page keeps the line live over its WebSocket
+  try {
+    const h = await api("GET", "/api/health");
+    document.getElementById("health").textContent = h.recording ? h.recording.line : `sensor: ${h.sensor.detail || "none"}`;
+  } catch (err) {
+    document.getElementById("health").textContent = `server unreachable: ${err.message}`;
+  }
+}
+
+document.addEventListener("keydown", (event) => {
+  if (isTyping(event) || event.ctrlKey || event.metaKey || event.altKey) return;
+  const n = Number(event.key);
+  if (n >= 1 && n <= ORDER.length) {
+    location.hash = ORDER[n - 1];
+  } else if (event.key === "?") {
+    document.getElementById("help").showModal();
+  } else if (active && PAGES[active].onKey(event)) {
+    event.preventDefault();
+  }
+});
+
+document.getElementById("help-button").addEventListener("click", () => document.getElementById("help").showModal());
+window.addEventListener("hashchange", route);
+route();
+health();
+setInterval(health, 3000);
