@@ -131,8 +131,7 @@ class MarkerTracker:
         matched, found = self._match(self._current, blobs, self.max_step_px)
         self._current = matched
         self.found_fraction = float(found.mean())
-        assert self._initial is not None
-        return (self._current - self._initial).astype(np.float32)
+        return (matched - self.initial_positions).astype(np.float32)
 
     @staticmethod
     def _match(previous: np.ndarray, blobs: np.ndarray, max_dist: float) -> tuple[np.ndarray, np.ndarray]:

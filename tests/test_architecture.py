@@ -30,13 +30,17 @@ def test_hardware_and_training_never_import_the_service(package: str) -> None:
     assert not bad, f"{package} must not import the web service: {bad}"
 
 
-def test_core_never_imports_the_service_or_training() -> None:
+# The torch-free contracts of training that the core and the service may read (forms, run directories).
+TRAINING_CONTRACTS = {"training", "training.config", "training.rundir", "training.policy.config"}
+
+
+def test_core_imports_only_trainings_torch_free_contracts() -> None:
     core = [
         (p.relative_to(ROOT), m)
         for p, m in _imports("unit_collect")
-        if "service" not in p.parts and "cli" not in p.parts and m.split(".")[0] == "training"
+        if "cli" not in p.parts and m.split(".")[0] == "training" and m not in TRAINING_CONTRACTS
     ]
-    assert not core, f"the core package must not import training: {core}"
+    assert not core, f"the core package may import only {sorted(TRAINING_CONTRACTS)} of training: {core}"
 
 
 def test_service_source_never_imports_torch() -> None:
@@ -48,7 +52,10 @@ def test_service_source_never_imports_torch() -> None:
     assert not bad, f"the service launches training as subprocesses and must not import torch: {bad}"
 
 
-@pytest.mark.parametrize("module", ["training.config", "training.rundir", "unit_collect.cli"])
+@pytest.mark.parametrize(
+    "module",
+    ["training.config", "training.rundir", "training.policy.config", "unit_collect.cli", "unit_collect.jobs"],
+)
 def test_torch_free_modules_do_not_load_torch(module: str) -> None:
     code = f"import sys, importlib; importlib.import_module({module!r}); print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)

@@ -50,7 +50,7 @@ class VQGANModelConfig(_Section):
     image_size: tuple[int, int] = Field(
         MODEL_INPUT_HW, description="Input (height, width) in pixels; frames are bilinearly resized to it."
     )
-    ch: int = Field(128, ge=8, le=512, description="Base channel count of encoder and decoder.")
+    ch: int = Field(128, ge=4, le=512, description="Base channel count of encoder and decoder.")
     ch_mult: list[int] = Field(
         [1, 1, 2, 4],
         min_length=1,
@@ -64,6 +64,7 @@ class VQGANModelConfig(_Section):
         [16], description="Feature heights (pixels) at which a self-attention block is inserted."
     )
     dropout: float = Field(0.0, ge=0.0, le=0.9, description="Dropout inside residual blocks.")
+    norm_groups: int = Field(32, ge=1, le=64, description="GroupNorm groups (the paper: 32; tiny uses fewer).")
     z_channels: int = Field(3, ge=1, le=256, description="Channels of the encoder output z.")
     embed_dim: int = Field(3, ge=1, le=256, description="Codebook vector size (channels of the latent).")
     n_embed: int = Field(1024, ge=2, le=65536, description="Number of codebook entries.")
@@ -80,8 +81,8 @@ class VQGANModelConfig(_Section):
             raise ValueError(
                 f"image_size {self.image_size} must be divisible by {factor} (2**(len(ch_mult)-1))"
             )
-        if self.ch % 32:
-            raise ValueError(f"ch={self.ch} must be a multiple of 32 (GroupNorm with 32 groups)")
+        if self.ch % self.norm_groups:
+            raise ValueError(f"ch={self.ch} must be a multiple of norm_groups={self.norm_groups} (GroupNorm)")
         return self
 
     @property
@@ -266,7 +267,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     "tiny": {
         "model": {
-            "ch": 32,
+            "ch": 16,
+            "norm_groups": 8,
             "ch_mult": [1, 1],
             "num_res_blocks": 1,
             "attn_resolutions": [],
@@ -276,7 +278,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "disc": {"ndf": 8, "n_layers": 2, "disc_start": 50},
         # A 0.2 M-parameter model learns far faster than the paper's lr per sample allows.
         "optim": {"base_lr": 1e-4},
-        "trainer": {"batch_size": 8, "steps": 200, "log_every": 10, "checkpoint_every": 50},
+        "trainer": {"batch_size": 4, "steps": 200, "log_every": 10, "checkpoint_every": 50, "threads": 1},
         "image_every": 100,
     },
 }
@@ -287,7 +289,7 @@ HEAD_PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {
         "head": {"channels": [16, 32], "groups": 4, "se_reduction": 4, "mlp": [32]},
         "optim": {"warmup_steps": 10, "lr": 1e-3},
-        "trainer": {"batch_size": 16, "epochs": 20, "log_every": 5, "checkpoint_every": 50},
+        "trainer": {"batch_size": 16, "epochs": 20, "log_every": 5, "checkpoint_every": 50, "threads": 1},
         "eval_every": 2,
         "final_last_n": 3,
     },

@@ -125,7 +125,7 @@ def _train(cfg: PretrainConfig, run: RunDir, resume: bool) -> dict[str, Any]:
         xrec = xrec.float()
         rec = (x - xrec).abs().mean()
         nll = cfg.loss.l1_weight * rec
-        out = {"rec_l1": rec.item(), "codebook": float(qloss)}
+        out = {"rec_l1": rec.item(), "codebook": float(qloss.detach())}
         if lpips is not None:
             with rt.autocast():
                 p = lpips(x, xrec).float().mean()
@@ -245,7 +245,11 @@ def _write_grid(path: Path, rows: list[torch.Tensor]) -> None:
         imgs = list(_to_uint8(r))
         imgs += [np.zeros_like(imgs[0])] * (width - len(imgs))
         lines.append(np.concatenate(imgs, axis=1))
-    cv2.imwrite(str(path), np.concatenate(lines, axis=0))
+    grid = np.concatenate(lines, axis=0)
+    scale = max(1, 128 // rows[0].shape[-2])  # small presets: enlarge so the grid can be looked at
+    if scale > 1:
+        grid = cv2.resize(grid, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    cv2.imwrite(str(path), grid)
 
 
 def _write_latent_image(path: Path, x: torch.Tensor, z: torch.Tensor) -> None:

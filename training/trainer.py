@@ -194,12 +194,18 @@ class ResumableBatchSampler(Sampler[list[int]]):
 
 
 def make_loader(
-    dataset: Dataset, sampler: ResumableBatchSampler, *, num_workers: int, pin: bool
+    dataset: Dataset,
+    sampler: ResumableBatchSampler,
+    *,
+    num_workers: int,
+    pin: bool,
+    collate_fn: Callable[[Any], Any] | None = None,
 ) -> DataLoader:
     """A DataLoader over ``sampler``; its own generator keeps worker seeding off the global RNG."""
     return DataLoader(
         dataset,
         batch_sampler=sampler,
+        collate_fn=collate_fn,
         num_workers=num_workers,
         pin_memory=pin,
         persistent_workers=False,
@@ -481,7 +487,11 @@ class Loop:
                     epoch, start_batch = divmod(self.step, self.steps_per_epoch)
                     self.sampler.set_position(epoch, start_batch)
                     loader = make_loader(
-                        self.dataset, self.sampler, num_workers=self.cfg.num_workers, pin=pin
+                        self.dataset,
+                        self.sampler,
+                        num_workers=self.cfg.num_workers,
+                        pin=pin,
+                        collate_fn=self.collate_fn,
                     )
                     t0 = time.perf_counter()
                     for batch in loader:

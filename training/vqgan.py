@@ -30,18 +30,18 @@ class CheckpointError(RuntimeError):
     """A checkpoint that is missing, unreadable, or made for another architecture."""
 
 
-def _norm(channels: int) -> nn.GroupNorm:
-    return nn.GroupNorm(32, channels, eps=1e-6, affine=True)
+def _norm(channels: int, groups: int) -> nn.GroupNorm:
+    return nn.GroupNorm(groups, channels, eps=1e-6, affine=True)
 
 
 class ResnetBlock(nn.Module):
     """GroupNorm -> swish -> conv3x3, twice, with a 1x1 shortcut when the width changes."""
 
-    def __init__(self, in_ch: int, out_ch: int, dropout: float) -> None:
+    def __init__(self, in_ch: int, out_ch: int, dropout: float, groups: int) -> None:
         super().__init__()
-        self.norm1 = _norm(in_ch)
+        self.norm1 = _norm(in_ch, groups)
         self.conv1 = nn.Conv2d(in_ch, out_ch, 3, padding=1)
-        self.norm2 = _norm(out_ch)
+        self.norm2 = _norm(out_ch, groups)
         self.dropout = nn.Dropout(dropout)
         self.conv2 = nn.Conv2d(out_ch, out_ch, 3, padding=1)
         self.shortcut = nn.Conv2d(in_ch, out_ch, 1) if in_ch != out_ch else nn.Identity()
@@ -55,9 +55,9 @@ class ResnetBlock(nn.Module):
 class AttnBlock(nn.Module):
     """Single-head spatial self-attention with 1x1 q/k/v/out projections."""
 
-    def __init__(self, ch: int) -> None:
+    def __init__(self, ch: int, groups: int) -> None:
         super().__init__()
-        self.norm = _norm(ch)
+        self.norm = _norm(ch, groups)
         self.q = nn.Conv2d(ch, ch, 1)
         self.k = nn.Conv2d(ch, ch, 1)
         self.v = nn.Conv2d(ch, ch, 1)
@@ -110,11 +110,11 @@ class _Level(nn.Module):
 
 
 class _Mid(nn.Module):
-    def __init__(self, ch: int, dropout: float) -> None:
+    def __init__(self, ch: int, dropout: float, groups: int) -> None:
         super().__init__()
-        self.block_1 = ResnetBlock(ch, ch, dropout)
-        self.attn_1 = AttnBlock(ch)
-        self.block_2 = ResnetBlock(ch, ch, dropout)
+        self.block_1 = ResnetBlock(ch, ch, dropout, groups)
+        self.attn_1 = AttnBlock(ch, groups)
+        self.block_2 = ResnetBlock(ch, ch, dropout, groups)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.block_2(self.attn_1(self.block_1(x)))
@@ -131,18 +131,17 @@ class Encoder(nn.Module):
         levels = []
         for i, mult in enumerate(cfg.ch_mult):
             c_in, c_out = cfg.ch * mults[i], cfg.ch * mult
-            blocks = [
-                ResnetBlock(c_in if j == 0 else c_out, c_out, cfg.dropout) for j in range(cfg.num_res_blocks)
-            ]
-            attns = [AttnBlock(c_out) for _ in blocks] if res in cfg.attn_resolutions else []
+            g = cfg.norm_groups
+            blocks = [ResnetBlock(c_in if j == 0 else c_out, c_out, cfg.dropout, g) for j in range(cfg.num_res_blocks)]
+            attns = [AttnBlock(c_out, g) for _ in blocks] if res in cfg.attn_resolutions else []
             last = i == len(cfg.ch_mult) - 1
             levels.append(_Level(blocks, attns, None if last else Downsample(c_out)))
             if not last:
                 res //= 2
         self.down = nn.ModuleList(levels)
         top = cfg.ch * cfg.ch_mult[-1]
-        self.mid = _Mid(top, cfg.dropout)
-        self.norm_out = _norm(top)
+        self.mid = _Mid(top, cfg.dropout, cfg.norm_groups)
+        self.norm_out = _norm(top, cfg.norm_groups)
         self.conv_out = nn.Conv2d(top, cfg.z_channels, 3, padding=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -160,21 +159,21 @@ class Decoder(nn.Module):
         top = cfg.ch * cfg.ch_mult[-1]
         res = cfg.image_size[0] // 2 ** (len(cfg.ch_mult) - 1)
         self.conv_in = nn.Conv2d(cfg.z_channels, top, 3, padding=1)
-        self.mid = _Mid(top, cfg.dropout)
+        self.mid = _Mid(top, cfg.dropout, cfg.norm_groups)
         levels = []
         c_in = top
         for i in reversed(range(len(cfg.ch_mult))):
             c_out = cfg.ch * cfg.ch_mult[i]
             blocks = []
             for _ in range(cfg.num_res_blocks + 1):
-                blocks.append(ResnetBlock(c_in, c_out, cfg.dropout))
+                blocks.append(ResnetBlock(c_in, c_out, cfg.dropout, cfg.norm_groups))
                 c_in = c_out
-            attns = [AttnBlock(c_out) for _ in blocks] if res in cfg.attn_resolutions else []
+            attns = [AttnBlock(c_out, cfg.norm_groups) for _ in blocks] if res in cfg.attn_resolutions else []
             levels.append(_Level(blocks, attns, Upsample(c_out) if i != 0 else None))
             if i != 0:
                 res *= 2
         self.up = nn.ModuleList(levels)  # lowest resolution first
-        self.norm_out = _norm(c_in)
+        self.norm_out = _norm(c_in, cfg.norm_groups)
         self.conv_out = nn.Conv2d(c_in, cfg.in_channels, 3, padding=1)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:

@@ -372,7 +372,7 @@ def bench_loader(
     n_batches: int = 20,
     keys: Sequence[str] | None = None,
     side: LoaderSide = "all",
-    synthetic_frames: int = 640,
+    synthetic_frames: int = 1024,
 ) -> LoaderBench:
     """Measure DataLoader samples/s for each worker count in ``workers`` (shuffled, as in training).
 

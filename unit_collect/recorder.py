@@ -4,21 +4,23 @@ One :class:`Recorder` owns one tactile sensor and (optionally) one mocap source.
 on an absolute schedule (tick ``k`` is due at ``t0 + k / rate_hz`` on ``time.monotonic``, so it never
 drifts, and a wall-clock step cannot disturb it); each tick takes the sensor's newest frame, aligns the
 mocap poses to that frame's capture time (:func:`unit_collect.sync.align_pose`) and, while an episode
-is recording, appends it to the store's live episode writer. The raw mocap stream is kept beside the
-aligned data at its native rate (``append_raw``). The mocap source calls :meth:`Recorder._on_mocap` from
-its own receive thread: that path only fills the pose buffers and a queue, and the tick thread is the
-only one that touches the store.
+is recording, hands it to the store's live episode writer. The raw mocap stream is kept beside the
+aligned data at its native rate (``append_raw``).
+
+Threads: the mocap source calls :meth:`Recorder._on_mocap` on its receive thread, which only fills the
+pose buffers and a queue; the tick thread reads, aligns and decides; a writer thread feeds the store
+(compression and disk flushes never delay a tick); each frame listener (the dashboard) runs on a
+thread of its own with a small mailbox, so a slow listener only misses frames, never the recording.
 
 Frames are aligned a little after they are read: the mocap sample *after* a frame's capture time has
-usually not arrived at the moment the frame is read, so frames wait (at most ``align_wait_s``) until
-both bodies have a sample past the frame time. Frame listeners (the dashboard) get every frame once it
-is aligned, each on its own thread with a one-slot mailbox, so a slow listener only misses frames and
-never slows the recording.
+usually not arrived when the frame is read, so a frame waits (at most ``align_wait_s``) until every
+body has a sample past its time.
 
-Faults: a :class:`~hardware.errors.DeviceDisconnected` from the sensor ends the episode cleanly (all
-frames written so far are committed; the episode is tagged ``sensor_disconnected``); a silent or
-restarted mocap server makes ``pose_valid`` false and shows in :meth:`Recorder.status`; a wall-clock
-step is detected (wall minus monotonic changes), logged and tagged ``clock_jump`` on the episode.
+Faults: a :class:`~hardware.errors.DeviceDisconnected` from the sensor ends the episode cleanly (every
+frame so far is committed; the episode is tagged ``sensor_disconnected``); a silent or restarted mocap
+server makes ``pose_valid`` false, shows in :meth:`Recorder.status` and tags the episode
+(``mocap_silent``, ``mocap_restarted``) without ending it, since its tactile frames stay good; a
+wall-clock step is detected (wall minus monotonic changes), logged and tagged ``clock_jump``.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from hardware.sensor import TactileFrame, TactileSensor
 from unit_collect.conventions import (
     DEFAULT_RATE_HZ,
     DEFAULT_TARGET_MINUTES,
+    MARKER_GRID,
     POSE3D_KEY,
     POSE6D_KEY,
     POSE_VALID_KEY,
@@ -65,6 +68,7 @@ MocapState = Literal["none", "waiting", "ok", "silent"]
 TAG_SENSOR_DISCONNECTED = "sensor_disconnected"
 TAG_CLOCK_JUMP = "clock_jump"
 TAG_MOCAP_SILENT = "mocap_silent"
+TAG_MOCAP_RESTARTED = "mocap_restarted"
 
 
 class RecorderConfig(BaseModel):
@@ -267,8 +271,12 @@ class _DiskWriter:
 class _Episode:
     """The live episode: the store's writer plus what the health line and the final metadata need."""
 
-    def __init__(self, writer: EpisodeWriter, duration_s: float | None, t_mono: float) -> None:
+    def __init__(
+        self, writer: EpisodeWriter, duration_s: float | None, t_mono: float, *, mocap_restarts0: int = 0
+    ) -> None:
         self.writer = writer
+        self.mocap_restarts0 = mocap_restarts0  # the recorder's restart count when the episode began
+        self.mocap_restarts = 0
         self.disk = _DiskWriter(writer)
         self.duration_s = duration_s
         self.t_start = t_mono
@@ -335,7 +343,8 @@ class Recorder:
         self._sensor_error: str | None = None
         self._clock_jumps = 0
         self._tick_lateness: list[float] = []
-        # Mocap side, updated from the receive thread.
+        # Mocap side, updated from the receive thread under its own lock (never held while calling out).
+        self._mocap_lock = threading.Lock()
         self._mocap_latency: collections.deque[float] = collections.deque(maxlen=400)
         self._mocap_last_mono: float | None = None
         self._mocap_last_frame: int | None = None
@@ -350,14 +359,20 @@ class Recorder:
         with self._lock:
             if self._thread is not None:
                 return self
-            if not self.sensor.is_connected:
-                self.sensor.connect()
-                self._owned.append(self.sensor)
+            try:
+                # The mocap first: it is quick to connect and to fail (wrong address, unknown body).
+                if self.mocap is not None:
+                    if not self.mocap.is_connected:
+                        self.mocap.connect()
+                        self._owned.append(self.mocap)
+                    self._check_bodies()
+                if not self.sensor.is_connected:
+                    self.sensor.connect()
+                    self._owned.append(self.sensor)
+            except BaseException:
+                self._disconnect_owned()
+                raise
             if self.mocap is not None:
-                if not self.mocap.is_connected:
-                    self.mocap.connect()
-                    self._owned.append(self.mocap)
-                self._check_bodies()
                 self.mocap.add_listener(self._on_mocap)
             self._closing = False
             self._thread = threading.Thread(target=self._run, name="recorder-ticks", daemon=True)
@@ -385,7 +400,10 @@ class Recorder:
             self._listeners.clear()
         if self.mocap is not None:
             self.mocap.remove_listener(self._on_mocap)
-        while self._owned:  # disconnect what connect() connected, newest first
+        self._disconnect_owned()
+
+    def _disconnect_owned(self) -> None:
+        while self._owned:  # what connect() connected, newest first
             self._owned.pop().disconnect()
 
     def __enter__(self) -> Recorder:
@@ -400,7 +418,8 @@ class Recorder:
         """Start recording an episode described by ``meta`` (an ``EpisodeMeta``).
 
         Recording begins on the first tick after ``config.countdown_s`` and, with ``duration_s``, stops
-        by itself after ``round(duration_s * rate_hz)`` ticks. Raises ``RuntimeError`` when an episode is already running.
+        by itself after ``round(duration_s * rate_hz)`` ticks. Raises ``RuntimeError`` when an episode
+        is already running.
         """
         if duration_s is not None and not round(duration_s * self.config.rate_hz) >= 1:
             raise ValueError(
@@ -484,20 +503,24 @@ class Recorder:
         """The health line now (cheap; safe to poll from any thread)."""
         cfg = self.config
         now = time.monotonic()
+        # Calls into other objects first, holding none of our locks (they may call us back).
+        mocap_rate = self.mocap.stats().rate_hz if self.mocap is not None else 0.0
+        disk_free = self._disk_free_gb()
+        with self._mocap_lock:
+            mocap = self._mocap_state(now)
+            latency = 1e3 * float(np.median(self._mocap_latency)) if self._mocap_latency else None
+            restarts = self._mocap_restarts
+            tracking = dict(self._tracked) if self.mocap is not None else {}
         with self._lock:
             ep = self._episode
-            state = self.state
             countdown = max(0.0, self._start_req[2] - now) if self._start_req and ep is None else 0.0
             times = list(self._frame_times)
-            rate = (
-                (len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 and times[-1] > times[0] else 0.0
-            )
-            if times and now - times[-1] > 2.0 / cfg.rate_hz + 0.5:
-                rate = 0.0
+            rate = 0.0
+            if len(times) > 2 and times[-1] > times[0] and now - times[-1] < 2.0 / cfg.rate_hz + 0.5:
+                rate = (len(times) - 1) / (times[-1] - times[0])
             episode_s = (now - ep.t_start) if ep else 0.0
-            minutes = self._committed_minutes + episode_s / 60.0
             return RecorderStatus(
-                state=state,
+                state=self.state,
                 object_name=self._object_name,
                 countdown_left_s=countdown,
                 episode_frames=ep.frames if ep else 0,
@@ -507,15 +530,13 @@ class Recorder:
                 dropped_frames=ep.dropped if ep else 0,
                 late_ticks=ep.late if ep else 0,
                 pose_valid_fraction=(ep.valid / ep.frames) if ep and ep.frames and self.mocap else None,
-                mocap=self._mocap_state(now),
-                mocap_rate_hz=self.mocap.stats().rate_hz if self.mocap is not None else 0.0,
-                mocap_latency_ms=(1e3 * float(np.median(self._mocap_latency)))
-                if self._mocap_latency
-                else None,
-                mocap_restarts=self._mocap_restarts,
-                tracking=dict(self._tracked) if self.mocap is not None else {},
-                disk_free_gb=self._disk_free_gb(),
-                minutes_recorded=minutes,
+                mocap=mocap,
+                mocap_rate_hz=mocap_rate,
+                mocap_latency_ms=latency,
+                mocap_restarts=restarts,
+                tracking=tracking,
+                disk_free_gb=disk_free,
+                minutes_recorded=self._committed_minutes + episode_s / 60.0,
                 target_minutes=cfg.target_minutes,
                 clock_jumps=self._clock_jumps,
                 sensor_error=self._sensor_error,
@@ -529,7 +550,7 @@ class Recorder:
         try:
             now = time.monotonic()
             number = int(frame.frame_number)
-            with self._lock:
+            with self._mocap_lock:
                 if self._mocap_last_frame is not None and number < self._mocap_last_frame:
                     self._mocap_restarts += 1
                     log.warning(
@@ -616,14 +637,13 @@ class Recorder:
         if ep is not None and ep.disk.error is not None:
             self._end_episode("store write failed")
             ep = None
-        if ep is not None and self._mocap_state(now) == "silent" and TAG_MOCAP_SILENT not in ep.tags:
-            ep.mark(TAG_MOCAP_SILENT, f"no mocap frame for over {self.config.mocap_silent_s} s")
-            log.warning("mocap is silent: poses of the coming frames are not valid")
+        if ep is not None and self.mocap is not None:
+            self._mark_mocap_faults(ep, now)
         if ep is not None:
             ep.ticks += 1 + missed
             self._tick_lateness.append(lateness)
             ep.dropped += missed
-            if lateness % (1.0 / self.config.rate_hz) > 0.5 / self.config.rate_hz or missed:
+            if missed or lateness > 0.5 / self.config.rate_hz:
                 ep.late += 1
         frame = self._read_frame()
         if frame is not None:
@@ -633,6 +653,18 @@ class Recorder:
             ep.dropped += 1
         self._flush_pending(force=False)
         self._drain_raw()
+
+    def _mark_mocap_faults(self, ep: _Episode, now: float) -> None:
+        """Tag the episode when the mocap fell silent or restarted during it (poses invalid meanwhile)."""
+        with self._mocap_lock:
+            silent = self._mocap_state(now) == "silent"
+            restarts = self._mocap_restarts - ep.mocap_restarts0
+        if silent and TAG_MOCAP_SILENT not in ep.tags:
+            ep.mark(TAG_MOCAP_SILENT, f"no mocap frame for over {self.config.mocap_silent_s} s")
+            log.warning("mocap is silent: the poses of the coming frames are not valid")
+        if restarts > ep.mocap_restarts:
+            ep.mocap_restarts = restarts
+            ep.mark(TAG_MOCAP_RESTARTED, "mocap server restarted (frame numbers went back)")
 
     def _commands(self, now: float, *, on_tick: bool = True) -> None:
         """Carry out stop requests (at once) and starts and duration ends (on a tick, so an episode
@@ -663,8 +695,10 @@ class Recorder:
 
     def _begin(self, meta: EpisodeMeta, duration_s: float | None, now: float) -> None:
         writer = self.store.begin_episode(meta)
+        with self._mocap_lock:
+            restarts = self._mocap_restarts
         with self._lock:
-            self._episode = _Episode(writer, duration_s, now)
+            self._episode = _Episode(writer, duration_s, now, mocap_restarts0=restarts)
             self._start_req = None
             self._tick_lateness = []
             self._pending.clear()  # frames read before the start belong to no episode
@@ -804,30 +838,17 @@ class Recorder:
             row[SHEAR_KEY] = np.asarray(frame.shear, dtype=np.float32)
         if frame.true_pose is not None:
             row[TRUE_POSE6D_KEY] = np.asarray(frame.true_pose, dtype=np.float32)
-        keys = frozenset(row)
         if ep.keys is None:
-            ep.keys = keys
-        elif keys != ep.keys:
-            # A stream that comes and goes (markers lost for a frame): keep the episode's columns.
-            if SHEAR_KEY in ep.keys and SHEAR_KEY not in row:
-                row[SHEAR_KEY] = np.full_like(self._zero_shear(ep), np.nan)
-            row = {k: v for k, v in row.items() if k in ep.keys}
-            if frozenset(row) != ep.keys:
-                log.warning("frame %s lacks %s: skipped", frame.index, sorted(ep.keys - frozenset(row)))
-                ep.dropped += 1
-                return
+            ep.keys = frozenset(row)
+        elif SHEAR_KEY in ep.keys and SHEAR_KEY not in row:
+            # Marker tracking lost for a frame: keep the episode's columns (the store needs one key set).
+            row[SHEAR_KEY] = np.full((*MARKER_GRID, 2), np.nan, np.float32)
         ep.disk.append(row)
         ep.frames += 1
         ep.valid += int(valid)
         t = float(frame.timestamp)
         ep.first_t = t if ep.first_t is None else ep.first_t
         ep.last_t = t
-
-    @staticmethod
-    def _zero_shear(ep: _Episode) -> np.ndarray:
-        from unit_collect.conventions import MARKER_GRID
-
-        return np.zeros((*MARKER_GRID, 2), dtype=np.float32)
 
     def _drain_raw(self) -> None:
         """Write the queued mocap frames to the raw stream (only during an episode)."""
@@ -893,7 +914,7 @@ class Recorder:
             "late_ticks": ep.late,
             "pose_valid_fraction": (ep.valid / ep.frames) if ep.frames and self.mocap is not None else None,
             "clock_jumps": self._clock_jumps,
-            "mocap_restarts": self._mocap_restarts,
+            "mocap_restarts": ep.mocap_restarts,
         }
         ep.writer.meta = meta.model_copy(
             update={"tags": tags, "notes": notes, "extra": {**meta.extra, "recording": stats}}
@@ -955,7 +976,7 @@ def open_rig(
     if sim_sensor or sim_mocap:
         from hardware.sim import OBJECT_NAMES, Scenario, UnknownObject
 
-        sim_object = arg or object_name
+        sim_object = (arg if sim_sensor else "") or object_name
         if sim_object not in OBJECT_NAMES:
             raise UnknownObject(
                 f"the simulator has no object {sim_object!r} (known: {', '.join(OBJECT_NAMES)}); "

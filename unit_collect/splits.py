@@ -116,7 +116,7 @@ class SplitConfig(BaseModel):
     mode: SplitMode = Field("unit", description="unit: diffusion_policy-identical; stable: hash of uuid.")
     val_ratio: float = Field(0.1, description="Fraction of episodes (or groups) for validation; 0 = none.")
     test_ratio: float = Field(0.0, description="Fraction of episodes (or groups) for test; 0 = none.")
-    seed: int = Field(DEFAULT_SPLIT_SEED, description="Random seed (UniT: 42).")
+    seed: int = Field(DEFAULT_SPLIT_SEED, ge=0, description="Random seed, >= 0 as numpy needs (UniT: 42).")
     group_by: str | None = Field(
         None, description="Episode metadata field whose groups stay on one side (object, session, ...)."
     )
@@ -473,8 +473,8 @@ def near_duplicates(
     """Pairs ``(i, j)`` of signatures whose relative distance is at most ``threshold``.
 
     The distance is ``|a - b| / sqrt((|a|^2 + |b|^2) / 2)``: 0 for identical frames, about 1.41 for
-    unrelated ones, 2 for opposite ones; it does not depend on brightness scale. Computed with blocked
-    matrix products. Returns ``(i (K,), j (K,), distance (K,) float32)``.
+    unrelated ones, 2 for opposite ones; scaling both by one factor leaves it unchanged. Computed with
+    blocked matrix products. Returns ``(i (K,), j (K,), distance (K,) float32)``.
     """
     a = np.asarray(sig_a, dtype=np.float32)
     b = np.asarray(sig_b, dtype=np.float32)
@@ -556,8 +556,9 @@ def audit_leakage(
     every side (at least one per episode). Each becomes a 24x32 grayscale thumbnail minus the median
     thumbnail (``subtract_background``); frames whose signature has a std below ``min_contrast`` grey
     levels (no contact) are left out; pairs on different sides within :func:`near_duplicates`'s
-    relative distance ``threshold`` are reported (0.25 catches re-recorded presses and ~2 px shifts,
-    unrelated contacts are near 1.4). A 20-minute dataset (12,000 frames) takes about a second.
+    relative distance ``threshold`` are reported (0.25 catches re-recorded presses and contacts a few
+    pixels apart; unrelated contacts are near 1.4). Cost grows with ``max_frames``, not with the
+    dataset: 2,000 frames take a few seconds on one busy core, mostly reading and decoding them.
     """
     t0 = time.perf_counter()
     key = key or _default_image_key(store)

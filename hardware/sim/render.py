@@ -15,7 +15,10 @@ uint8 BGR frames and their ``(N, 7, 9, 2)`` marker shear:
 The taxim stage dominates (about 50-90 ms per 240x320 frame on one core); ``render`` batches frames
 (fixed batch size, so jax compiles once) and keeps rendered images in an on-disk cache keyed by a hash
 of everything that determines them, so a replayed scenario or a re-made test dataset costs no taxim
-time. jax's compiled programs are cached on disk too (first start 5 s, later starts about 1.5 s).
+time. jax's compiled programs are cached on disk too (first start 5-10 s, later starts about 1.5 s).
+Rendering is deterministic for the same batch; the same height map at another position in a batch can
+differ by a few grey levels at some pixels (float rounding in XLA's batched FFT convolutions), so the
+dataset writer always batches an episode the same way and its datasets are reproducible bit for bit.
 """
 
 from __future__ import annotations
@@ -139,12 +142,37 @@ def marker_shear_px(
     return (disp * weight[..., None] / px_out).astype(np.float32)
 
 
+def prune_cache(folder: Path, max_mb: float) -> int:
+    """Delete the least recently written files under ``folder`` until it holds at most ``max_mb``; count."""
+    if not folder.is_dir():
+        return 0
+    files = []
+    for path in folder.rglob("*.png"):
+        try:
+            st = path.stat()
+        except OSError:  # removed by another process meanwhile
+            continue
+        files.append((st.st_mtime, st.st_size, path))
+    total = sum(size for _, size, _ in files)
+    removed = 0
+    for _, size, path in sorted(files):
+        if total <= max_mb * 1e6:
+            break
+        path.unlink(missing_ok=True)
+        total -= size
+        removed += 1
+    if removed:
+        log.info("sim frame cache %s: removed %d old frames (limit %.0f MB)", folder, removed, max_mb)
+    return removed
+
+
 class SimRenderer:
     """Renders contacts of library objects through taxim, with markers, batching and a disk cache.
 
     ``render_size`` is the resolution taxim works at (``(240, 320)`` default; ``(480, 640)`` is the
     calibration's own and about 2-4x slower); output frames are always 240x320. Rendered frames are
-    cached under ``cache_dir / "sim_frames"`` (default :func:`default_cache_dir`).
+    cached under ``cache_dir / "sim_frames"`` (default :func:`default_cache_dir`), oldest dropped
+    beyond ``max_cache_mb``.
     """
 
     def __init__(
@@ -156,6 +184,7 @@ class SimRenderer:
         batch_size: int = 4,
         cache_dir: str | Path | None = None,
         disk_cache: bool = True,
+        max_cache_mb: float = 2000.0,
     ) -> None:
         self.render_size = render_size
         self.with_shadow = with_shadow
@@ -164,6 +193,8 @@ class SimRenderer:
         self.cache_root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self.disk_cache = disk_cache
         self._frame_dir = self.cache_root / "sim_frames"
+        if disk_cache:
+            prune_cache(self._frame_dir, max_cache_mb)  # about 100 kB per frame: 2 GB is ~20k frames
         self._background: np.ndarray | None = None
         self._lock = threading.Lock()  # one taxim call at a time (jax is thread-safe; CPU is the limit)
         self.stats = {"taxim_frames": 0, "cache_hits": 0, "background_frames": 0}

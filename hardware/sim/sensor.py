@@ -163,13 +163,19 @@ class SimSensor(TactileSensor):
     # --- device -----------------------------------------------------------------------------------
     def _open(self) -> None:
         self.renderer.warm_up()  # taxim start-up and jit happen here, not while frames are due
-        # First frame: a render batch from now, on the scenario's grid (so frames repeat across runs).
-        first_due = time.time() + 0.3
-        k0 = math.ceil((first_due - self.scenario.config.start_time) / self.period_s)
+        # The first frames lie on the scenario's grid (so frames repeat across runs), far enough ahead
+        # that the first batch, rendered here, is ready before they are due.
+        t0 = time.perf_counter()
+        in_contact = self.scenario.relative_pose(np.mean(self.scenario.contact_window(0)))
+        self.renderer.render(self.scenario.object, in_contact[None])
+        batch_s = max(0.3, (time.perf_counter() - t0) * self.config.batch_size)
+        k0 = math.ceil((time.time() + batch_s + 0.1 - self.scenario.config.start_time) / self.period_s)
+        ks = np.arange(k0, k0 + self.config.batch_size)
+        first = self._render_batch(ks)
         with self._ready:
-            self._frames.clear()
+            self._frames = first
             self._next_k = k0
-            self._render_k = k0
+            self._render_k = int(ks[-1]) + 1
             self._render_error = None
         self._render_stop.clear()
         self._render_thread = threading.Thread(target=self._render_loop, name="sim-render", daemon=True)
@@ -198,9 +204,7 @@ class SimSensor(TactileSensor):
                     continue
             ks = np.arange(start, start + batch)
             try:
-                images, shear, poses = render_at(
-                    self.scenario, np.array([self.frame_time(int(k)) for k in ks]), self.renderer
-                )
+                rendered = self._render_batch(ks)
             except Exception as exc:  # reported to the reader via _grab
                 log.exception("sim render failed")
                 with self._ready:
@@ -208,18 +212,22 @@ class SimSensor(TactileSensor):
                     self._ready.notify_all()
                 return
             with self._ready:
-                for i, k in enumerate(ks):
-                    self._frames[int(k)] = TactileFrame(
-                        images[i],
-                        self.frame_time(int(k)),
-                        int(k),
-                        shear[i] if self.config.markers else None,
-                        poses[i],
-                    )
+                self._frames.update(rendered)
                 self._render_k = int(ks[-1]) + 1
                 for old in [k for k in self._frames if k < self._next_k]:
                     del self._frames[old]
                 self._ready.notify_all()
+
+    def _render_batch(self, ks: np.ndarray) -> dict[int, TactileFrame]:
+        """Frames ``ks`` of the schedule, rendered now."""
+        times = np.array([self.frame_time(int(k)) for k in ks])
+        images, shear, poses = render_at(self.scenario, times, self.renderer)
+        return {
+            int(k): TactileFrame(
+                images[i], times[i], int(k), shear[i] if self.config.markers else None, poses[i]
+            )
+            for i, k in enumerate(ks)
+        }
 
     def _grab(self) -> TactileFrame:
         deadline = time.monotonic() + 5.0

@@ -4,7 +4,6 @@ module, and Debian's Chromium driven by Playwright (headless, fresh profile, no 
 from __future__ import annotations
 
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
@@ -22,7 +21,6 @@ CHROMIUM_ARGS = [
 ]
 # Small renders keep the simulated Mini at 10 Hz on a busy machine (frames are still 240x320).
 SERVER_ARGS = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80"]
-SCREENSHOTS = Path(__file__).resolve().parents[2] / "docs" / "img"
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +37,10 @@ def browser(tmp_path_factory: pytest.TempPathFactory) -> Iterator[object]:
     profile = tmp_path_factory.mktemp("chromium-profile")
     with sync_playwright() as pw:
         context = pw.chromium.launch_persistent_context(
-            str(profile), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS,
+            str(profile),
+            executable_path=CHROMIUM,
+            headless=True,
+            args=CHROMIUM_ARGS,
             viewport={"width": 1400, "height": 1000},
         )
         yield context

@@ -1,4 +1,4 @@
-"""Fakes of the tactile-sensor tests (hardware that is not attached): a fake sysfs tree, fake V4L2 captures, real JPEG frames.
+"""Fakes of the tactile-sensor tests: a fake sysfs tree, a fake V4L2 capture, fake v4l2-ctl, real JPEGs.
 
 Only the hardware that is not attached is faked (the /sys and /dev trees of GelSight Minis, the OpenCV
 capture object); frames are real 3280x2464 MJPG bytes, decoded by the real frame path.
@@ -10,6 +10,7 @@ import functools
 import os
 import threading
 from pathlib import Path
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -73,7 +74,7 @@ class FakeCapture:
         self.opened = True
         self.released = False
 
-    def isOpened(self) -> bool:  # noqa: N802 (OpenCV's name)
+    def isOpened(self) -> bool:  # OpenCV's method name
         return self.opened
 
     def set(self, prop: int, value: float) -> bool:
@@ -103,7 +104,7 @@ class FakeCapture:
 class FakeControls:
     """Stands in for v4l2-ctl: remembers what was set, reads it back (optionally ignoring a control)."""
 
-    applied: list[dict] = []
+    applied: ClassVar[list[dict]] = []
 
     def __init__(self, device: str, ignore: tuple[str, ...] = ()) -> None:
         self.device = device

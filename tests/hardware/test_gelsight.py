@@ -8,6 +8,7 @@ import time
 import cv2
 import numpy as np
 import pytest
+from hardware_fakes import FakeCapture, FakeControls, FakeSysfs, mini_jpeg
 
 from hardware.errors import DeviceDisconnected, DeviceNotFound, ReadTimeout
 from hardware.gelsight import (
@@ -22,7 +23,6 @@ from hardware.gelsight import (
     select_camera,
 )
 from hardware.sensor import find_sensors, open_sensor
-from hardware_fakes import FakeCapture, FakeControls, FakeSysfs, mini_jpeg
 
 
 def _rig(fake_sysfs: FakeSysfs) -> FakeSysfs:
@@ -56,7 +56,9 @@ def _mini(fake_sysfs: FakeSysfs, capture: FakeCapture, serial: str = "2BKR-PJ8R"
 
 def test_finds_video_nodes_not_metadata_and_picks_by_serial(fake_sysfs: FakeSysfs) -> None:
     _rig(fake_sysfs)
-    cams = find_gelsight_cameras(sysfs_root=fake_sysfs.sysfs, by_id_root=fake_sysfs.by_id, dev_root=fake_sysfs.dev)
+    cams = find_gelsight_cameras(
+        sysfs_root=fake_sysfs.sysfs, by_id_root=fake_sysfs.by_id, dev_root=fake_sysfs.dev
+    )
     assert [c.number for c in cams] == [0, 2, 4]  # index-1 (metadata) nodes are left out
     assert [c.is_gelsight for c in cams] == [False, True, True]
     assert cams[1].serial == "R0B 2G3K-V8RN" and cams[1].by_id.endswith("index0")
@@ -189,10 +191,10 @@ def test_frozen_stream_is_detected(fake_sysfs: FakeSysfs, caplog) -> None:
     cap = FakeCapture([mini_jpeg(0), mini_jpeg(1)])
     cap.frozen = True  # the driver keeps handing out the same buffer
     mini = _mini(fake_sysfs, cap, frozen_after_s=0.3, reconnect_attempts=1)
-    with caplog.at_level(logging.WARNING), mini:
-        with pytest.raises(DeviceDisconnected, match="failed 2 times in 30 s.*FrozenStream"):
-            for _ in range(100):
-                mini.read(timeout_ms=3000)
+    frozen = pytest.raises(DeviceDisconnected, match=r"failed 2 times in 30 s.*FrozenStream")
+    with caplog.at_level(logging.WARNING), mini, frozen:
+        for _ in range(100):
+            mini.read(timeout_ms=3000)
     assert "the stream is frozen" in caplog.text
 
 
@@ -210,8 +212,9 @@ def test_open_sensor_gelsight_spec_and_read_timeout(fake_sysfs: FakeSysfs) -> No
     _rig(fake_sysfs)
     sensor = open_sensor("gelsight:2G3K-V8RN", sysfs_root=fake_sysfs.sysfs, by_id_root=fake_sysfs.by_id)
     assert isinstance(sensor, GelSightMini) and sensor.serial == "2G3K-V8RN"
-    cap = FakeCapture([mini_jpeg(0), mini_jpeg(1)], fps=2.0)  # slower than the read below waits
+    cap = FakeCapture([mini_jpeg(0), mini_jpeg(1)])
     with _mini(fake_sysfs, cap) as mini:
         mini.read(timeout_ms=5000)
+        cap.period = 0.5  # the camera slows to 2 fps: slower than the read below waits
         with pytest.raises(ReadTimeout, match="no new frame within 50 ms"):
             mini.read(timeout_ms=50)

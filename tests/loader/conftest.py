@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -11,11 +12,11 @@ from loader_helpers import FRAMES, N_EPISODES
 from unit_collect.store import EpisodeMeta, EpisodeStore
 
 
-@pytest.fixture
-def store_path(tmp_path: Path) -> Path:
+@pytest.fixture(scope="session")
+def _pristine_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """8 episodes x 8 frames. Frame ``g`` (global index) is a constant 60x80 ``cam_wrist`` image with channels
     ``(g, 255 - g, 7)``; ``6Dpose[:, 0] == g``; ``label == g``; ``pose_valid`` is all True."""
-    path = tmp_path / "ds"
+    path = tmp_path_factory.mktemp("loader") / "ds"
     with EpisodeStore.create(path, durable=False) as store:
         for e in range(N_EPISODES):
             g = np.arange(e * FRAMES, (e + 1) * FRAMES)
@@ -34,3 +35,9 @@ def store_path(tmp_path: Path) -> Path:
             }
             store.add_episode(arrays, EpisodeMeta(object=f"obj{e % 4}"))
     return path
+
+
+@pytest.fixture
+def store_path(_pristine_store: Path, tmp_path: Path) -> Path:
+    """A fresh copy of the store above (tests may trim, delete and split it)."""
+    return Path(shutil.copytree(_pristine_store, tmp_path / "ds"))

@@ -15,14 +15,14 @@ def _order(loader) -> list[list[int]]:
 
 def test_same_seed_same_batches_for_any_number_of_workers(store_path: Path) -> None:
     ds = TactileDataset(store_path, side="all", keys=["label", "cam_wrist"])
-    in_process = _order(make_dataloader(ds, batch_size=8, num_workers=0, seed=3))
     with_workers = _order(make_dataloader(ds, batch_size=8, num_workers=2, seed=3))
+    assert ds._store is None  # only the workers opened the store, each its own handle
+    in_process = _order(make_dataloader(ds, batch_size=8, num_workers=0, seed=3))
     assert in_process == with_workers
     assert sorted(x for batch in in_process for x in batch) == list(range(len(ds)))
     assert _order(make_dataloader(ds, batch_size=8, num_workers=0, seed=4)) != in_process
     batch = next(iter(make_dataloader(ds, batch_size=4, num_workers=0, shuffle=False)))
     assert batch["cam_wrist"].shape == (4, 3, 128, 160) and batch["label"].tolist() == [0, 1, 2, 3]
-    assert ds._store is None or ds._pid is not None  # worker handles never leak into the parent
 
 
 def test_worker_seeds_are_reproducible(store_path: Path) -> None:

@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from unit_collect import geometry as g
@@ -15,8 +16,8 @@ from unit_collect.conventions import POSE6D_KEY, POSE_VALID_KEY, TIMESTAMP_KEY, 
 from unit_collect.store import EpisodeStore
 
 CLI = str(Path(sys.executable).with_name("unit-collect"))
-# taxim at half resolution keeps the simulated Mini at 10 Hz on a shared 2-core machine.
-SIM = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "120x160"]
+# taxim at quarter resolution keeps the simulated Mini at 10 Hz on a shared 2-core machine.
+SIM = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80"]
 
 
 def test_record_writes_aligned_episode_and_raw_mocap(tmp_path: Path) -> None:
@@ -52,21 +53,28 @@ def test_record_writes_aligned_episode_and_raw_mocap(tmp_path: Path) -> None:
 
 
 def test_sigint_ends_the_episode_cleanly(tmp_path: Path) -> None:
+    """A replayed image folder (the real frame path, no taxim start-up) with the simulated Motive."""
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(10):
+        cv2.imwrite(str(frames / f"{i:03d}.png"), rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
     dataset = tmp_path / "plug"
-    cmd = [CLI, "record", str(dataset), "--object", "usb_plug", "--duration", "60", "--health-every", "0.3", *SIM]
+    cmd = [CLI, "record", str(dataset), "--object", "usb_plug", "--duration", "60", "--health-every", "0.3"]
+    cmd += ["--sensor", f"video:{frames}", "--mocap", "sim"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines = []
     try:
         assert proc.stdout is not None
-        lines = []
-        deadline = time.monotonic() + 90
+        deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             line = proc.stdout.readline()
             lines.append(line)
-            if "frames" in line and line.startswith("recording |") and " 0 frames" not in line:
+            if line.startswith("recording |") and " 0 frames" not in line:
                 break
             if not line and proc.poll() is not None:
                 break
-        time.sleep(0.8)
+        time.sleep(0.5)
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=30)
     finally:
@@ -75,7 +83,9 @@ def test_sigint_ends_the_episode_cleanly(tmp_path: Path) -> None:
     out = "".join(lines) + out
     assert "interrupted (SIGINT)" in out and "episode 0 committed" in out
     store = EpisodeStore.open(dataset)
-    assert store.n_episodes == 1
+    assert store.n_episodes == 1 and store.verify().ok
     meta = store.episode_meta(0)
     assert meta.n_frames is not None and 5 <= meta.n_frames < 100
-    assert store.verify().ok
+    assert TRUE_POSE6D_KEY not in store.keys  # real-sensor path: no simulator truth
+    assert store.episode(0)[POSE_VALID_KEY].mean() > 0.9  # the simulated Motive streamed throughout
+    assert len(store.raw("mocap", 0)[TIMESTAMP_KEY]) > 60

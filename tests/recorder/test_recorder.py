@@ -15,6 +15,7 @@ from unit_collect import geometry as g
 from unit_collect.conventions import POSE6D_KEY, POSE_VALID_KEY, TIMESTAMP_KEY, TRUE_POSE6D_KEY
 from unit_collect.recorder import (
     TAG_CLOCK_JUMP,
+    TAG_MOCAP_RESTARTED,
     TAG_MOCAP_SILENT,
     TAG_SENSOR_DISCONNECTED,
     LiveFrame,
@@ -108,7 +109,7 @@ def test_sensor_unplugged_mid_episode_ends_it_cleanly(store: EpisodeStore, scena
     assert status.state == "idle" and status.sensor_error and "check the cable" in status.sensor_error
     meta = store.episode_meta(0)
     assert meta.tags == ["session-a", TAG_SENSOR_DISCONNECTED]
-    assert "gave up after 1 reconnect" in meta.notes
+    assert "check the cable" in meta.notes  # the driver's message, kept with the episode
     assert meta.n_frames == result.frames >= 5
     assert len(store.episode(0)) == meta.n_frames  # every frame written before the fault is there
 
@@ -132,7 +133,7 @@ def test_mocap_silent_then_restarted(store: EpisodeStore, scenario) -> None:
     t = ep[TIMESTAMP_KEY] - ep[TIMESTAMP_KEY][0]
     assert valid[t < 0.6].all() and valid[t > 2.2].all()
     assert not valid[(t > 1.0) & (t < 1.5)].any()
-    assert TAG_MOCAP_SILENT in meta.tags
+    assert TAG_MOCAP_SILENT in meta.tags and TAG_MOCAP_RESTARTED in meta.tags
     assert meta.extra["recording"]["mocap_restarts"] == 1
 
 

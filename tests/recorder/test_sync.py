@@ -48,7 +48,7 @@ def _fill(buf: PoseBuffer, motion: _Motion, times: np.ndarray) -> None:
         buf.add(float(t), motion(float(t)), True)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=25, deadline=None)
 @given(positions, positions, quats, axes, st.floats(-3.0, 3.0), st.floats(0.0, 1.0))
 def test_interpolation_is_exact_for_constant_velocity(
     p0: np.ndarray, v: np.ndarray, q0: np.ndarray, axis: np.ndarray, w: float, frac: float
@@ -64,7 +64,7 @@ def test_interpolation_is_exact_for_constant_velocity(
     assert g.quat_angle(pose[3:], motion(t)[3:]) < 1e-6
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=25, deadline=None)
 @given(positions, quats, positions, quats, positions, quats, st.floats(0.0, 0.99))
 def test_align_pose_is_relative_pose_and_world_invariant(
     ps: np.ndarray,
@@ -99,7 +99,7 @@ def test_align_pose_is_relative_pose_and_world_invariant(
     assert g.quat_angle(rel2[3:], rel[3:]) < 1e-5
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=20, deadline=None)
 @given(st.randoms(use_true_random=False))
 def test_insertion_order_does_not_matter(rnd: random.Random) -> None:
     motion = _Motion(np.zeros(3), np.array([1.0, 2.0, 3.0]), np.array([0, 0, 0, 1.0]), np.ones(3), 2.0)

@@ -18,7 +18,8 @@ from unit_collect.service.settings import ServiceSettings
 _DATA = tempfile.TemporaryDirectory(prefix="unit-collect-fuzz-")
 make_dataset(Path(_DATA.name) / "datasets" / "ds", ["ball", "nut", "ball"])
 _APP = create_app(ServiceSettings(data_dir=Path(_DATA.name), sensor="none", mocap="none", viewer=False))
-schema = schemathesis.openapi.from_asgi("/openapi.json", _APP)
+# The MJPEG stream never ends by design; it is measured by the benchmark instead.
+schema = schemathesis.openapi.from_asgi("/openapi.json", _APP).exclude(path="/api/live.mjpeg")
 
 
 @schema.parametrize()

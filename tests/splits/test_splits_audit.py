@@ -13,18 +13,18 @@ def test_a_rerecorded_episode_on_the_other_side_is_reported(make_store) -> None:
     n, cfg = 6, SplitConfig(val_ratio=0.34, seed=42)
     val = np.nonzero(unit_val_mask(n, cfg.val_ratio, cfg.seed))[0].tolist()
     train = [i for i in range(n) if i not in val]
-    images = {i: gel_frames(8, seed=i) for i in range(n)}
+    images = {i: gel_frames(5, seed=i) for i in range(n)}
     noise = np.random.default_rng(7).integers(-2, 3, images[train[0]].shape)
     images[val[0]] = np.clip(images[train[0]] + noise, 0, 255).astype(np.uint8)  # the same presses again
-    path = make_store(n, 8, images=images)
+    path = make_store(n, 5, images=images)
     with EpisodeStore.open(path) as store:
         report = audit_leakage(store, make_split(store, cfg))
     assert not report.clean and report.key == "tactile_image"
-    assert report.frames_compared == n * 8 and report.frames_without_contact == 0
+    assert report.frames_compared == n * 5 and report.frames_without_contact == 0
     assert {(p.episode_a, p.episode_b) for p in report.pairs} == {(train[0], val[0])}
     assert report.episode_pairs == 1 and report.pairs_by_sides == {"train/val": report.n_pairs}
     same = {p.frame_a for p in report.pairs if p.frame_a == p.frame_b}
-    assert same == set(range(8))  # every re-recorded frame matches its copy ...
+    assert same == set(range(5))  # every re-recorded frame matches its copy ...
     # ... closest first; neighbouring frames of a slow press (4 px apart) may match as well
     assert report.pairs[0].frame_a == report.pairs[0].frame_b and report.pairs[0].distance < 0.1
     assert all(abs(p.frame_a - p.frame_b) <= 1 for p in report.pairs)

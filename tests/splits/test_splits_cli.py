@@ -34,6 +34,7 @@ def test_json_indices_are_saved_and_match_the_unit_protocol(make_store) -> None:
     with EpisodeStore.open(path) as store:
         assert load_split(store).digest == out["digest"]
     shown = json.loads(_run(path, "--show", "--json").stdout)
+    assert shown["saved"] is True and shown["digest"] == out["digest"]
     assert {k: shown[k] for k in ("train", "val", "test")} == {k: out[k] for k in ("train", "val", "test")}
 
 
@@ -78,11 +79,13 @@ def test_bad_options_are_clear_errors(make_store, args: list[str], message: str)
     assert message in result.stderr and "Traceback" not in result.output
 
 
-def test_show_without_a_saved_split_and_a_missing_store(make_store, tmp_path) -> None:
+def test_show_without_a_saved_split_a_missing_store_and_an_empty_one(make_store, tmp_path) -> None:
     result = _run(make_store(3), "--show")
     assert result.exit_code == 2 and "has no saved split" in result.stderr
     result = _run(tmp_path / "nothing")
     assert result.exit_code == 2 and "does not exist" in result.stderr
+    result = _run(make_store(0))
+    assert result.exit_code == 2 and "no episode to split" in result.stderr
 
 
 def test_a_second_writer_gets_a_clear_error_in_a_real_subprocess(make_store) -> None:

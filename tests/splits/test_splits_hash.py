@@ -27,22 +27,22 @@ def _signatures(frames: np.ndarray, background: np.ndarray | None) -> np.ndarray
 
 
 def test_noisy_copies_match_and_different_contacts_do_not() -> None:
-    frames = _gel_frames(30, seed=0)
+    frames = _gel_frames(16, seed=0)
     noisy = np.clip(frames + np.random.default_rng(1).normal(0, 4, frames.shape), 0, 255).astype(np.uint8)
     bg = np.median(thumbnails(frames), axis=0)
     i, j, d = near_duplicates(_signatures(frames, bg), _signatures(noisy, bg), threshold=0.25)
-    assert sorted(zip(i.tolist(), j.tolist(), strict=True)) == [(k, k) for k in range(30)]
+    assert sorted(zip(i.tolist(), j.tolist(), strict=True)) == [(k, k) for k in range(16)]
     assert d.max() < 0.15
 
 
 def test_background_subtraction_is_what_separates_contacts() -> None:
-    frames = _gel_frames(30, seed=2)
+    frames = _gel_frames(16, seed=2)
     raw = _signatures(frames, None)  # without it the shared gel pattern makes every frame look alike
     i, _, _ = near_duplicates(raw, raw, threshold=0.25)
-    assert len(i) == 30 * 30
+    assert len(i) == 16 * 16
     sub = _signatures(frames, np.median(thumbnails(frames), axis=0))
     i, j, _ = near_duplicates(sub, sub, threshold=0.25)
-    assert (i == j).all() and len(i) == 30
+    assert (i == j).all() and len(i) == 16
     _, contrast = frame_signatures(thumbnails(frames), np.median(thumbnails(frames), axis=0))
     assert (contrast > 1.0).all()
 

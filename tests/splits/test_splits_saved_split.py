@@ -29,6 +29,7 @@ def _split() -> SavedSplit:
         ({"val_ratio": 0.6, "test_ratio": 0.4}, "must be below 1"),
         ({"mode": "random"}, "mode"),
         ({"max_train_episodes": 0}, "max_train_episodes"),
+        ({"seed": -1}, "seed"),
     ],
 )
 def test_bad_config_is_refused_with_a_clear_message(kwargs: dict, match: str) -> None:

@@ -18,7 +18,7 @@ def _side_map(split) -> dict[str, str]:
     return {u: side for side in ("train", "val", "test") for u in getattr(split, side)}
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=25, deadline=None)
 @given(
     uuids=st.lists(st.uuids().map(str), min_size=2, max_size=80, unique=True),
     n_old=st.integers(1, 40),

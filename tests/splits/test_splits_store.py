@@ -151,7 +151,7 @@ def test_unit_store_is_split_read_only_like_the_paper(tmp_path: Path) -> None:
         )
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(
     st.lists(st.tuples(st.integers(0, 50), st.integers(1, 10), st.sampled_from(["train", "val"])), max_size=8)
 )

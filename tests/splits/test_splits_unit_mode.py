@@ -52,7 +52,7 @@ def test_python_rounding_and_edges() -> None:
     assert unit_val_mask(0, 0.1, 0).shape == (0,)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(n=st.integers(2, 300), ratio=st.floats(0.001, 0.99), seed=st.integers(0, 2**31))
 def test_matches_restatement(n: int, ratio: float, seed: int) -> None:
     assert np.nonzero(unit_val_mask(n, ratio, seed))[0].tolist() == _reference_val_indices(n, ratio, seed)

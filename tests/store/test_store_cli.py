@@ -91,11 +91,35 @@ def test_help_on_every_command() -> None:
 
 def test_bench_store_runs_small(tmp_path: Path) -> None:
     result = runner.invoke(
-        app, ["bench", "store", "--frames", "12", "--reads", "12", "--json", "--workdir", str(tmp_path)]
+        app,
+        [
+            "bench",
+            "store",
+            "--frames",
+            "12",
+            "--reads",
+            "12",
+            "--codecs",
+            "--json",
+            "--workdir",
+            str(tmp_path),
+        ],
     )
     assert result.exit_code == 0, result.output
     figures = json.loads(result.output)
-    assert figures["write_fps"] > 0 and figures["read_per_s"] > 0 and figures["baseline_read_per_s"] > 0
-    assert 0 < figures["bytes_per_frame"] < figures["raw_bytes_per_frame"]
+    for rate in ("write", "read", "read_zarr_indexing", "baseline_read"):
+        assert figures[rate]["per_s"] > 0 and figures[rate]["per_cpu_s"] > 0
+    assert (
+        0
+        < figures["bytes_per_frame"]
+        < figures["lz4_bytes_per_frame"]
+        <= figures["raw_bytes_per_frame"] + 100
+    )
     assert figures["jpeg_bytes_per_frame"] < figures["bytes_per_frame"]
+    codecs = {c["codec"]: c for c in figures["codecs"]}
+    assert len(codecs) == 8 and all(c["encode_per_s"] > 0 and c["ratio"] > 0.9 for c in codecs.values())
+    assert (
+        codecs["jpeg q95 (lossy)"]["ratio"]
+        > 5 * codecs["blosc zstd-1 shuffle 256k blocks (default)"]["ratio"]
+    )
     assert list(tmp_path.iterdir()) == []  # cleaned up

@@ -10,7 +10,7 @@ import zarr
 from store_helpers import check_episode, episode_arrays
 
 from unit_collect import conventions as cv
-from unit_collect.store import EpisodeMeta, EpisodeStore, IncompatibleStoreError
+from unit_collect.store import EpisodeMeta, EpisodeStore, IncompatibleStoreError, NotAStoreError
 
 
 def test_discard_last_removes_data_and_record(filled) -> None:
@@ -130,3 +130,18 @@ def test_first_episode_defines_keys_even_after_a_dropped_write(dataset: Path) ->
     # The aborted episode left an empty array behind; a different key set is still allowed.
     store.add_episode({"cam_b": np.ones((3, 2), np.int16)}, EpisodeMeta(object="x"))
     assert store.keys == ["cam_b"] and store.verify().ok
+
+
+def test_compact_interrupted_between_renames_is_undone(filled, dataset: Path) -> None:
+    store = filled(3, 2)
+    store.delete(0)
+    store.close()
+    zdir = dataset / "replay_buffer.zarr"
+    # The state a crash leaves after compact() moved the store aside but before the new copy moved in.
+    zdir.rename(dataset / "replay_buffer.zarr.old")
+    (dataset / "replay_buffer.zarr.compacting").mkdir()
+    with pytest.raises(NotAStoreError, match="mode='a' to restore"):
+        EpisodeStore.open(dataset)
+    with EpisodeStore.open(dataset, mode="a") as restored:
+        assert restored.n_episodes == 2 and restored.verify().ok
+    assert sorted(p.name for p in dataset.iterdir() if "zarr" in p.name) == ["replay_buffer.zarr"]

@@ -1,65 +1,18 @@
-"""Fixtures of the training tests: small real episode stores whose images encode the object pose."""
+"""Fixtures of the training tests (stores from :mod:`training_helpers`, one thread per test process)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
-import numpy as np
 import pytest
 import torch
-
-from unit_collect import conventions as cv
-from unit_collect.store import EpisodeMeta, EpisodeStore
-
-MM_PER_PX = 0.0625  # GelSight Mini at 320x240
-
-
-def pose_frame(yaw: float, x_m: float, y_m: float, shape: str) -> np.ndarray:
-    """A 240x320 BGR tactile-like frame: a bright bar (or disc) rotated by ``yaw``, shifted by (x, y)."""
-    img = np.full(cv.TACTILE_SHAPE, (90, 110, 100), dtype=np.uint8)
-    cx = int(round(160 + x_m * 1000 / MM_PER_PX))
-    cy = int(round(120 + y_m * 1000 / MM_PER_PX))
-    if shape == "bar":
-        cv2.ellipse(img, (cx, cy), (90, 14), float(np.degrees(yaw)), 0, 360, (200, 230, 160), -1)
-    else:
-        cv2.circle(img, (cx, cy), 40, (160, 200, 230), -1)
-    return cv2.GaussianBlur(img, (0, 0), 2)
-
-
-def write_pose_store(
-    path: Path, *, episodes: int = 6, frames: int = 16, objects: tuple[str, ...] = ("bar",), seed: int = 0
-) -> Path:
-    """A store of ``episodes`` x ``frames`` frames with 3Dpose/6Dpose (yaw about z, xyzw, metres).
-
-    The yaw of each frame is drawn in (-75, 75) degrees (the bar is symmetric under 180 degrees); the
-    images follow the pose, so a head can learn it. Episode ``i`` shows ``objects[i % len(objects)]``.
-    """
-    rng = np.random.default_rng(seed)
-    store = EpisodeStore.create(path)
-    try:
-        for e in range(episodes):
-            obj = objects[e % len(objects)]
-            yaw = rng.uniform(-np.radians(75), np.radians(75), frames)
-            xy = rng.uniform(-0.003, 0.003, (frames, 2))
-            quat = np.stack([np.zeros(frames), np.zeros(frames), np.sin(yaw / 2), np.cos(yaw / 2)], 1)
-            pose6 = np.concatenate([xy, np.zeros((frames, 1)), quat], 1).astype(np.float32)
-            images = np.stack([pose_frame(a, x, y, obj) for a, (x, y) in zip(yaw, xy, strict=True)])
-            arrays = {
-                cv.TACTILE_KEY: images,
-                cv.POSE6D_KEY: pose6,
-                cv.POSE3D_KEY: quat.astype(np.float32),
-                cv.TIMESTAMP_KEY: 1.7e9 + e * 100 + np.arange(frames) / cv.DEFAULT_RATE_HZ,
-            }
-            store.add_episode(arrays, EpisodeMeta(object=obj, sensor_serial="sim"))
-    finally:
-        store.close()
-    return path
+from training_helpers import write_pose_store
 
 
 @pytest.fixture(autouse=True)
 def _few_threads() -> None:
-    torch.set_num_threads(2)
+    # One thread: on a loaded 2-core machine two intra-op threads make these tiny models ~5x slower.
+    torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
@@ -72,3 +25,17 @@ def pose_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def mixed_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """6 episodes alternating two objects (bar, disc), for classification and other-object grids."""
     return write_pose_store(tmp_path_factory.mktemp("data") / "mixed", episodes=6, frames=12, objects=("bar", "disc"))
+
+
+@pytest.fixture(scope="session")
+def pretrained(pose_store: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny pretraining run (200 steps) on ``pose_store``: the representation of the head tests."""
+    from training.config import PretrainConfig, build_config
+    from training.pretrain import run_pretrain
+
+    out = tmp_path_factory.mktemp("runs") / "pretrain"
+    cfg = build_config(
+        PretrainConfig, preset="tiny", flags={"data": {"dataset": str(pose_store)}}, overrides=["image_every=100"]
+    )
+    run_pretrain(cfg, out)
+    return out

@@ -57,6 +57,9 @@ class DDIMConfig(_Section):
     )
     beta_start: float = Field(1e-4, gt=0, lt=1, description="First beta (linear schedule only).")
     beta_end: float = Field(0.02, gt=0, lt=1, description="Last beta (linear schedule only).")
+    prediction: Literal["epsilon", "sample"] = Field(
+        "epsilon", description="What the U-Net predicts: the added noise (paper) or the clean sample."
+    )
     clip_sample: bool = Field(True, description="Clip the predicted clean sample to [-1, 1].")
     eta: float = Field(0.0, ge=0, le=1, description="0 = deterministic DDIM; 1 = DDPM-like noise.")
 
@@ -174,7 +177,9 @@ POLICY_PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "tiny": {
         "model": {
-            "down_dims": [16, 32, 64],
+            # One level: the released U-Net never uses its first level's skip, so with several levels
+            # full-resolution detail passes only through down/up-sampling and learns slowly (docs/policy.md).
+            "down_dims": [64],
             "step_embed_dim": 16,
             "tactile_channels": [8, 16],
             "tactile_se_reduction": 4,
@@ -183,8 +188,11 @@ POLICY_PRESETS: dict[str, dict[str, Any]] = {
             "camera_width": 16,
             "camera_size": [32, 32],
         },
+        # Epsilon prediction needs thousands of steps before it uses the observations at high noise
+        # levels; predicting the clean sequence learns the same mapping in a few hundred (docs/policy.md).
+        "ddim": {"prediction": "sample"},
         "optim": {"lr": 3e-3, "warmup_steps": 10},
-        "trainer": {"batch_size": 32, "steps": 200, "log_every": 10, "checkpoint_every": 100},
+        "trainer": {"batch_size": 32, "steps": 150, "log_every": 10, "checkpoint_every": 100},
         "eval_every": 100,
         "eval_max_samples": 64,
     },

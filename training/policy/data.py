@@ -186,15 +186,24 @@ class PolicyWindows(Dataset):
         return {**self.__dict__, "_store": None, "_pid": None}
 
     def __getitem__(self, i: int) -> dict:
-        frames = self.frames[i]
-        obs_idx = frames[: self.n_obs]
+        return self.__getitems__([i])[0]
+
+    def __getitems__(self, indices: Sequence[int]) -> list[dict]:
+        """A batch of windows with one store read per image key (the DataLoader calls this)."""
+        frames = self.frames[np.asarray(indices, dtype=np.int64)]  # (B, horizon)
+        obs_idx = frames[:, : self.n_obs]  # (B, n_obs)
         obs: dict[str, torch.Tensor] = {}
         if self.latents is not None:
             rows = torch.from_numpy(self.latent_row[obs_idx])
             for key in self.keys.tactile:
                 obs[key] = self.latents[key][rows]
         for key in self.image_keys:
-            obs[key] = torch.from_numpy(np.ascontiguousarray(self._handle().read_frames(key, obs_idx)))
+            flat = obs_idx.reshape(-1)
+            order = np.argsort(flat, kind="stable")  # sorted reads: each chunk decoded once
+            values = np.empty((len(flat), *self._handle().spec(key).shape), dtype=np.uint8)
+            values[order] = self._handle().read_frames(key, flat[order])
+            obs[key] = torch.from_numpy(values).unflatten(0, obs_idx.shape)
         for key, values in self.lowdim.items():
             obs[key] = values[torch.from_numpy(obs_idx)]
-        return {"obs": obs, "action": self.action[torch.from_numpy(frames)]}
+        actions = self.action[torch.from_numpy(frames)]
+        return [{"obs": {k: v[b] for k, v in obs.items()}, "action": actions[b]} for b in range(len(frames))]

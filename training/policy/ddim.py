@@ -1,6 +1,7 @@
 """A DDIM noise scheduler for the diffusion policy (our own; no diffusers).
 
-Facts from the UniT policy configs: 75 training steps, ``squaredcos_cap_v2`` betas, epsilon prediction,
+Facts from the UniT policy configs: 75 training steps, ``squaredcos_cap_v2`` betas, epsilon prediction
+(``prediction="sample"``, the clean sequence, is the other Diffusion Policy option),
 16 inference steps, predicted clean sample clipped to ``[-1, 1]`` (actions are normalised to that range),
 ``alpha_bar`` of the step after the last one taken as 1 (``set_alpha_to_one``). Inference timesteps use
 "leading" spacing: ``t = k * (T // n)`` for ``k = n-1 .. 0`` (with T = 75, n = 16: 60, 56, ..., 0).
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 
 import torch
 
@@ -75,24 +77,35 @@ class DDIMScheduler:
         ab = self._alpha_bar(timesteps, x0)
         return ab.sqrt() * x0 + (1.0 - ab).sqrt() * noise
 
+    def training_target(self, x0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """What the network learns to output: ``noise`` (epsilon prediction) or ``x0`` (sample)."""
+        return noise if self.config.prediction == "epsilon" else x0
+
     def step(
         self,
-        eps: torch.Tensor,
+        model_output: torch.Tensor,
         t: int,
         sample: torch.Tensor,
         *,
         prev_t: int | None = None,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """One DDIM update from ``t`` to ``prev_t`` (default ``t - T // n``) given the predicted noise."""
+        """One DDIM update from ``t`` to ``prev_t`` (default ``t - T // n``) given the network's output
+        (predicted noise, or the predicted clean sample with ``prediction="sample"``)."""
         if prev_t is None:
             prev_t = t - self.num_train_timesteps // self.config.num_inference_steps
         batch = sample.shape[0]
         ab_t = self._alpha_bar(torch.full((batch,), t), sample)
         ab_prev = self._alpha_bar(torch.full((batch,), prev_t), sample)
-        x0 = (sample - (1.0 - ab_t).sqrt() * eps) / ab_t.sqrt()
+        if self.config.prediction == "epsilon":
+            eps = model_output
+            x0 = (sample - (1.0 - ab_t).sqrt() * eps) / ab_t.sqrt()
+        else:
+            x0 = model_output
         if self.config.clip_sample:
             x0 = x0.clamp(-1.0, 1.0)
+        if self.config.prediction == "sample":
+            eps = (sample - ab_t.sqrt() * x0) / (1.0 - ab_t).sqrt()
         variance = (1.0 - ab_prev) / (1.0 - ab_t) * (1.0 - ab_t / ab_prev)
         std = self.config.eta * variance.clamp(min=0).sqrt()
         direction = (1.0 - ab_prev - std**2).clamp(min=0).sqrt() * eps
@@ -105,7 +118,7 @@ class DDIMScheduler:
     @torch.no_grad()
     def sample(
         self,
-        model: torch.nn.Module,
+        model: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor],
         shape: tuple[int, ...],
         *,
         global_cond: torch.Tensor,
@@ -118,6 +131,6 @@ class DDIMScheduler:
         for i, t in enumerate(steps):
             prev_t = steps[i + 1] if i + 1 < len(steps) else -1
             t_batch = torch.full((shape[0],), t, dtype=torch.int64, device=device)
-            eps = model(x, t_batch, global_cond)
-            x = self.step(eps, t, x, prev_t=prev_t, generator=generator)
+            out = model(x, t_batch, global_cond)
+            x = self.step(out, t, x, prev_t=prev_t, generator=generator)
         return x

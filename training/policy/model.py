@@ -84,7 +84,7 @@ class PolicyNet(nn.Module):
     def forward(
         self, obs: dict[str, torch.Tensor], action: torch.Tensor, scheduler: DDIMScheduler
     ) -> torch.Tensor:
-        """Training loss: epsilon-prediction MSE of one batch (noise from the global torch RNG)."""
+        """Training loss: MSE to the noise (or clean actions) of one batch (noise from the global torch RNG)."""
         cond = self.obs_encoder(obs)
         noise = torch.randn_like(action)
         # DDPM-IP (released config): perturb only the noise used to build the input, not the target.
@@ -93,7 +93,7 @@ class PolicyNet(nn.Module):
         )
         t = torch.randint(0, scheduler.num_train_timesteps, (action.shape[0],), device=action.device)
         pred = self.unet(scheduler.add_noise(action, noised_with, t), t, cond)
-        return F.mse_loss(pred, noise)
+        return F.mse_loss(pred, scheduler.training_target(action, noise))
 
     @torch.no_grad()
     def predict(

@@ -86,7 +86,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         from hardware.errors import HardwareError
         from unit_collect.recorder import Recorder, RecorderConfig, open_rig
-        from unit_collect.store import EpisodeMeta, EpisodeStore
+        from unit_collect.store import EpisodeMeta, EpisodeStore, StoreError
 
         try:
             config = RecorderConfig(
@@ -116,13 +116,21 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from e
         stop = threading.Event()
-        with EpisodeStore.create(dataset, exist_ok=True) as store, _stop_on_signals(stop):
+        try:
+            store = EpisodeStore.create(dataset, exist_ok=True)
+        except (StoreError, OSError) as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from e
+        with store, _stop_on_signals(stop):
             try:
                 recorder = Recorder(store, rig.sensor, rig.mocap, config).connect()
             except (ValueError, HardwareError) as e:
                 typer.echo(f"error: {e}", err=True)
                 raise typer.Exit(2) from e
             with recorder:
+                if stop.is_set():  # Ctrl-C while the devices were starting
+                    typer.echo("interrupted before recording: no episode")
+                    raise typer.Exit(1)
                 info = rig.sensor.info
                 meta = EpisodeMeta(
                     object=object_name,
@@ -165,19 +173,46 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         for info in find_sensors():
             where = f" at {info.device}" if info.device else ""
-            typer.echo(f"sensor  {info.spec:28s} {info.name}{where}")
+            typer.echo(f"sensor  {info.spec:24s} {info.name}{where}")
         if natnet is None:
             return
         from hardware.errors import HardwareError
+        from hardware.mocap import open_mocap
         from hardware.natnet.client import probe_natnet
 
-        host, _, port = natnet.removeprefix("natnet://").partition(":")
+        address = natnet.removeprefix("natnet://")
+        host, _, port = address.partition(":")
         try:
-            report = probe_natnet(host, int(port) if port else 1510, timeout_s=timeout)
-        except (HardwareError, OSError, ValueError) as e:
-            typer.echo(f"natnet  {natnet}: {e}", err=True)
+            info = probe_natnet(host, int(port) if port else 1510, timeout_s=timeout)
+        except (HardwareError, ValueError) as e:
+            typer.echo(f"natnet  {address}: {e}", err=True)
             raise typer.Exit(1) from e
-        typer.echo(f"natnet  {natnet}: {report}")
+        version = ".".join(map(str, info.natnet_version[:2]))
+        app_version = ".".join(map(str, info.app_version))
+        mode = f"multicast {info.multicast_group}" if info.multicast else "unicast"
+        typer.echo(
+            f"natnet  {address}: {info.app_name} {app_version}, NatNet {version}, {mode}, data port "
+            f"{info.data_port}, clock {info.clock_frequency_hz} Hz"
+        )
+        # Stream for a second: rigid body names, rate, latency, tracking.
+        source = open_mocap(f"natnet://{address}" + ("?multicast=1" if info.multicast else ""))
+        if source is None:
+            return
+        try:
+            with source:
+                time.sleep(1.0)
+                st = source.stats()
+        except HardwareError as e:
+            typer.echo(f"natnet  {address}: streaming failed: {e}", err=True)
+            raise typer.Exit(1) from e
+        tracking = (
+            ", ".join(f"{k} {'tracked' if v else 'NOT tracked'}" for k, v in st.tracking.items()) or "none"
+        )
+        latency = f"{st.system_latency_ms:.1f} ms" if st.system_latency_ms is not None else "n/a"
+        typer.echo(
+            f"natnet  {address}: {st.frames} frames in 1 s ({st.rate_hz:.0f} Hz), drops {st.drops}, "
+            f"malformed {st.malformed}, system latency {latency}; rigid bodies: {tracking}"
+        )
 
     @app.command("sim-motive")
     def sim_motive(
@@ -241,7 +276,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         parse: bool = typer.Option(True, help="Run the NatNet parse benchmark."),
         json_out: Path | None = typer.Option(None, "--json", help="Also write the figures as JSON here."),
     ) -> None:
-        """Decode speed, a simulated recording over UDP (jitter, loss, alignment error, CPU), NatNet parsing."""
+        """Decode speed, a simulated recording over UDP (jitter, loss, alignment, CPU), NatNet parsing."""
         import json
 
         figures: dict[str, Any] = {}
@@ -251,7 +286,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             d = figures["decode"] = bench_decode()
             typer.echo(
                 f"decode+crop+resize 3280x2464 MJPG ({d['frame_bytes'] / 1e6:.2f} MB, 1 core): full "
-                f"{d['full_ms']:.1f} ms, reduced ({d['reduction']}) {d['reduced_ms']:.1f} ms, {d['speedup']:.1f}x"
+                f"{d['full_ms']:.1f} ms, reduced (1/{d['reduction']}) {d['reduced_ms']:.1f} ms, "
+                f"{d['speedup']:.1f}x"
             )
         if record:
             r = figures["recording"] = _bench_recording(
@@ -328,21 +364,23 @@ def _bench_recording(
         sensor_options={"render_size": render_size} if render_size else None,
     )
     duration_s = minutes * 60.0
-    with tempfile.TemporaryDirectory(prefix="unit-collect-bench-") as tmp:
-        with EpisodeStore.create(Path(tmp) / "bench") as store:
-            with Recorder(store, rig.sensor, rig.mocap, RecorderConfig(rate_hz=rate_hz)) as rec:
-                cpu0, wall0 = time.process_time(), time.monotonic()
-                rec.start_episode(EpisodeMeta(object="usb_plug"), duration_s=duration_s)
-                rec.wait(duration_s + 60.0)
-                cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
-                lateness = rec.tick_lateness_s
-                mocap_stats = rig.mocap.stats() if rig.mocap is not None else None
-            sim_dropped = int(rig.sensor.info.settings.get("dropped", 0))
-            ep, meta = store.episode(0), store.episode_meta(0)
-            t = ep[TIMESTAMP_KEY]
-            valid = ep[POSE_VALID_KEY]
-            pose = ep[POSE6D_KEY].astype(np.float64)
-            truth = ep[TRUE_POSE6D_KEY].astype(np.float64)
+    with (
+        tempfile.TemporaryDirectory(prefix="unit-collect-bench-") as tmp,
+        EpisodeStore.create(Path(tmp) / "bench") as store,
+    ):
+        with Recorder(store, rig.sensor, rig.mocap, RecorderConfig(rate_hz=rate_hz)) as rec:
+            cpu0, wall0 = time.process_time(), time.monotonic()
+            rec.start_episode(EpisodeMeta(object="usb_plug"), duration_s=duration_s)
+            rec.wait(duration_s + 60.0)
+            cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+            lateness = rec.tick_lateness_s
+            mocap_stats = rig.mocap.stats() if rig.mocap is not None else None
+        sim_dropped = int(rig.sensor.info.settings.get("dropped", 0))
+        ep, meta = store.episode(0), store.episode_meta(0)
+        t = ep[TIMESTAMP_KEY]
+        valid = ep[POSE_VALID_KEY]
+        pose = ep[POSE6D_KEY].astype(np.float64)
+        truth = ep[TRUE_POSE6D_KEY].astype(np.float64)
     stats = meta.extra["recording"]
     pos_err = np.linalg.norm(pose[:, :3] - truth[:, :3], axis=1)[valid]
     rot_err = geo.quat_angle(pose[:, 3:], truth[:, 3:])[valid]
@@ -383,15 +421,17 @@ def _recording_lines(r: dict[str, Any]) -> list[str]:
             return "n/a"
         return f"p50 {d['p50']:{fmt}} {unit}, p99 {d['p99']:{fmt}} {unit}"
 
+    size = "x".join(map(str, r["render_size"]))
     return [
-        f"recording: sim Mini {r['render_size'][0]}x{r['render_size'][1]} + sim Motive {r['mocap_rate_hz']:g} Hz "
-        f"over UDP, {r['rate_hz']:g} Hz for {r['minutes']:g} min ({r['motion']})",
+        f"recording: sim Mini {size} + sim Motive {r['mocap_rate_hz']:g} Hz over UDP, {r['rate_hz']:g} Hz "
+        f"for {r['minutes']:g} min ({r['motion']})",
         f"  ticks {r['ticks']}, frames {r['frames']}, lost {r['frames_lost']} (sim renderer late "
-        f"{r['sim_sensor_late_frames']}), late ticks {r['late_ticks']}; tick jitter {pc(r['tick_jitter_ms'], 'ms')}",
+        f"{r['sim_sensor_late_frames']}), late ticks {r['late_ticks']}; "
+        f"tick jitter {pc(r['tick_jitter_ms'], 'ms')}",
         f"  alignment vs truth ({100 * r['pose_valid_fraction']:.1f}% valid): position "
         f"{pc(r['position_error_mm'], 'mm', '.4f')}; rotation {pc(r['rotation_error_rad'], 'rad', '.5f')}",
         f"  as time: {pc(r['time_error_ms'], 'ms', '.3f')} over {r['time_error_frames']} moving frames "
         f"(mean shift {r['mean_time_shift_ms'] or 0:+.3f} ms)",
-        f"  CPU {100 * r['cpu_fraction_of_one_core']:.0f}% of one core (everything in this process); mocap frames "
-        f"{r['mocap_frames']}, drops {r['mocap_drops']}",
+        f"  CPU {100 * r['cpu_fraction_of_one_core']:.0f}% of one core (everything in this process); "
+        f"mocap frames {r['mocap_frames']}, drops {r['mocap_drops']}",
     ]

@@ -124,11 +124,16 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         duration: float = typer.Option(10.0, min=2.0, help="Seconds of each measurement."),
         viewers: int = typer.Option(5, min=0, help="Browser-like WebSocket viewers during the load test."),
         out: Path | None = typer.Option(None, help="Write the figures as JSON here."),
+        sim_render_size: str | None = typer.Option(None, help="Simulated Mini render size HxW (see serve)."),
     ) -> None:
         """Live-view latency in Chromium, and API p99 while recording + training with N viewers."""
         from unit_collect.service.bench import run_dashboard_bench
 
-        result = run_dashboard_bench(duration_s=duration, n_viewers=viewers)
+        args = ["--sensor", "sim", "--mocap", "sim", "--no-viewer"]
+        if sim_render_size:
+            parse_size(sim_render_size)
+            args += ["--sim-render-size", sim_render_size]
+        result = run_dashboard_bench(duration_s=duration, n_viewers=viewers, server_args=args)
         typer.echo(result.report())
         if out is not None:
             out.write_text(result.model_dump_json(indent=2))

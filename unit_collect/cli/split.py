@@ -137,7 +137,11 @@ def split_command(
         out: dict[str, Any] = {side: indices[side] for side in ("train", "val", "test")}
         out["excluded"] = [e.model_dump() for e in split.excluded]
         out.update(
-            mode=split.mode, seed=split.seed, group_by=split.group_by, digest=split.digest, saved=write
+            mode=split.mode,
+            seed=split.seed,
+            group_by=split.group_by,
+            digest=split.digest,
+            saved=write or show,
         )
         if report is not None:
             out["audit"] = report.model_dump(mode="json")

@@ -112,14 +112,26 @@ def bench_store(
     frames: int = typer.Option(600, "--frames", min=10, help="Frames written per layout."),
     reads: int = typer.Option(1000, "--reads", min=10, help="Random single-frame reads per measurement."),
     workdir: Path | None = typer.Option(None, "--workdir", help="Where to write the temporary stores."),
+    codecs: bool = typer.Option(False, "--codecs", help="Also compare the candidate image codecs."),
     as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
 ) -> None:
     """Live-write rate, random-read rate vs diffusion_policy's layout, and bytes per frame (one core)."""
-    from unit_collect.store.bench import run_store_bench
+    from unit_collect.store.bench import run_codec_bench, run_store_bench
 
     with _user_errors():
         result = run_store_bench(frames, reads, workdir=workdir)
-    typer.echo(json.dumps(result.model_dump(), indent=2) if as_json else result.summary())
+        table = run_codec_bench(min(frames, 40)) if codecs else []
+    if as_json:
+        typer.echo(json.dumps({**result.model_dump(), "codecs": [c.model_dump() for c in table]}, indent=2))
+        return
+    typer.echo(result.summary())
+    if table:
+        typer.echo("image codecs, one 240x320x3 frame per chunk, per CPU-second:")
+        for c in table:
+            typer.echo(
+                f"  {c.codec:40s} encode {c.encode_per_s:6.0f}/s  "
+                f"decode {c.decode_per_s:6.0f}/s  {c.ratio:.2f}x"
+            )
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:

@@ -9,9 +9,12 @@ Wire format of ``WS /ws/live`` (server to browser):
   ``episode_frame``.
 - **text** message about twice a second: ``{"type": "status", "recording": RecordingStatus}``.
 
-Frames are encoded once (on the recorder's listener thread, never on the recording path) and only while
-someone watches. Each viewer has a one-slot mailbox: a slow browser skips frames instead of queueing
-them, so it can neither delay other viewers nor the recording.
+Frames come straight from the sensor: a reader thread takes each new frame with ``sensor.read()`` (its
+own cursor; the recorder samples with ``read_latest`` on its tick and is not affected), so the live view
+does not wait for the recorder's next tick. The pose fields come from the recorder's latest aligned
+frame (at most one tick older than the image). Each frame is encoded once, only while someone watches,
+at most ``rate_hz`` times a second. Each viewer has a one-slot mailbox: a slow browser skips frames
+instead of queueing them, so it can neither delay other viewers nor the recording.
 """
 
 from __future__ import annotations
@@ -21,12 +24,15 @@ import contextlib
 import json
 import logging
 import struct
+import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import cv2
 import numpy as np
 
+from hardware.errors import HardwareError
 from unit_collect.recorder import LiveFrame
 from unit_collect.service.rig import Rig
 
@@ -38,7 +44,8 @@ STATUS_PERIOD_S = 0.5
 def _floats(value: np.ndarray | None) -> list[float] | None:
     if value is None:
         return None
-    return [float(v) if np.isfinite(v) else None for v in np.asarray(value, dtype=np.float64).ravel()]  # type: ignore[misc]
+    flat = np.asarray(value, dtype=np.float64).ravel()
+    return [float(v) if np.isfinite(v) else None for v in flat]  # type: ignore[misc]  # JSON has no NaN
 
 
 def pack_frame(header: dict, jpeg: bytes) -> bytes:
@@ -92,16 +99,27 @@ class LiveHub:
         self.viewers: set[Viewer] = set()
         self.frames_encoded = 0
         self._last_t = 0.0
+        self._last_live: LiveFrame | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._remove: Callable[[], None] | None = None
         self._status_task: asyncio.Task | None = None
+        self._stop = threading.Event()
+        self._reader: threading.Thread | None = None
 
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
-        self._remove = self.rig.add_frame_listener(self._on_frame)
+        self._remove = self.rig.add_frame_listener(self._on_live_frame)
         self._status_task = asyncio.create_task(self._status_loop(), name="live-status")
+        if self.rig.sensor is not None:
+            self._stop.clear()
+            self._reader = threading.Thread(target=self._read_loop, name="live-reader", daemon=True)
+            self._reader.start()
 
     async def stop(self) -> None:
+        self._stop.set()
+        if self._reader is not None:
+            await asyncio.to_thread(self._reader.join, 5.0)
+            self._reader = None
         if self._remove is not None:
             self._remove()
             self._remove = None
@@ -120,26 +138,39 @@ class LiveHub:
     def unsubscribe(self, viewer: Viewer) -> None:
         self.viewers.discard(viewer)
 
-    def _on_frame(self, frame: LiveFrame) -> None:
-        """Recorder listener thread: encode (only if watched and due) and hand over to the event loop."""
-        if not self.viewers or self._loop is None:
-            return
-        if frame.timestamp - self._last_t < 0.9 * self.min_period_s:
-            return
-        self._last_t = frame.timestamp
+    def _on_live_frame(self, frame: LiveFrame) -> None:
+        """Recorder listener thread: keep the newest aligned pose for the frame headers."""
+        self._last_live = frame
+
+    def _read_loop(self) -> None:
+        """Take every new sensor frame as it arrives; encode and hand over the due ones."""
+        sensor = self.rig.sensor
+        while not self._stop.is_set() and sensor is not None:
+            try:
+                frame = sensor.read(timeout_ms=500)
+            except HardwareError as exc:  # time-out or a disconnected sensor: the health line says why
+                logger.debug("live view: %s", exc)
+                self._stop.wait(0.2)
+                continue
+            if self.viewers and frame.timestamp - self._last_t >= 0.9 * self.min_period_s:
+                self._last_t = frame.timestamp
+                self._encode(frame)
+
+    def _encode(self, frame: Any) -> None:
         ok, jpeg = cv2.imencode(".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
-        if not ok:
+        if not ok or self._loop is None:
             logger.warning("JPEG encoding of frame %d failed", frame.index)
             return
+        live = self._last_live
         header = {
-            "t": frame.timestamp,
-            "index": frame.index,
+            "t": float(frame.timestamp),
+            "index": int(frame.index),
             "t_sent": time.time(),
-            "pose": _floats(frame.pose),
-            "pose_valid": bool(frame.pose_valid),
+            "pose": _floats(live.pose) if live is not None else None,
+            "pose_valid": bool(live.pose_valid) if live is not None else False,
             "true_pose": _floats(frame.true_pose),
-            "recording": frame.recording,
-            "episode_frame": frame.episode_frame,
+            "recording": self.rig.is_recording(),
+            "episode_frame": live.episode_frame if live is not None and live.recording else None,
         }
         message = pack_frame(header, jpeg.tobytes())
         self.frames_encoded += 1

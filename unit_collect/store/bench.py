@@ -6,7 +6,12 @@ Gaussian contact blob that tints and shades the gel, and Gaussian sensor noise (
 levels). Pure noise would make every codec look bad and a constant frame would make them all look
 free; this sits in between, close to real frames (lossless ratio ~1.4-1.5x).
 
-Measured on one core (Blosc and OpenCV limited to one thread):
+Measured on one core (Blosc and OpenCV limited to one thread). Each rate is given twice: per
+wall-clock second, and per CPU-second of this process (user + system time): on a quiet machine they
+agree; on a shared, busy one the wall-clock figure drops with the share of the core we get, while the
+CPU-second figure still says what one core can do. zarr-python is limited to one worker thread here
+so that the zarr-indexed figures are one-core figures too. A target counts as met when the per
+CPU-second figure meets it; the summary says when the wall-clock figure falls short (a busy machine).
 (a) live writes through ``begin_episode``/``append`` (image + 6Dpose + timestamp + pose_valid per frame),
 (b) random single-frame training reads through ``read_frames`` + ``cv2.resize`` to 128x160 (INTER_LINEAR),
 (c) the same read for diffusion_policy's default layout (about 2 MB time chunks, Blosc lz4 level 5,
@@ -22,7 +27,9 @@ import math
 import shutil
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numcodecs
@@ -32,6 +39,7 @@ import zarr
 from pydantic import BaseModel, Field
 
 from unit_collect import conventions as cv
+from unit_collect.store.codecs import image_compressor
 from unit_collect.store.maintenance import dir_bytes
 from unit_collect.store.meta import EpisodeMeta
 from unit_collect.store.store import EpisodeStore
@@ -69,18 +77,30 @@ def tactile_like_frames(n: int, *, seed: int = 0) -> np.ndarray:
     return out
 
 
+class Rate(BaseModel):
+    """One measured rate."""
+
+    per_s: float = Field(description="Items per wall-clock second.")
+    per_cpu_s: float = Field(description="Items per CPU-second of this process (user + system).")
+
+    def text(self, unit: str) -> str:
+        return f"{self.per_s:7.0f} {unit} ({self.per_cpu_s:.0f} per CPU-s)"
+
+
 class StoreBenchResult(BaseModel):
     """Figures of one ``unit-collect bench store`` run."""
 
     frames: int = Field(description="Frames written per layout.")
     reads: int = Field(description="Random single-frame reads per measurement.")
-    write_fps: float = Field(description="(a) live-write rate, default codec, one core, frames/s.")
-    read_per_s: float = Field(description="(b) read_frames + resize to 128x160, one core, samples/s.")
-    read_zarr_indexing_per_s: float = Field(description="Same store read through zarr indexing.")
-    baseline_read_per_s: float = Field(description="(c) reference layout through zarr indexing.")
-    speedup: float = Field(description="(b) / (c).")
+    write: Rate = Field(description="(a) live writes, default codec, frames.")
+    read: Rate = Field(description="(b) read_frames + resize to 128x160, samples.")
+    read_zarr_indexing: Rate = Field(description="The same store read through zarr indexing.")
+    baseline_read: Rate = Field(description="(c) reference layout through zarr indexing.")
+    speedup: float = Field(description="(b) / (c), wall-clock.")
+    speedup_cpu: float = Field(description="(b) / (c), per CPU-second.")
     bytes_per_frame: float = Field(description="(d) default codec, image bytes on disk per frame.")
     baseline_bytes_per_frame: float = Field(description="(d) reference layout (Blosc lz4, ~2 MB chunks).")
+    lz4_bytes_per_frame: float = Field(description="(d) image_codec='lz4' with 1-frame chunks.")
     jpeg_bytes_per_frame: float = Field(description="(d) optional lossy JPEG q95 codec.")
     raw_bytes_per_frame: int = Field(description="Uncompressed frame size.")
     seconds: float
@@ -88,22 +108,31 @@ class StoreBenchResult(BaseModel):
     def summary(self) -> str:
         """The figures as lines, with each target's verdict."""
 
-        def verdict(ok: bool) -> str:
-            return "meets target" if ok else "BELOW target"
+        def verdict(cpu: float, wall: float, target: float) -> str:
+            if cpu < target:
+                return "BELOW target"
+            return (
+                "meets target"
+                if wall >= target
+                else "meets target per CPU-s (wall-clock below: busy machine)"
+            )
 
         return "\n".join(
             [
                 f"store benchmark: {self.frames} frames of 240x320x3 tactile-like images, "
                 f"{self.reads} reads, one core, {self.seconds:.1f} s",
-                f"(a) live write, default codec:            {self.write_fps:8.0f} frames/s  "
-                f"(target >= {WRITE_TARGET_FPS:.0f}: {verdict(self.write_fps >= WRITE_TARGET_FPS)})",
-                f"(b) random read + resize 128x160:         {self.read_per_s:8.0f} samples/s "
-                f"(target >= {READ_TARGET_PER_S:.0f}: {verdict(self.read_per_s >= READ_TARGET_PER_S)})",
-                f"    same store via zarr indexing:         {self.read_zarr_indexing_per_s:8.0f} samples/s",
-                f"(c) reference layout (lz4, ~2 MB chunks): {self.baseline_read_per_s:8.0f} samples/s "
-                f"-> speed-up {self.speedup:.1f}x "
-                f"(target >= {READ_TARGET_SPEEDUP:.0f}x: {verdict(self.speedup >= READ_TARGET_SPEEDUP)})",
-                f"(d) bytes/frame: default {self.bytes_per_frame:,.0f}, "
+                f"(a) live write, default codec:      {self.write.text('frames/s')}  "
+                f"target >= {WRITE_TARGET_FPS:.0f}: "
+                + verdict(self.write.per_cpu_s, self.write.per_s, WRITE_TARGET_FPS),
+                f"(b) random read + resize 128x160:   {self.read.text('samples/s')}  "
+                f"target >= {READ_TARGET_PER_S:.0f}: "
+                + verdict(self.read.per_cpu_s, self.read.per_s, READ_TARGET_PER_S),
+                f"    same store via zarr indexing:   {self.read_zarr_indexing.text('samples/s')}",
+                f"(c) reference layout (lz4, ~2 MB):  {self.baseline_read.text('samples/s')}",
+                f"    speed-up (b)/(c): {self.speedup:.1f}x ({self.speedup_cpu:.1f}x per CPU-s)  "
+                f"target >= {READ_TARGET_SPEEDUP:.0f}x: "
+                + verdict(self.speedup_cpu, self.speedup, READ_TARGET_SPEEDUP),
+                f"(d) bytes/frame: default {self.bytes_per_frame:,.0f}, lz4 {self.lz4_bytes_per_frame:,.0f}, "
                 f"reference {self.baseline_bytes_per_frame:,.0f}, jpeg q95 {self.jpeg_bytes_per_frame:,.0f}, "
                 f"raw {self.raw_bytes_per_frame:,}",
             ]
@@ -115,13 +144,15 @@ def _resize(img: np.ndarray) -> np.ndarray:
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
-def _rate(fn, count: int) -> float:
-    start = time.perf_counter()
+def _rate(fn: Callable[[], object], count: int) -> Rate:
+    wall, cpu = time.perf_counter(), time.process_time()
     fn()
-    return count / max(time.perf_counter() - start, 1e-9)
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    return Rate(per_s=count / max(wall, 1e-9), per_cpu_s=count / max(cpu, 1e-9))
 
 
-def _write_live(dataset: Path, pool: np.ndarray, frames: int, image_codec: str) -> tuple[float, EpisodeStore]:
+def _write_live(dataset: Path, pool: np.ndarray, frames: int, image_codec: str) -> tuple[Rate, EpisodeStore]:
+    """Record one episode through the live writer as a recorder does; the rate includes the commit."""
     store = EpisodeStore.create(dataset, image_codec=image_codec)  # type: ignore[arg-type]
     pose = np.zeros(7, np.float32)
     pose[6] = 1.0
@@ -159,62 +190,106 @@ def _reference_layout(path: Path, pool: np.ndarray, frames: int) -> zarr.Array:
     return arr
 
 
+class CodecFigures(BaseModel):
+    """Encode/decode rate and size of one image codec on one core (``bench store --codecs``)."""
+
+    codec: str
+    encode_per_s: float
+    decode_per_s: float
+    ratio: float = Field(description="Raw bytes / encoded bytes.")
+
+
+#: The candidates measured for the image codec (the first is the default).
+CANDIDATE_CODECS: dict[str, Callable[[], Any]] = {
+    "blosc zstd-1 shuffle 256k blocks (default)": lambda: image_compressor("lossless"),
+    "blosc zstd-1 shuffle, automatic blocks": lambda: numcodecs.Blosc("zstd", 1, numcodecs.Blosc.SHUFFLE),
+    "blosc zstd-3 shuffle": lambda: numcodecs.Blosc("zstd", 3, numcodecs.Blosc.SHUFFLE),
+    "blosc zstd-5 bitshuffle": lambda: numcodecs.Blosc("zstd", 5, numcodecs.Blosc.BITSHUFFLE),
+    "blosc zstd-1 bitshuffle": lambda: numcodecs.Blosc("zstd", 1, numcodecs.Blosc.BITSHUFFLE),
+    "blosc lz4-5 (diffusion_policy default)": lambda: image_compressor("lz4"),
+    "blosc lz4-5 bitshuffle": lambda: numcodecs.Blosc("lz4", 5, numcodecs.Blosc.BITSHUFFLE),
+    "jpeg q95 (lossy)": lambda: image_compressor("jpeg", jpeg_quality=95),
+}
+
+
+def run_codec_bench(frames: int = 40, *, seed: int = 0) -> list[CodecFigures]:
+    """Encode and decode ``frames`` tactile-like 1-frame chunks with each candidate codec (per CPU-s,
+    best of three passes: a shared machine's noise only ever makes a pass slower)."""
+    numcodecs.blosc.set_nthreads(1)
+    cv2.setNumThreads(1)
+    pool = tactile_like_frames(frames, seed=seed)
+    out = []
+    for name, make in CANDIDATE_CODECS.items():
+        codec = make()
+        encoded = [codec.encode(f[None]) for f in pool]  # also warms the caches up
+
+        def encode(c: Any = codec) -> None:
+            for f in pool:
+                c.encode(f[None])
+
+        def decode(c: Any = codec, chunks: list = encoded) -> None:
+            for b in chunks:
+                c.decode(b)
+
+        enc = max(_rate(encode, frames).per_cpu_s for _ in range(3))
+        dec = max(_rate(decode, frames).per_cpu_s for _ in range(3))
+        ratio = pool[0].nbytes * frames / sum(len(e) for e in encoded)
+        out.append(CodecFigures(codec=name, encode_per_s=enc, decode_per_s=dec, ratio=ratio))
+    return out
+
+
+def _image_bytes(store: EpisodeStore) -> float:
+    return dir_bytes(store.zarr_path / "data" / cv.TACTILE_KEY) / store.n_frames
+
+
 def run_store_bench(
     frames: int = 600, reads: int = 1000, *, seed: int = 0, workdir: Path | None = None
 ) -> StoreBenchResult:
-    """Run the benchmark in a temporary directory (``workdir`` if given) and return the figures."""
+    """Run the benchmark in a temporary directory (under ``workdir`` if given) and return the figures."""
     if frames < 10 or reads < 10:
         raise ValueError("use at least 10 frames and 10 reads")
+    with zarr.config.set({"threading.max_workers": 1}):
+        return _run_store_bench(frames, reads, seed=seed, workdir=workdir)
+
+
+def _run_store_bench(frames: int, reads: int, *, seed: int, workdir: Path | None) -> StoreBenchResult:
     numcodecs.blosc.set_nthreads(1)
     cv2.setNumThreads(1)
     t0 = time.perf_counter()
     pool = tactile_like_frames(min(frames, 64), seed=seed)
     tmp = Path(tempfile.mkdtemp(prefix="unit-collect-bench-", dir=workdir))
     try:
-        write_fps, store = _write_live(tmp / "default", pool, frames, "lossless")
-        store.close()
+        write, writer = _write_live(tmp / "default", pool, frames, "lossless")
+        writer.close()
         store = EpisodeStore.open(tmp / "default", mode="r")
-        rng = np.random.default_rng(seed)
-        idx = rng.integers(0, frames, size=reads)
-
-        def fast() -> None:
-            for i in idx:
-                _resize(store.read_frames(cv.TACTILE_KEY, [i])[0])
-
+        idx = np.random.default_rng(seed).integers(0, frames, size=reads)
+        slow = idx[: max(10, reads // 4)]  # the zarr-indexed reads are slower: fewer of them
         arr = store.zarr_array(cv.TACTILE_KEY)
-
-        def via_zarr() -> None:
-            for i in idx:
-                _resize(np.asarray(arr[int(i)]))
-
-        read_per_s = _rate(fast, reads)
-        zarr_per_s = _rate(via_zarr, max(10, reads // 4)) if reads else 0.0
         ref = _reference_layout(tmp / "reference.zarr", pool, frames)
-
-        def baseline() -> None:
-            for i in idx[: max(10, reads // 4)]:
-                _resize(np.asarray(ref[int(i)]))
-
-        baseline_per_s = _rate(baseline, max(10, reads // 4))
-        jpeg_fps, jpeg_store = _write_live(tmp / "jpeg", pool, min(frames, 200), "jpeg")
-        del jpeg_fps
+        read = _rate(lambda: [_resize(store.read_frames(cv.TACTILE_KEY, [i])[0]) for i in idx], len(idx))
+        via_zarr = _rate(lambda: [_resize(np.asarray(arr[int(i)])) for i in slow], len(slow))
+        baseline = _rate(lambda: [_resize(np.asarray(ref[int(i)])) for i in slow], len(slow))
+        sizes = {}
+        for codec in ("lz4", "jpeg"):
+            _, other = _write_live(tmp / codec, pool, min(frames, 100), codec)
+            sizes[codec] = _image_bytes(other)
+            other.close()
         result = StoreBenchResult(
             frames=frames,
             reads=reads,
-            write_fps=write_fps,
-            read_per_s=read_per_s,
-            read_zarr_indexing_per_s=zarr_per_s,
-            baseline_read_per_s=baseline_per_s,
-            speedup=read_per_s / baseline_per_s,
-            bytes_per_frame=dir_bytes(tmp / "default" / "replay_buffer.zarr" / "data" / cv.TACTILE_KEY)
-            / frames,
+            write=write,
+            read=read,
+            read_zarr_indexing=via_zarr,
+            baseline_read=baseline,
+            speedup=read.per_s / baseline.per_s,
+            speedup_cpu=read.per_cpu_s / baseline.per_cpu_s,
+            bytes_per_frame=_image_bytes(store),
             baseline_bytes_per_frame=dir_bytes(tmp / "reference.zarr" / "data" / cv.TACTILE_KEY) / frames,
-            jpeg_bytes_per_frame=dir_bytes(jpeg_store.zarr_path / "data" / cv.TACTILE_KEY)
-            / jpeg_store.n_frames,
+            lz4_bytes_per_frame=sizes["lz4"],
+            jpeg_bytes_per_frame=sizes["jpeg"],
             raw_bytes_per_frame=int(pool[0].nbytes),
             seconds=time.perf_counter() - t0,
         )
-        jpeg_store.close()
         store.close()
         return result
     finally:

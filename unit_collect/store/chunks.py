@@ -18,6 +18,7 @@ import errno
 import json
 import math
 import os
+import shutil
 import uuid
 from pathlib import Path
 from typing import Any
@@ -125,10 +126,13 @@ class ChunkArray:
             for j, i in enumerate(indices):
                 out[j] = self.decode_chunk(int(i))[0]
             return out
+        # Group the requested rows by chunk (sort once: O(n log n) even for whole-array reads).
         chunk_ids = indices // step
-        for c in np.unique(chunk_ids):
-            sel = np.nonzero(chunk_ids == c)[0]
-            out[sel] = self.decode_chunk(int(c))[indices[sel] - c * step]
+        order = np.argsort(chunk_ids, kind="stable")
+        for sel in np.split(order, np.flatnonzero(np.diff(chunk_ids[order])) + 1):
+            if len(sel):
+                c = int(chunk_ids[sel[0]])
+                out[sel] = self.decode_chunk(c)[indices[sel] - c * step]
         return out
 
     def read_range(self, start: int, stop: int) -> np.ndarray:
@@ -247,9 +251,13 @@ def write_file_atomic(path: Path, data: bytes, *, fsync: bool = False) -> None:
 
 
 def remove_partial_files(root: Path) -> int:
-    """Delete temporary files left by writes that a crash interrupted; returns how many."""
+    """Delete temporary files and directories left by writes that a crash interrupted; returns how many."""
     removed = 0
-    for dirpath, _dirnames, filenames in os.walk(root):
+    for dirpath, dirnames, filenames in os.walk(root):
+        for name in [d for d in dirnames if d.endswith(PARTIAL_SUFFIX)]:
+            shutil.rmtree(Path(dirpath, name), ignore_errors=True)
+            dirnames.remove(name)
+            removed += 1
         for name in filenames:
             if name.endswith(PARTIAL_SUFFIX):
                 Path(dirpath, name).unlink(missing_ok=True)

@@ -2,8 +2,10 @@
 
 - Images (uint8 ``(H, W)`` / ``(H, W, C)`` frames of at least 64x64): one frame per chunk, so a random
   training read decodes exactly one small file. Default ``"lossless"`` = Blosc zstd level 1 with byte
-  shuffle: on realistic 240x320x3 tactile frames it encodes ~2,500 frames/s per core at ~1.45x,
-  while zstd-5 + bitshuffle encodes ~380/s at ~1.4x (bitshuffle hurts noisy uint8 images).
+  shuffle and 256 KiB blocks (a whole 240x320x3 frame per block): on realistic tactile frames it
+  encodes ~2,900 frames/s and decodes ~3,700/s per core at ~1.44x; Blosc's automatic block size for
+  level 1 (small blocks) is ~15 % slower to encode and ~25 % slower to decode for 2 % less size, and
+  zstd-5 + bitshuffle encodes only ~360/s at ~1.39x (bit-shuffling noisy uint8 pixels hurts).
 - ``"lz4"``: Blosc lz4 level 5 (diffusion_policy's default), faster, ~30 % bigger.
 - ``"jpeg"`` (lossy, opt-in): :class:`JpegCodec` via OpenCV, ~10x smaller. A plain zarr reader needs
   ``import unit_collect.store`` (which registers the codec with numcodecs) to decode it.
@@ -24,6 +26,7 @@ from unit_collect import conventions as cv
 
 ImageCodecName = Literal["lossless", "lz4", "jpeg"]
 IMAGE_CODECS: tuple[str, ...] = ("lossless", "lz4", "jpeg")
+IMAGE_BLOCK_BYTES = 256 * 1024
 
 LOWDIM_CHUNK_BYTES = 64 * 1024
 LOWDIM_MAX_CHUNK_FRAMES = 8192
@@ -99,7 +102,9 @@ def is_image(frame_shape: tuple[int, ...], dtype: np.dtype) -> bool:
 def image_compressor(name: str, *, jpeg_quality: int = 95) -> Codec:
     """The compressor for image arrays named by ``name`` (one of :data:`IMAGE_CODECS`)."""
     if name == "lossless":
-        return numcodecs.Blosc(cname="zstd", clevel=1, shuffle=numcodecs.Blosc.SHUFFLE)
+        return numcodecs.Blosc(
+            cname="zstd", clevel=1, shuffle=numcodecs.Blosc.SHUFFLE, blocksize=IMAGE_BLOCK_BYTES
+        )
     if name == "lz4":
         return numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.NOSHUFFLE)
     if name == "jpeg":

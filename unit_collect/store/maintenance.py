@@ -191,7 +191,9 @@ def verify_store(store: EpisodeStore, *, decode: bool = True) -> VerifyReport:
                 message=f"a write by pid {pid} is in flight or was interrupted (mode='a' open recovers it)",
             )
         )
-    partial = sum(1 for _d, _s, files in os.walk(zdir) for f in files if f.endswith(PARTIAL_SUFFIX))
+    partial = sum(
+        1 for _d, dirs, files in os.walk(zdir) for f in [*dirs, *files] if f.endswith(PARTIAL_SUFFIX)
+    )
     if partial:
         problems.append(
             Problem(

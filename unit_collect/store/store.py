@@ -123,19 +123,26 @@ def _measured_timing(timestamps: np.ndarray | None) -> tuple[float | None, float
 class EpisodeStore:
     """Episodes of tactile frames (and any per-frame keys) in a zarr-format-2 replay buffer.
 
-    Make one with :meth:`create` or :meth:`open`; do not call the constructor. ``mode="a"`` takes the
-    one-writer lock for the store's lifetime (release it with :meth:`close` or a ``with`` block).
+    Make one with :meth:`create` or :meth:`open` (the constructor only sets fields). ``mode="a"`` takes
+    the one-writer lock for the store's lifetime (release it with :meth:`close` or a ``with`` block).
     """
 
-    def __init__(self, dataset_dir: Path, zarr_dir: Path, mode: Mode, *, durable: bool = True):
+    def __init__(
+        self,
+        dataset_dir: Path,
+        zarr_dir: Path,
+        mode: Mode,
+        *,
+        durable: bool = True,
+        lock: WriterLock | None = None,
+    ):
         self._dataset_dir = dataset_dir
         self._zarr_dir = zarr_dir
         self._mode: Mode = mode
         self._durable = durable
-        self._lock: WriterLock | None = None
+        self._lock = lock
         self._writer: Any = None  # the live EpisodeWriter, if any
         self._closed = False
-        self._load()
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -191,9 +198,7 @@ class EpisodeStore:
         except OSError as exc:
             lock.release()
             raise write_error(exc, f"creating {zdir}") from exc
-        store = cls.__new__(cls)
-        store._dataset_dir, store._zarr_dir, store._mode, store._durable = dataset, zdir, "a", durable
-        store._lock, store._writer, store._closed = lock, None, False
+        store = cls(dataset, zdir, "a", durable=durable, lock=lock)
         store._load()
         logger.info("created episode store %s (image codec %s)", zdir, image_codec)
         return store
@@ -209,11 +214,9 @@ class EpisodeStore:
             raise ValueError(f"mode must be 'r' or 'a', got {mode!r}")
         dataset, zdir = _resolve_zarr_path(dataset_dir)
         cls._check_is_store(dataset, zdir, mode)
-        store = cls.__new__(cls)
-        store._dataset_dir, store._zarr_dir, store._mode, store._durable = dataset, zdir, mode, durable
-        store._lock, store._writer, store._closed = None, None, False
+        store = cls(dataset, zdir, mode, durable=durable)
         if mode == "a":
-            if not os.access(zdir, os.W_OK):
+            if not os.access(zdir if zdir.exists() else dataset, os.W_OK):
                 raise ReadOnlyStoreError(f"{zdir} is not writable by this user; open it with mode='r'")
             store._lock = WriterLock(dataset)
             store._lock.acquire()
@@ -263,9 +266,7 @@ class EpisodeStore:
         return {"dataset_dir": self._dataset_dir, "zarr_dir": self._zarr_dir, "durable": self._durable}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self._dataset_dir, self._zarr_dir = state["dataset_dir"], state["zarr_dir"]
-        self._mode, self._durable = "r", state["durable"]
-        self._lock, self._writer, self._closed = None, None, False
+        self.__init__(state["dataset_dir"], state["zarr_dir"], "r", durable=state["durable"])  # type: ignore[misc]
         self._load()
 
     def close(self) -> None:
@@ -330,11 +331,15 @@ class EpisodeStore:
         self._raw_arrays: dict[str, dict[str, ArrayHandle]] = {}
         if "raw" in self._root:
             for stream, grp in self._root["raw"].groups():
-                if "data" in grp:
-                    base = self._zarr_dir / "raw" / stream / "data"
-                    self._raw_arrays[stream] = {
-                        k: open_handle(a, base / k, f"raw/{stream}/data/{k}") for k, a in grp["data"].arrays()
-                    }
+                if stream.endswith(PARTIAL_SUFFIX):
+                    continue  # a stream being created (or whose creation a crash interrupted)
+                if "data" not in grp or "meta" not in grp or "episode_ends" not in grp["meta"]:
+                    raise CorruptStoreError(f"{self._zarr_dir}/raw/{stream} lacks data/ or meta/episode_ends")
+                self._raw_arrays[stream] = self._open_raw(stream, grp)
+
+    def _open_raw(self, stream: str, grp: zarr.Group) -> dict[str, ArrayHandle]:
+        base = self._zarr_dir / "raw" / stream / "data"
+        return {k: open_handle(a, base / k, f"raw/{stream}/data/{k}") for k, a in grp["data"].arrays()}
 
     def _adopt_foreign(self, zarr_ends: np.ndarray, first: int) -> None:
         """Synthesise metadata for episodes known only from ``meta/episode_ends``."""
@@ -611,6 +616,12 @@ class EpisodeStore:
 
     def _ensure_arrays(self, specs: Mapping[str, KeySpec]) -> None:
         """Create missing ``data/*`` arrays; on a store without frames, drop arrays not in ``specs``."""
+        try:
+            self._make_arrays(specs)
+        except OSError as exc:
+            raise write_error(exc, f"creating arrays in {self._zarr_dir}") from exc
+
+    def _make_arrays(self, specs: Mapping[str, KeySpec]) -> None:
         data = self._root["data"]
         for key in list(self._arrays):
             if key not in specs or self.spec(key) != specs[key]:
@@ -642,8 +653,8 @@ class EpisodeStore:
         except OSError as exc:
             raise write_error(exc, what) from exc
 
-    def _ensure_raw(self, stream: str, sample: Mapping[str, np.ndarray], where: str) -> dict[str, KeySpec]:
-        """Create a raw stream's arrays on first use; check a sample's fields against them."""
+    def _raw_specs(self, stream: str, sample: Mapping[str, Any], where: str) -> dict[str, KeySpec]:
+        """Field specs of a raw stream: the existing stream's (checked against ``sample``) or new ones."""
         if not stream or "/" in stream or stream.startswith("."):
             raise FrameError(f"{where}: invalid raw stream name {stream!r}")
         if stream in self._raw_arrays:
@@ -657,15 +668,29 @@ class EpisodeStore:
             return {k: KeySpec(tuple(a.shape[1:]), np.dtype(a.dtype)) for k, a in arrays.items()}
         if not sample:
             raise FrameError(f"{where}: a raw sample needs at least one field")
-        specs = {k: spec_for_new_key(f"{stream}/{k}", np.asarray(v), where) for k, v in sample.items()}
-        grp = self._root["raw"].require_group(stream)
+        return {k: spec_for_new_key(f"{stream}/{k}", np.asarray(v), where) for k, v in sample.items()}
+
+    def _ensure_raw(self, stream: str, specs: Mapping[str, KeySpec]) -> None:
+        """Create a raw stream's arrays on first use (call inside a recorded write)."""
+        if stream in self._raw_arrays:
+            return
+        try:
+            self._make_raw(stream, specs)
+        except OSError as exc:
+            raise write_error(exc, f"creating raw stream {stream!r} in {self._zarr_dir}") from exc
+
+    def _make_raw(self, stream: str, specs: Mapping[str, KeySpec]) -> None:
+        # Build the stream's group under a temporary name and rename it into place, so a crash never
+        # leaves a half-made stream (a directory rename is atomic).
+        raw_dir = self._zarr_dir / "raw"
+        tmp = raw_dir / f"{stream}.{uuid_lib.uuid4().hex[:12]}{PARTIAL_SUFFIX}"
+        grp = zarr.open_group(str(tmp), mode="w-", zarr_format=2)
+        grp.require_group("meta").create_array(
+            "episode_ends", shape=(0,), chunks=(65536,), dtype="int64", compressors=None
+        )
         data = grp.require_group("data")
-        meta = grp.require_group("meta")
-        ends = meta.create_array("episode_ends", shape=(0,), chunks=(65536,), dtype="int64", compressors=None)
-        del ends
-        arrays = {}
         for k, spec in specs.items():
-            created = data.create_array(
+            data.create_array(
                 k,
                 shape=(0, *spec.shape),
                 chunks=(codecs.chunk_frames(spec.shape, spec.dtype), *spec.shape),
@@ -673,10 +698,8 @@ class EpisodeStore:
                 compressors=codecs.lowdim_compressor(),
                 fill_value=False if spec.dtype == np.bool_ else 0,
             )
-            name = f"raw/{stream}/data/{k}"
-            arrays[k] = open_handle(created, self._zarr_dir / "raw" / stream / "data" / k, name)
-        self._raw_arrays[stream] = arrays
-        return specs
+        os.replace(tmp, raw_dir / stream)
+        self._raw_arrays[stream] = self._open_raw(stream, self._root["raw"][stream])
 
     def _raw_committed(self, stream: str) -> int:
         return int(sum(m.raw_samples.get(stream, 0) for m in self._metas))
@@ -785,7 +808,7 @@ class EpisodeStore:
             for k, a in self._raw_arrays.get(s, {}).items()
             if a.shape[0] < self._raw_committed(s) + n
         ]
-        missing_streams = [s for s in raw_counts if s not in self._raw_arrays]
+        missing_streams = [s for s, n in raw_counts.items() if n and s not in self._raw_arrays]
         if short or missing_streams or not self._arrays:
             logger.warning(
                 "cannot recover the interrupted episode (incomplete arrays %s): dropping it", short
@@ -850,17 +873,19 @@ class EpisodeStore:
                 raise FrameError(f"{where}: raw stream {stream!r} fields need the same length, got {counts}")
             if next(iter(counts.values())) > 0:
                 sample = {f: v[0] for f, v in fields.items()}
-                raw_specs[stream] = self._ensure_raw(stream, sample, where)
+                raw_specs[stream] = self._raw_specs(stream, sample, where)
+        raw_rows = {
+            s: {f: coerce_block(f"{s}/{f}", raw_blocks[s][f], spec[f], where) for f in spec}
+            for s, spec in raw_specs.items()
+        }
         start = self.n_frames
         self._write_progress({"kind": "bulk", "uuid": meta.uuid, "start": start, "pid": os.getpid()})
         try:
             self._ensure_arrays(specs)
             self._write_rows(start, block, f"writing episode {meta.uuid} to {self._zarr_dir}")
             raw_counts = {}
-            for stream, spec in raw_specs.items():
-                rblock = {
-                    f: coerce_block(f"{stream}/{f}", raw_blocks[stream][f], spec[f], where) for f in spec
-                }
+            for stream, rblock in raw_rows.items():
+                self._ensure_raw(stream, raw_specs[stream])
                 self._write_raw_rows(stream, self._raw_committed(stream), rblock, f"writing raw {stream!r}")
                 raw_counts[stream] = len(next(iter(rblock.values())))
             ts = block.get(cv.TIMESTAMP_KEY)

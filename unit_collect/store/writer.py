@@ -124,7 +124,8 @@ class EpisodeWriter:
         self._require_open()
         where = f"{self._where()} (raw {stream!r})"
         if stream not in self._raw_specs:
-            specs = self._guard(lambda: self._store._ensure_raw(stream, sample, where))
+            specs = self._store._raw_specs(stream, sample, where)
+            self._guard(lambda: self._store._ensure_raw(stream, specs))
             self._raw_specs[stream] = specs
             self._raw_buffer[stream] = []
             self._raw_flushed[stream] = 0

@@ -1,4 +1,5 @@
-"""``WS /ws/live``: the live tactile image (binary JPEG messages) and the recording status (JSON).
+"""``WS /ws/live``: the live tactile image (binary JPEG messages) and the recording status (JSON);
+``GET /api/live.mjpeg``: the same images as an MJPEG stream.
 
 The wire format is described in :mod:`unit_collect.service.hub`. A viewer that falls behind skips
 frames; closing the page only ends this connection, never the recording.
@@ -9,10 +10,13 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+from collections.abc import AsyncIterator
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from fastapi.responses import StreamingResponse
 
 from unit_collect.service.deps import LiveDep
+from unit_collect.service.hub import unpack_frame
 
 logger = logging.getLogger(__name__)
 
@@ -51,3 +55,36 @@ async def _drain(websocket: WebSocket) -> None:
     with contextlib.suppress(WebSocketDisconnect, RuntimeError):
         while True:
             await websocket.receive()
+
+
+MJPEG_BOUNDARY = "unitcollectframe"
+
+
+@router.get(
+    "/api/live.mjpeg",
+    response_class=StreamingResponse,
+    responses={200: {"content": {f"multipart/x-mixed-replace; boundary={MJPEG_BOUNDARY}": {}}}},
+)
+async def live_mjpeg(hub: LiveDep) -> StreamingResponse:
+    """The live image as MJPEG (for an ``<img>`` or a video tool), measured against the WebSocket in
+    `unit-collect bench dashboard`. Each part carries ``X-Capture-Time`` (host epoch seconds)."""
+    viewer = hub.subscribe()
+
+    async def parts() -> AsyncIterator[bytes]:
+        try:
+            while True:
+                for item in await viewer.next():
+                    if isinstance(item, bytes):
+                        header, jpeg = unpack_frame(item)
+                        yield (
+                            (
+                                f"--{MJPEG_BOUNDARY}\r\nContent-Type: image/jpeg\r\n"
+                                f"Content-Length: {len(jpeg)}\r\nX-Capture-Time: {header['t']:.6f}\r\n\r\n"
+                            ).encode()
+                            + jpeg
+                            + b"\r\n"
+                        )
+        finally:
+            hub.unsubscribe(viewer)
+
+    return StreamingResponse(parts(), media_type=f"multipart/x-mixed-replace; boundary={MJPEG_BOUNDARY}")

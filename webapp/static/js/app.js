@@ -16,7 +16,9 @@ async function route() {
   if (active === page) return;
   if (active) {
     PAGES[active].hide();
-    document.getElementById(`page-${active}`).hidden = true;
+    const old = document.getElementById(`page-${active}`);
+    old.hidden = true;
+    old.replaceChildren(); // one page in the DOM at a time: no duplicate ids, no hidden live views
   }
   active = page;
   for (const a of document.querySelectorAll("nav a")) a.classList.toggle("active", a.dataset.page === page);

@@ -43,7 +43,7 @@ function field(name, rawSchema, root, path, values, skip) {
   if (schema.type === "object" && schema.properties) {
     const keys = Object.keys(schema.properties).filter((k) => !skip.includes([...path, k].join(".")));
     const children = keys.map((k) => field(k, schema.properties[k], root, [...path, k], values, skip));
-    const node = el("fieldset", { "data-path": path.join(".") }, el("legend", {}, schema.description ? `${title}: ${schema.description}` : title), children.map((c) => c[0]));
+    const node = el("fieldset", { "data-path": path.join(".") }, el("legend", {}, schema.description ? `${name}: ${schema.description}` : name), children.map((c) => c[0]));
     return [node, () => Object.fromEntries(children.map((c, i) => [keys[i], c[1]()]))];
   }
   let input;

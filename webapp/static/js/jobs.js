@@ -86,6 +86,17 @@ async function loadQueue() {
     : el("p", { class: "muted" }, "No jobs yet."));
 }
 
+/** Summary rows: scalars, and the scalars of nested sections as "section.key" (one level). */
+function flatten(summary) {
+  const rows = [];
+  for (const [k, v] of Object.entries(summary)) {
+    if (v && typeof v === "object" && !Array.isArray(v)) {
+      for (const [k2, v2] of Object.entries(v)) if (typeof v2 !== "object") rows.push([`${k}.${k2}`, v2]);
+    } else if (typeof v !== "object") rows.push([k, v]);
+  }
+  return rows;
+}
+
 function renderDetail(job) {
   const p = job.progress || {};
   ui.detailHead.replaceChildren(el("h3", {}, job.name, " ", badge(job.state)),
@@ -94,7 +105,7 @@ function renderDetail(job) {
     job.error ? el("p", { class: "badge failed" }, job.error) : null);
   if (job.summary) {
     clear(ui.summary, el("h3", {}, "Final metrics"), el("table", { class: "data", id: "job-summary" },
-      el("tbody", {}, Object.entries(job.summary).filter(([, v]) => typeof v !== "object").map(([k, v]) => el("tr", {}, el("td", {}, k), el("td", { class: "mono" }, typeof v === "number" ? fmt(v, 4) : String(v)))))));
+      el("tbody", {}, flatten(job.summary).map(([k, v]) => el("tr", {}, el("td", {}, k), el("td", { class: "mono" }, typeof v === "number" ? fmt(v, 4) : String(v)))))));
   }
   const shown = new Set([...ui.images.querySelectorAll("img")].map((i) => i.dataset.name));
   const latest = {};

@@ -1,0 +1,146 @@
+"""End to end through the UI in Chromium, against a real `unit-collect serve` with the simulated Mini and
+the simulated Motive: record episodes on the Collect page, find them in Episodes, label (text shown
+escaped) and trim one, freeze a split, launch a tiny pretraining job and watch it finish. Saves the
+screenshots used in docs/dashboard.md."""
+
+from __future__ import annotations
+
+import json
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+SCREENSHOTS = Path(__file__).resolve().parents[2] / "docs" / "img"
+pytestmark = pytest.mark.browser
+
+HOSTILE_LABEL = '<img src=x onerror="window.pwned=1">nut'
+
+
+def api(server, path: str) -> object:
+    with urllib.request.urlopen(server.base + path, timeout=10) as response:
+        return json.loads(response.read())
+
+
+def shot(page, name: str) -> None:
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SCREENSHOTS / f"dashboard-{name}.png"))
+
+
+def wait_until(condition, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.2)
+
+
+def open_page(page, server, name: str) -> None:
+    page.goto(f"{server.base}/#{name}")
+    page.wait_for_selector(f"body[data-ready={name}]", timeout=20_000)
+
+
+def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
+    dialogs: list[str] = []
+
+    def on_dialog(dialog) -> None:
+        dialogs.append(dialog.type)
+        dialog.accept("e2e" if dialog.type == "prompt" else None)
+
+    page.on("dialog", on_dialog)
+
+    # --- Collect: a new dataset, the live view, one episode with Record/Stop, one with a duration ---
+    open_page(page, server, "collect")
+    page.wait_for_function("window.unitLive.frames >= 2", timeout=30_000)
+    page.click("text=New…")
+    page.wait_for_function("document.querySelector('select[name=dataset]').value === 'e2e'")
+    page.fill("input[name=object]", "ball")
+    page.press("input[name=object]", "Tab")  # change event: select the object
+    page.fill("input[name=countdown]", "1")
+    page.click("#record")
+    page.wait_for_selector(".countdown:not([hidden])", timeout=10_000)  # the countdown shows first
+    page.wait_for_selector(".rec-dot:not([hidden])", timeout=15_000)
+    page.wait_for_function(
+        "document.querySelector('.rec-dot').textContent.match(/REC ([3-9]|\\d\\d)/)", timeout=20_000
+    )
+    shot(page, "collect")
+    page.reload()  # the recording belongs to the server: a reload shows it still running
+    page.wait_for_selector("body[data-ready=collect]")
+    page.wait_for_selector(".rec-dot:not([hidden])", timeout=10_000)
+    page.keyboard.press("s")  # keyboard shortcut: stop
+    page.wait_for_selector("text=Saved episode 0", timeout=20_000)
+    page.fill("input[name=countdown]", "0")
+    page.fill("input[name=duration]", "1.5")
+    page.evaluate("document.activeElement.blur()")  # shortcuts are off while typing in a field
+    page.keyboard.press("r")  # record again; stops by itself after 1.5 s
+    wait_until(lambda: len(api(server, "/api/datasets/e2e/episodes")) == 2, timeout_s=30)
+    episodes = api(server, "/api/datasets/e2e/episodes")
+    assert [e["object"] for e in episodes] == ["ball", "ball"]
+    assert all(e["stored_frames"] >= 3 for e in episodes)
+
+    # --- Episodes: open, label with hostile text, trim with the keyboard ---
+    open_page(page, server, "episodes")
+    page.select_option("#page-episodes select[name=dataset]", "e2e")
+    page.click("#episode-table tbody tr[data-index='0']")
+    page.wait_for_function("document.getElementById('player-frame').naturalWidth === 320")
+    page.fill("#labels input[name=object]", HOSTILE_LABEL)
+    page.fill("#labels input[name=tags]", "e2e, pressed")
+    page.fill("#labels textarea[name=notes]", "recorded by the browser test")
+    page.click("#save-labels")
+    page.wait_for_selector("text=Labels saved")
+    cell = page.locator("#episode-table tbody tr[data-index='0'] td.object")
+    assert cell.inner_text() == HOSTILE_LABEL  # shown as text ...
+    assert page.evaluate("window.pwned") is None  # ... never run as HTML
+    page.keyboard.press("ArrowRight")
+    page.keyboard.press("[")
+    page.wait_for_selector("text=kept 1–")
+    stored = episodes[0]["stored_frames"]
+    page.keyboard.press("Shift+ArrowRight")  # clipped to the last frame when the episode is short
+    page.keyboard.press("ArrowLeft")
+    page.keyboard.press("]")
+    end = min(1 + 10, stored - 1) - 1
+    page.wait_for_selector(f"text=kept 1–{end}")
+    shot(page, "episodes")
+    labelled = api(server, "/api/datasets/e2e/episodes/0")
+    assert labelled["object"] == HOSTILE_LABEL and labelled["tags"] == ["e2e", "pressed"]
+    assert labelled["trim"] == [1, end + 1]
+
+    # --- Splits: freeze one (grouped by episode), audit it ---
+    open_page(page, server, "splits")
+    page.select_option("#page-splits select[name=dataset]", "e2e")
+    page.fill("input[name=val_ratio]", "0.5")
+    page.click("#freeze-split")
+    page.wait_for_selector("#frozen-badge")
+    sides = page.locator("#split-table td.side").all_inner_texts()
+    assert sorted(sides) == ["train", "val"]
+    page.click("#audit-split")
+    page.wait_for_selector("#audit-result")
+    shot(page, "splits")
+
+    # --- Jobs: a tiny pretraining run from the form, watched until it finishes ---
+    open_page(page, server, "jobs")
+    page.select_option("select[name=kind]", "pretrain")
+    page.select_option("#page-jobs select[name=dataset]", "e2e")
+    page.select_option("select[name=preset]", "tiny")
+    page.click("text=Configuration (defaults of the preset)")
+    assert page.input_value("#cfg-trainer-steps") == "200"  # the preset's default is shown
+    page.fill("#cfg-trainer-steps", "-1")
+    page.click("#launch")
+    page.wait_for_selector("text=trainer.steps: must be >= 1")  # bounds enforced before sending
+    page.fill("#cfg-trainer-steps", "3")
+    page.fill("#cfg-trainer-batch_size", "4")
+    page.fill("#cfg-trainer-log_every", "1")
+    page.fill("input[name=name]", "tiny e2e run")
+    page.click("#launch")
+    page.wait_for_selector("#job-detail:not([hidden])")
+    page.wait_for_selector("#job-table .badge.succeeded", timeout=240_000)
+    page.wait_for_selector("#job-summary", timeout=20_000)
+    page.wait_for_selector("#job-images img", timeout=20_000)  # reconstruction grid / latent image
+    assert "final_eval.probe_l1" in page.inner_text("#job-summary")
+    assert "step 3/3" in page.inner_text("#job-progress")
+    assert "$ " in page.inner_text("#job-log")  # the streamed log starts with the command line
+    page.evaluate("document.querySelector('#page-jobs details').open = false; window.scrollTo(0, 0)")
+    page.screenshot(path=str(SCREENSHOTS / "dashboard-jobs.png"), full_page=True)
+    (job,) = api(server, "/api/jobs")
+    assert job["state"] == "succeeded" and job["summary"]["steps"] == 3
+    assert dialogs == ["prompt"]

@@ -1,0 +1,52 @@
+"""The recorder with the real NatNet client and the simulated Motive over UDP: Motive stops and restarts."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+from recorder_fakes import FakeSensor
+
+from hardware.natnet.client import NatNetClient
+from hardware.natnet.sim_motive import SimMotive, SimMotiveConfig
+from unit_collect import geometry as g
+from unit_collect.conventions import POSE6D_KEY, POSE_VALID_KEY, TIMESTAMP_KEY, TRUE_POSE6D_KEY
+from unit_collect.recorder import TAG_MOCAP_SILENT, Recorder, RecorderConfig
+from unit_collect.store import EpisodeMeta, EpisodeStore
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_motive_restart_mid_episode(store: EpisodeStore, scenario) -> None:
+    config = SimMotiveConfig(command_port=_free_port(), data_port=_free_port())
+    motive = SimMotive(config, scenario=scenario).start()
+    client = NatNetClient("127.0.0.1", config.command_port, bodies=["sensor", "usb_plug"])
+    try:
+        with Recorder(store, FakeSensor(scenario), client, RecorderConfig(mocap_silent_s=0.3)) as rec:
+            rec.start_episode(EpisodeMeta(object="usb_plug"), duration_s=4.0)
+            time.sleep(1.0)
+            motive.stop()  # Motive closed mid-episode
+            time.sleep(1.0)
+            assert rec.status().mocap == "silent"
+            motive.start()  # ... and opened again on the same ports
+            assert rec.wait(10.0)
+            final = rec.status()
+    finally:
+        motive.stop()
+    assert final.mocap == "ok"
+    ep, meta = store.episode(0), store.episode_meta(0)
+    t = ep[TIMESTAMP_KEY] - ep[TIMESTAMP_KEY][0]
+    valid = ep[POSE_VALID_KEY]
+    assert valid[t < 0.8].all()
+    assert not valid[(t > 1.2) & (t < 1.9)].any()
+    assert valid[t > 3.2].all(), "poses must be valid again once the restarted server streams"
+    assert TAG_MOCAP_SILENT in meta.tags
+    good = valid.astype(bool)
+    pose, truth = ep[POSE6D_KEY][good].astype(np.float64), ep[TRUE_POSE6D_KEY][good].astype(np.float64)
+    assert np.linalg.norm(pose[:, :3] - truth[:, :3], axis=1).max() < 1e-3
+    assert g.quat_angle(pose[:, 3:], truth[:, 3:]).max() < 0.01
