@@ -22,7 +22,7 @@ from collections.abc import Callable, Sequence
 import torch
 from pydantic import BaseModel
 
-from training.config import PRESETS, HeadConfig, PretrainConfig, TrainerConfig, build_config
+from training.config import PRESETS, HeadConfig, PretrainConfig, build_config
 from training.losses import adaptive_weight, generator_loss, hinge_d_loss
 from training.pose_head import PoseHead
 from training.trainer import Runtime
@@ -93,7 +93,9 @@ def _pretrain_step(cfg: PretrainConfig, rt: Runtime, batch: int) -> Callable[[],
     return step
 
 
-def _pose_steps(cfg: PretrainConfig, rt: Runtime, batch: int) -> tuple[Callable[[], None], Callable[[], None]]:
+def _pose_steps(
+    cfg: PretrainConfig, rt: Runtime, batch: int
+) -> tuple[Callable[[], None], Callable[[], None]]:
     enc = rt.prepare(FrozenEncoder(cfg.model)).eval()
     head = rt.prepare(PoseHead(cfg.model.latent_shape, 4, HeadConfig()))
     opt = torch.optim.AdamW(head.parameters(), lr=1e-4)
@@ -127,7 +129,9 @@ def bench_train(
     loader: bool = True,
 ) -> TrainBench:
     """Images/s of pretraining and pose-head steps for ``presets`` (see the module docstring)."""
-    dev = torch.device("cuda" if device == "cuda" or (device == "auto" and torch.cuda.is_available()) else "cpu")
+    dev = torch.device(
+        "cuda" if device == "cuda" or (device == "auto" and torch.cuda.is_available()) else "cpu"
+    )
     batch = batch_size or (32 if dev.type == "cuda" else 2)
     rows: list[BenchRow] = []
     for preset in presets:
@@ -136,12 +140,23 @@ def bench_train(
             rt = Runtime(dev, amp=amp, channels_last=amp)
             torch.manual_seed(0)
             full, cached = _pose_steps(cfg, rt, batch)
-            for what, fn in (("pretrain", _pretrain_step(cfg, rt, batch)), ("pose_head", full),
-                             ("pose_head_cached", cached)):
+            for what, fn in (
+                ("pretrain", _pretrain_step(cfg, rt, batch)),
+                ("pose_head", full),
+                ("pose_head_cached", cached),
+            ):
                 sec = _time(fn, steps, dev)
                 rows.append(
-                    BenchRow(what=what, preset=preset, device=str(dev), amp=amp, batch_size=batch, steps=steps,
-                             images_per_s=batch / sec, step_ms=sec * 1000)
+                    BenchRow(
+                        what=what,
+                        preset=preset,
+                        device=str(dev),
+                        amp=amp,
+                        batch_size=batch,
+                        steps=steps,
+                        images_per_s=batch / sec,
+                        step_ms=sec * 1000,
+                    )
                 )
                 log.info("%s %s amp=%s: %.1f images/s", what, preset, amp, batch / sec)
     result = TrainBench(torch_threads=torch.get_num_threads(), rows=rows)
@@ -156,7 +171,9 @@ def bench_train(
 
 def format_table(result: TrainBench) -> str:
     """The bench result as a plain-text table."""
-    lines = [f"{'what':18s} {'preset':6s} {'device':6s} {'amp':5s} {'batch':>5s} {'images/s':>10s} {'ms/step':>9s}"]
+    lines = [
+        f"{'what':18s} {'preset':6s} {'device':6s} {'amp':5s} {'batch':>5s} {'images/s':>10s} {'ms/step':>9s}"
+    ]
     for r in result.rows:
         lines.append(
             f"{r.what:18s} {r.preset:6s} {r.device:6s} {r.amp!s:5s} {r.batch_size:5d} {r.images_per_s:10.1f}"

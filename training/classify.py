@@ -48,7 +48,8 @@ def _episode_labels(cfg: ClassifyConfig) -> tuple[dict[int, int], list[str]]:
         if value is None:
             raise DataError(
                 f"{cfg.data.dataset}: no '{cfg.label_key}' key and episode {ep} has neither class_label nor "
-                f"'{cfg.label_meta}' metadata; label the episodes (store relabel) or add a '{cfg.label_key}' key"
+                f"'{cfg.label_meta}' metadata; label the episodes (store relabel) or add a "
+                f"'{cfg.label_key}' key"
             )
         raw[ep] = str(value)
     names = sorted(set(raw.values()))
@@ -114,7 +115,9 @@ def _read_label_values(cfg: ClassifyConfig) -> list[int]:
     finally:
         store.close()
     if len(values) < 2:
-        raise DataError(f"{cfg.data.dataset}: '{cfg.label_key}' holds {len(values)} distinct value(s); need 2+")
+        raise DataError(
+            f"{cfg.data.dataset}: '{cfg.label_key}' holds {len(values)} distinct value(s); need 2+"
+        )
     return [int(v) for v in values]
 
 

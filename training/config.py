@@ -55,7 +55,7 @@ class VQGANModelConfig(_Section):
         [1, 1, 2, 4],
         min_length=1,
         max_length=6,
-        description="Channel multiplier per resolution level; len-1 stride-2 downsamplings (x8 for 4 levels).",
+        description="Channel multiplier per level; len-1 stride-2 downsamplings (x8 for 4 levels).",
     )
     num_res_blocks: int = Field(
         2, ge=0, le=8, description="Residual blocks per encoder level (+1 in decoder)."
@@ -64,7 +64,9 @@ class VQGANModelConfig(_Section):
         [16], description="Feature heights (pixels) at which a self-attention block is inserted."
     )
     dropout: float = Field(0.0, ge=0.0, le=0.9, description="Dropout inside residual blocks.")
-    norm_groups: int = Field(32, ge=1, le=64, description="GroupNorm groups (the paper: 32; tiny uses fewer).")
+    norm_groups: int = Field(
+        32, ge=1, le=64, description="GroupNorm groups (the paper: 32; tiny uses fewer)."
+    )
     z_channels: int = Field(3, ge=1, le=256, description="Channels of the encoder output z.")
     embed_dim: int = Field(3, ge=1, le=256, description="Codebook vector size (channels of the latent).")
     n_embed: int = Field(1024, ge=2, le=65536, description="Number of codebook entries.")
@@ -321,7 +323,7 @@ def load_config_file(path: Path) -> dict[str, Any]:
     except (json.JSONDecodeError, yaml.YAMLError) as exc:
         raise ConfigError(
             f"config file {path} is not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {exc}"
-        )
+        ) from None
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -339,7 +341,7 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
         try:
             value = yaml.safe_load(raw) if raw.strip() else None
         except yaml.YAMLError as exc:
-            raise ConfigError(f"override {item!r}: cannot parse value: {exc}")
+            raise ConfigError(f"override {item!r}: cannot parse value: {exc}") from None
         node = out
         parts = key.strip().split(".")
         for part in parts[:-1]:

@@ -62,8 +62,12 @@ def open_side(
     """The frames of one split side (``"all"`` = every active episode) at ``image_hw``."""
     try:
         return TactileDataset(
-            dataset, side=side, keys=list(keys), split=split, image_hw=tuple(image_hw) if image_hw else None,
-            with_index=with_index
+            dataset,
+            side=side,
+            keys=list(keys),
+            split=split,
+            image_hw=tuple(image_hw) if image_hw else None,
+            with_index=with_index,
         )
     except LoaderError as exc:
         raise DataError(str(exc)) from None

@@ -93,11 +93,17 @@ def build_backbone(cfg: _HeadJobConfig) -> tuple[nn.Module, dict[str, Any]]:
         enc = load_encoder(cfg.representation)
         if cfg.finetune:
             enc.unfreeze()
-        return enc, {"latent_shape": enc.latent_shape, "image_size": enc.image_size, "frozen": not cfg.finetune}
+        return enc, {
+            "latent_shape": enc.latent_shape,
+            "image_size": enc.image_size,
+            "frozen": not cfg.finetune,
+        }
     if cfg.backbone == "cnn-scratch":
         arch = VQGANModelConfig()
         if cfg.representation is not None:
-            arch = VQGANModelConfig.model_validate(read_checkpoint(resolve_checkpoint(cfg.representation))["config"]["model"])
+            arch = VQGANModelConfig.model_validate(
+                read_checkpoint(resolve_checkpoint(cfg.representation))["config"]["model"]
+            )
         enc = FrozenEncoder(arch).unfreeze()
         return enc, {"latent_shape": enc.latent_shape, "image_size": enc.image_size, "frozen": False}
     from training.policy.obs_encoder import ResNetGN  # the one ResNet of the code base (GroupNorm)
@@ -125,7 +131,9 @@ def _encode_all(
 
 def _targets(cfg: _HeadJobConfig, task: HeadTask, split: ResolvedSplit, side: str) -> torch.Tensor:
     """Targets of one side, read without the images."""
-    ds = open_side(cfg.data.dataset, task.keys, side=side, split=split.split, image_hw=None, with_index=task.with_index)
+    ds = open_side(
+        cfg.data.dataset, task.keys, side=side, split=split.split, image_hw=None, with_index=task.with_index
+    )
     out = []
     for start in range(0, len(ds), 1024):
         items = ds.__getitems__(list(range(start, min(start + 1024, len(ds)))))
@@ -149,7 +157,11 @@ def _train(cfg: _HeadJobConfig, run: RunDir, task: HeadTask, resume: bool) -> di
     keys = [image_key, *[k for k in task.keys if k != image_key]]
     sides = {
         side: open_side(
-            cfg.data.dataset, keys, side=side, split=split.split, image_hw=info["image_size"],
+            cfg.data.dataset,
+            keys,
+            side=side,
+            split=split.split,
+            image_hw=info["image_size"],
             with_index=task.with_index,
         )
         for side in ("train", split.eval_side)
@@ -161,18 +173,35 @@ def _train(cfg: _HeadJobConfig, run: RunDir, task: HeadTask, resume: bool) -> di
         t0 = time.time()
         train_ds = _encode_all(rt, backbone, train_raw, task, image_key, cfg.trainer.batch_size)
         eval_ds = _encode_all(rt, backbone, eval_raw, task, image_key, cfg.trainer.batch_size)
-        log.info("encoded %d + %d frames with the frozen encoder in %.1f s", len(train_ds), len(eval_ds), time.time() - t0)
+        log.info(
+            "encoded %d + %d frames with the frozen encoder in %.1f s",
+            len(train_ds),
+            len(eval_ds),
+            time.time() - t0,
+        )
         model: nn.Module = PoseHead(info["latent_shape"], task.out_dim, cfg.head)
     else:
         train_ds, eval_ds = train_raw, eval_raw
         model = HeadModel(
-            backbone, task.out_dim, cfg.head, latent_shape=info.get("latent_shape"), feature_dim=info.get("feature_dim")
+            backbone,
+            task.out_dim,
+            cfg.head,
+            latent_shape=info.get("latent_shape"),
+            feature_dim=info.get("feature_dim"),
         )
     model = rt.prepare(model)
     n_train = count_trainable(model)
-    log.info("%s: backbone %s (%s), %d trainable parameters", task.name, cfg.backbone, "frozen" if cached else "trained", n_train)
+    log.info(
+        "%s: backbone %s (%s), %d trainable parameters",
+        task.name,
+        cfg.backbone,
+        "frozen" if cached else "trained",
+        n_train,
+    )
 
-    head_params = [p for n, p in model.named_parameters() if p.requires_grad and not n.startswith("backbone.")]
+    head_params = [
+        p for n, p in model.named_parameters() if p.requires_grad and not n.startswith("backbone.")
+    ]
     enc_params = [p for n, p in model.named_parameters() if p.requires_grad and n.startswith("backbone.")]
     groups = [{"params": head_params, "lr": cfg.optim.lr}]
     if enc_params:
@@ -246,10 +275,16 @@ def _train(cfg: _HeadJobConfig, run: RunDir, task: HeadTask, resume: bool) -> di
     last = loop.run(step_fn, lr_fn=lambda: opt.param_groups[0]["lr"])
     evals = [m for m in run.read_metrics() if m.get("kind") == "eval"]
     tail = evals[-cfg.final_last_n :]
-    final = {k: float(np.mean([e[k] for e in tail])) for k in tail[-1] if k not in ("kind", "step", "epoch", "time")}
+    final = {
+        k: float(np.mean([e[k] for e in tail]))
+        for k in tail[-1]
+        if k not in ("kind", "step", "epoch", "time")
+    }
     baseline = None
     if task.baseline_fn is not None:
-        baseline = task.baseline_fn(*(_targets(cfg, task, split, side) for side in ("train", split.eval_side)))
+        baseline = task.baseline_fn(
+            *(_targets(cfg, task, split, side) for side in ("train", split.eval_side))
+        )
     summary = {
         "job": task.name,
         "backbone": cfg.backbone,

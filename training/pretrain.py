@@ -31,7 +31,7 @@ from training.data import episode_metas, evenly_spaced, open_side, read_images, 
 from training.losses import adaptive_weight, generator_loss, hinge_d_loss, load_lpips, ssim
 from training.rundir import RunDir
 from training.trainer import Loop, run_job, setup_runtime, unwrap
-from training.vqgan import VQGAN, PatchDiscriminator, describe, load_state_strict
+from training.vqgan import VQGAN, CheckpointError, PatchDiscriminator, describe, load_state_strict
 from unit_collect.loader import TactileDataset
 
 log = logging.getLogger(__name__)
@@ -170,7 +170,7 @@ def _train(cfg: PretrainConfig, run: RunDir, resume: bool) -> dict[str, Any]:
         opt_ae.load_state_dict(state["opt_ae"])
         if disc is not None:
             if "disc" not in state:
-                raise RuntimeError(
+                raise CheckpointError(
                     f"{run.latest_checkpoint} has no discriminator; it was trained with --no-disc"
                 )
             load_state_strict(disc, state["disc"], f"checkpoint {run.latest_checkpoint} (discriminator)")

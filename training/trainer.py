@@ -15,6 +15,7 @@ which owns everything else:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -47,7 +48,7 @@ class JobCancelled(RuntimeError):
     """Raised by :meth:`Loop.run` after a SIGTERM/SIGINT, once ``latest.pt`` is written."""
 
 
-# --- runtime ---------------------------------------------------------------------------------------
+# --- runtime --------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -136,7 +137,7 @@ def unwrap(module: nn.Module) -> nn.Module:
     return module.module if isinstance(module, nn.parallel.DistributedDataParallel) else module
 
 
-# --- data order ----------------------------------------------------------------------------------------
+# --- data order -----------------------------------------------------------------------------------
 
 
 class ResumableBatchSampler(Sampler[list[int]]):
@@ -213,7 +214,7 @@ def make_loader(
     )
 
 
-# --- RNG state and checkpoints -----------------------------------------------------------------------------
+# --- RNG state and checkpoints --------------------------------------------------------------------
 
 
 def rng_state() -> dict[str, Any]:
@@ -253,22 +254,28 @@ def cosine_with_warmup(optimizer: torch.optim.Optimizer, warmup_steps: int, tota
     return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
-# --- stop signal -------------------------------------------------------------------------------------------
+# --- stop signal ----------------------------------------------------------------------------------
 
 
 class StopSignal:
-    """SIGTERM/SIGINT set a flag that the loop checks after each step (the safe point)."""
+    """SIGTERM/SIGINT set a flag that the loop checks after each step (the safe point).
+
+    Re-entering an active instance (the loop inside :func:`run_job`) keeps its handlers and flag.
+    """
 
     def __init__(self) -> None:
         self.requested = False
         self._previous: dict[int, Any] = {}
+        self._depth = 0
 
     def __enter__(self) -> StopSignal:
+        self._depth += 1
+        if self._depth > 1:
+            return self
         for sig in (signal.SIGTERM, signal.SIGINT):
-            try:
+            # Outside the main thread signal handlers cannot be set: run without them.
+            with contextlib.suppress(ValueError):
                 self._previous[sig] = signal.signal(sig, self._handle)
-            except ValueError:  # not the main thread: no handlers (e.g. called from a test thread)
-                pass
         return self
 
     def _handle(self, signum: int, _frame: Any) -> None:
@@ -276,11 +283,19 @@ class StopSignal:
         self.requested = True
 
     def __exit__(self, *exc: object) -> None:
+        self._depth -= 1
+        if self._depth > 0:
+            return
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
+        self._previous.clear()
 
 
-# --- the loop ------------------------------------------------------------------------------------------------
+# The StopSignal of the job running in this process (set by run_job, used by Loop.run).
+_ACTIVE_STOP: list[StopSignal] = []
+
+
+# --- the loop -------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -482,7 +497,7 @@ class Loop:
         last_progress = time.time()
         pin = self.rt.device.type == "cuda"
         try:
-            with StopSignal() as stop:
+            with _ACTIVE_STOP[-1] if _ACTIVE_STOP else StopSignal() as stop:
                 while self.step < self.total_steps:
                     epoch, start_batch = divmod(self.step, self.steps_per_epoch)
                     self.sampler.set_position(epoch, start_batch)
@@ -545,7 +560,7 @@ def _batch_size(batch: Any) -> int:
     return 1
 
 
-# --- job wrapper -------------------------------------------------------------------------------------------------
+# --- job wrapper ----------------------------------------------------------------------------------
 
 
 def run_job(run: RunDir, body: Callable[[], dict[str, Any]]) -> dict[str, Any]:
@@ -561,7 +576,13 @@ def run_job(run: RunDir, body: Callable[[], dict[str, Any]]) -> dict[str, Any]:
     if root.level > logging.INFO or root.level == logging.NOTSET:
         root.setLevel(logging.INFO)
     try:
-        return body()
+        # Handlers from the start: a SIGTERM during setup (e.g. caching latents) stops after the first step.
+        with StopSignal() as stop:
+            _ACTIVE_STOP.append(stop)
+            try:
+                return body()
+            finally:
+                _ACTIVE_STOP.pop()
     except JobCancelled:
         raise
     except BaseException as exc:

@@ -132,7 +132,10 @@ class Encoder(nn.Module):
         for i, mult in enumerate(cfg.ch_mult):
             c_in, c_out = cfg.ch * mults[i], cfg.ch * mult
             g = cfg.norm_groups
-            blocks = [ResnetBlock(c_in if j == 0 else c_out, c_out, cfg.dropout, g) for j in range(cfg.num_res_blocks)]
+            blocks = [
+                ResnetBlock(c_in if j == 0 else c_out, c_out, cfg.dropout, g)
+                for j in range(cfg.num_res_blocks)
+            ]
             attns = [AttnBlock(c_out, g) for _ in blocks] if res in cfg.attn_resolutions else []
             last = i == len(cfg.ch_mult) - 1
             levels.append(_Level(blocks, attns, None if last else Downsample(c_out)))

@@ -16,9 +16,10 @@ The taxim stage dominates (about 50-90 ms per 240x320 frame on one core); ``rend
 (fixed batch size, so jax compiles once) and keeps rendered images in an on-disk cache keyed by a hash
 of everything that determines them, so a replayed scenario or a re-made test dataset costs no taxim
 time. jax's compiled programs are cached on disk too (first start 5-10 s, later starts about 1.5 s).
-Rendering is deterministic for the same batch; the same height map at another position in a batch can
-differ by a few grey levels at some pixels (float rounding in XLA's batched FFT convolutions), so the
-dataset writer always batches an episode the same way and its datasets are reproducible bit for bit.
+XLA runs single-threaded here (``--xla_cpu_multi_thread_eigen=false``): its threaded kernels made the same
+frame differ by a few grey levels from run to run. The same height map at another position in a batch
+can still differ slightly (XLA's batched FFT convolutions), so the dataset writer always batches an
+episode the same way and its datasets are reproducible bit for bit.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import hashlib
 import logging
 import os
 import threading
+import warnings
 from pathlib import Path
 
 import cv2
@@ -40,6 +42,7 @@ from unit_collect.conventions import MARKER_GRID, TACTILE_HEIGHT, TACTILE_WIDTH
 
 log = logging.getLogger(__name__)
 
+_DETERMINISTIC_XLA = "--xla_cpu_multi_thread_eigen=false"
 RENDER_VERSION = "1"  # bump when the rendering changes, so cached frames are not reused
 CALIB_WIDTH = 640  # taxim's GelSight Mini calibration is 480x640
 
@@ -56,6 +59,12 @@ def get_taxim():  # -> taxim's TaximJax (left untyped: jax is an optional depend
 
     jax's compiled programs are cached under ``default_cache_dir() / "jax"`` (shared by all renderers).
     """
+    # XLA's multi-threaded CPU kernels split reductions by thread timing, so the same height map can
+    # render a few grey levels differently from run to run; one thread makes frames reproducible and
+    # is no slower on a shared 2-core machine. XLA reads the flag when its backend starts.
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _DETERMINISTIC_XLA not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {_DETERMINISTIC_XLA}".strip()
     try:
         import jax
         import taxim
@@ -69,8 +78,18 @@ def get_taxim():  # -> taxim's TaximJax (left untyped: jax is an optional depend
     jax.config.update("jax_compilation_cache_dir", str(jax_cache))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    try:  # no public way to ask whether XLA_FLAGS could still take effect
+        from jax._src.xla_bridge import backends_are_initialized
+
+        late = backends_are_initialized() and _DETERMINISTIC_XLA not in flags
+    except ImportError:
+        late = False
+    if late:
+        log.warning("jax started before the simulator: its frames may vary by a few grey levels per run")
     log.info("starting taxim (GelSight Mini calibration, jax %s)", jax.default_backend())
-    return taxim.Taxim(calib_folder=taxim.CALIB_GELSIGHT_MINI, backend="jax", device="cpu")
+    with warnings.catch_warnings():  # taxim passes jit's deprecated `device=`: its business, not the user's
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return taxim.Taxim(calib_folder=taxim.CALIB_GELSIGHT_MINI, backend="jax", device="cpu")
 
 
 def pixel_mm_at(width: int) -> float:

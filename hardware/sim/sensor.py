@@ -195,16 +195,21 @@ class SimSensor(TactileSensor):
     def _render_loop(self) -> None:
         ahead = max(1, round(self.config.lookahead_s * self.config.rate_hz))
         batch = self.config.batch_size
+        batch_s = 0.0  # how long the last batch took
         while not self._render_stop.is_set():
             with self._ready:
-                # Never render frames that are already late; never run more than `ahead` frames ahead.
-                start = max(self._render_k, self._due_k() + 1, self._next_k)
-                if start >= self._due_k() + ahead + 1:
+                # Never render frames that will be late when done; never run more than `ahead` ahead.
+                due = self._due_k()
+                lead = min(math.ceil(batch_s / self.period_s), ahead - 1)  # frames due while we render
+                start = max(self._render_k, self._next_k, due + 1 + lead)
+                if start > due + ahead:
                     self._ready.wait(self.period_s / 2)
                     continue
             ks = np.arange(start, start + batch)
             try:
+                t0 = time.perf_counter()
                 rendered = self._render_batch(ks)
+                batch_s = time.perf_counter() - t0
             except Exception as exc:  # reported to the reader via _grab
                 log.exception("sim render failed")
                 with self._ready:

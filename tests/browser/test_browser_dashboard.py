@@ -78,6 +78,23 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     assert [e["object"] for e in episodes] == ["ball", "ball"]
     assert all(e["stored_frames"] >= 3 for e in episodes)
 
+    # --- Jobs: launch a tiny pretraining run from the form (it trains while we label) ---
+    open_page(page, server, "jobs")
+    page.select_option("select[name=kind]", "pretrain")
+    page.select_option("#page-jobs select[name=dataset]", "e2e")
+    page.select_option("select[name=preset]", "tiny")
+    page.click("text=Configuration (defaults of the preset)")
+    assert page.input_value("#cfg-trainer-steps") == "200"  # the preset's default is shown
+    page.fill("#cfg-trainer-steps", "-1")
+    page.click("#launch")
+    page.wait_for_selector("text=trainer.steps: must be >= 1")  # bounds enforced before sending
+    page.fill("#cfg-trainer-steps", "3")
+    page.fill("#cfg-trainer-batch_size", "4")
+    page.fill("#cfg-trainer-log_every", "1")
+    page.fill("input[name=name]", "tiny e2e run")
+    page.click("#launch")
+    page.wait_for_selector("#job-detail:not([hidden])")
+
     # --- Episodes: open, label with hostile text, trim with the keyboard ---
     open_page(page, server, "episodes")
     page.select_option("#page-episodes select[name=dataset]", "e2e")
@@ -117,22 +134,9 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     page.wait_for_selector("#audit-result")
     shot(page, "splits")
 
-    # --- Jobs: a tiny pretraining run from the form, watched until it finishes ---
+    # --- Jobs: back on the page, watch the run finish ---
     open_page(page, server, "jobs")
-    page.select_option("select[name=kind]", "pretrain")
-    page.select_option("#page-jobs select[name=dataset]", "e2e")
-    page.select_option("select[name=preset]", "tiny")
-    page.click("text=Configuration (defaults of the preset)")
-    assert page.input_value("#cfg-trainer-steps") == "200"  # the preset's default is shown
-    page.fill("#cfg-trainer-steps", "-1")
-    page.click("#launch")
-    page.wait_for_selector("text=trainer.steps: must be >= 1")  # bounds enforced before sending
-    page.fill("#cfg-trainer-steps", "3")
-    page.fill("#cfg-trainer-batch_size", "4")
-    page.fill("#cfg-trainer-log_every", "1")
-    page.fill("input[name=name]", "tiny e2e run")
-    page.click("#launch")
-    page.wait_for_selector("#job-detail:not([hidden])")
+    page.click("#job-table a:has-text('tiny e2e run')")
     page.wait_for_selector("#job-table .badge.succeeded", timeout=240_000)
     page.wait_for_selector("#job-summary", timeout=20_000)
     page.wait_for_selector("#job-images img", timeout=20_000)  # reconstruction grid / latent image

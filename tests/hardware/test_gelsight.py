@@ -216,5 +216,6 @@ def test_open_sensor_gelsight_spec_and_read_timeout(fake_sysfs: FakeSysfs) -> No
     with _mini(fake_sysfs, cap) as mini:
         mini.read(timeout_ms=5000)
         cap.period = 0.5  # the camera slows to 2 fps: slower than the read below waits
+        mini.read(timeout_ms=5000)  # (a frame grabbed before the slow-down)
         with pytest.raises(ReadTimeout, match="no new frame within 50 ms"):
             mini.read(timeout_ms=50)

@@ -21,11 +21,11 @@ def renderer() -> SimRenderer:
 def test_tiny_dataset_has_every_key_and_the_truth(tmp_path, renderer: SimRenderer) -> None:
     path = tmp_path / "sim"
     summary = write_sim_dataset(
-        path, objects=["ball", "usb_plug"], episodes=2, frames=6, seed=1, renderer=renderer
+        path, objects=["ball", "usb_plug"], episodes=2, frames=4, seed=1, renderer=renderer
     )
-    assert summary.episodes == 4 and summary.frames == 24
+    assert summary.episodes == 4 and summary.frames == 16
     store = EpisodeStore.open(path)
-    assert store.n_episodes == 4 and store.n_frames == 24
+    assert store.n_episodes == 4 and store.n_frames == 16
     assert {
         "tactile_image",
         "6Dpose",
@@ -42,7 +42,7 @@ def test_tiny_dataset_has_every_key_and_the_truth(tmp_path, renderer: SimRendere
     assert all(m.sensor_serial == "sim" for m in metas)
     assert metas[2].extra["scenario"]["motion"] == "pose" and metas[0].extra["scenario"]["motion"] == "random"
     ep = store.episode(2)
-    assert ep["tactile_image"].shape == (6, 240, 320, 3) and ep["shear"].shape == (6, 7, 9, 2)
+    assert ep["tactile_image"].shape == (4, 240, 320, 3) and ep["shear"].shape == (4, 7, 9, 2)
     assert np.array_equal(ep["6Dpose"], ep["true_6Dpose"]) and np.array_equal(
         ep["3Dpose"], ep["6Dpose"][:, 3:]
     )

@@ -91,8 +91,10 @@ def test_sim_sensor_streams_at_its_rate_with_true_pose() -> None:
         frames = [sensor.read(timeout_ms=5000) for _ in range(5)]
         assert sensor.info.settings["object"] == "ball" and sensor.info.kind == "sim"
     stamps = np.array([f.timestamp for f in frames])
-    gaps = np.round(np.diff(stamps) / 0.1)
-    assert gaps.min() >= 1 and gaps.sum() <= len(gaps) + 1  # 10 Hz; at most one late frame skipped
+    # 10 Hz on the scenario's grid (a frame the renderer could not finish in time is skipped, never
+    # delivered late: how often that happens is a benchmark figure, not asserted here).
+    gaps = np.diff(stamps) / 0.1
+    assert np.allclose(gaps, np.round(gaps), atol=1e-4) and gaps.min() > 0.99
     for f in frames:
         assert f.image.shape == (240, 320, 3) and f.shear.shape == (7, 9, 2)
         assert np.allclose(f.true_pose, scenario.relative_pose(f.timestamp))

@@ -195,3 +195,29 @@ def test_corrupt_attributes_are_reported(filled, dataset: Path) -> None:
     attrs.write_text("{not json")
     with pytest.raises(CorruptStoreError, match="not valid JSON"):
         EpisodeStore.open(dataset)
+
+
+def test_full_disk_during_compact_leaves_the_store_unchanged(filled, dataset: Path, monkeypatch) -> None:
+    store = filled(3, 4)
+    store.delete(0)
+    _fail_writes_after(monkeypatch, allowed=0, match=".compacting")
+    with pytest.raises(DiskFullError, match="the store is unchanged"):
+        store.compact()
+    monkeypatch.undo()
+    assert not list(dataset.glob("*.compacting"))
+    assert store.n_episodes == 2 and store.verify().ok
+    check_episode(store, 1, 1, 4)
+
+
+def test_reader_during_a_live_write_sees_committed_episodes_only(filled, dataset: Path) -> None:
+    store = filled(3)
+    with store.begin_episode(flush_frames=2) as ep:
+        for i in range(5):
+            ep.append(frame(1, i))
+        reader = EpisodeStore.open(dataset)
+        assert reader.n_episodes == 1 and reader.n_frames == 3
+        report = reader.verify()
+        assert report.ok and any("uncommitted rows" in p.message for p in report.problems)
+        with pytest.raises(IndexError):
+            reader.read_frames(cv.TACTILE_KEY, [3])
+    assert EpisodeStore.open(dataset).n_episodes == 2

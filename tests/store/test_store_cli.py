@@ -71,15 +71,18 @@ def test_locked_store_is_a_clear_error(filled, dataset: Path) -> None:
 
 
 @pytest.mark.parametrize("command", ["info", "verify", "compact"])
-def test_bad_path_exits_2_without_traceback(tmp_path: Path, command: str) -> None:
+def test_bad_path_exits_2_with_one_line(tmp_path: Path, command: str) -> None:
+    result = runner.invoke(app, ["store", command, str(tmp_path / "missing")])
+    assert result.exit_code == 2 and isinstance(result.exception, SystemExit)
+    assert result.output.strip() == f"error: {tmp_path / 'missing'} does not exist"
+
+
+def test_installed_command_reports_without_traceback(tmp_path: Path) -> None:
     proc = subprocess.run(
-        [str(CLI), "store", command, str(tmp_path / "missing")],
-        capture_output=True,
-        text=True,
-        timeout=60,
+        [str(CLI), "store", "info", str(tmp_path)], capture_output=True, text=True, timeout=60
     )
     assert proc.returncode == 2
-    assert "does not exist" in proc.stderr and "Traceback" not in proc.stderr + proc.stdout
+    assert "is not an episode store" in proc.stderr and "Traceback" not in proc.stderr + proc.stdout
 
 
 def test_help_on_every_command() -> None:

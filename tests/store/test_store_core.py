@@ -161,6 +161,7 @@ def test_attributes_round_trip(filled, dataset: Path) -> None:
     store.close()
     reader = EpisodeStore.open(dataset)
     assert reader.get_attr("split")["mode"] == "unit" and reader.get_attr("missing", 3) == 3
+    assert reader.attrs == {"split": {"mode": "unit", "train": ["a"], "val": []}}
     assert json.loads((reader.zarr_path / ".zattrs").read_text())["split"]["train"] == ["a"]
 
 

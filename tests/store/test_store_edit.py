@@ -145,3 +145,23 @@ def test_compact_interrupted_between_renames_is_undone(filled, dataset: Path) ->
     with EpisodeStore.open(dataset, mode="a") as restored:
         assert restored.n_episodes == 2 and restored.verify().ok
     assert sorted(p.name for p in dataset.iterdir() if "zarr" in p.name) == ["replay_buffer.zarr"]
+
+
+def test_merge_copies_raw_streams_and_long_episodes_in_blocks(dataset: Path, tmp_path: Path) -> None:
+    src = EpisodeStore.create(dataset, durable=False)
+    n = 150  # more than one copy block
+    arrays = {
+        cv.POSE6D_KEY: np.arange(n * 7, dtype=np.float32).reshape(n, 7),
+        cv.TIMESTAMP_KEY: np.arange(n) / 10,
+    }
+    src.add_episode(arrays, raw={"mocap": {"t": np.arange(500) / 240, "valid": np.ones(500, bool)}})
+    with src.begin_episode() as ep:
+        ep.append({cv.POSE6D_KEY: np.ones(7, np.float32), cv.TIMESTAMP_KEY: 99.0})
+        ep.extend_raw("mocap", {"t": np.array([1.0, 2.0]), "valid": np.array([True, False])})
+    src.close()
+    dst = EpisodeStore.create(tmp_path / "dst", durable=False)
+    assert dst.merge(dataset).added == [0, 1]
+    np.testing.assert_array_equal(dst.episode(0)[cv.POSE6D_KEY], arrays[cv.POSE6D_KEY])
+    np.testing.assert_allclose(dst.raw("mocap", 0)["t"], np.arange(500) / 240)
+    assert list(dst.raw("mocap", 1)["valid"]) == [True, False]
+    assert dst.episode_meta(0).rate_hz == pytest.approx(10.0) and dst.verify().ok

@@ -99,3 +99,17 @@ def test_zarr_path_itself_is_accepted(filled, dataset: Path, mode: str) -> None:
     with EpisodeStore.open(dataset / "replay_buffer.zarr", mode=mode) as store:  # type: ignore[arg-type]
         assert store.path == dataset and store.n_frames == 2
     assert not os.path.exists(dataset / "replay_buffer.zarr" / ".unit_collect.lock")
+
+
+def test_unit_store_merges_into_ours_with_fresh_uuids(tmp_path: Path) -> None:
+    arrays = _write_unit_style(tmp_path / "unit", [3, 0, 2])  # diffusion_policy allows empty episodes
+    dst = EpisodeStore.create(tmp_path / "ours", durable=False)
+    report = dst.merge(tmp_path / "unit")
+    assert report.added == [0, 1] and report.skipped_empty == 1
+    np.testing.assert_array_equal(dst.read_range("6Dpose", 3, 5), arrays["6Dpose"][3:5])
+    assert dst.episode_meta(1).extra == {
+        "merged_from": str(tmp_path / "unit" / "replay_buffer.zarr"),
+        "source_index": 2,
+    }
+    again = dst.merge(tmp_path / "unit")  # positional uuids mean nothing across stores: copied again
+    assert len(again.added) == 2 and dst.n_episodes == 4

@@ -24,18 +24,24 @@ def pose_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def mixed_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """6 episodes alternating two objects (bar, disc), for classification and other-object grids."""
-    return write_pose_store(tmp_path_factory.mktemp("data") / "mixed", episodes=6, frames=12, objects=("bar", "disc"))
+    return write_pose_store(
+        tmp_path_factory.mktemp("data") / "mixed", episodes=6, frames=12, objects=("bar", "disc")
+    )
 
 
 @pytest.fixture(scope="session")
 def pretrained(pose_store: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A tiny pretraining run (200 steps) on ``pose_store``: the representation of the head tests."""
+    """A tiny pretraining run (100 steps, GAN from 50) on ``pose_store``: the representation of the head
+    tests."""
     from training.config import PretrainConfig, build_config
     from training.pretrain import run_pretrain
 
     out = tmp_path_factory.mktemp("runs") / "pretrain"
     cfg = build_config(
-        PretrainConfig, preset="tiny", flags={"data": {"dataset": str(pose_store)}}, overrides=["image_every=100"]
+        PretrainConfig,
+        preset="tiny",
+        flags={"data": {"dataset": str(pose_store)}},
+        overrides=["image_every=100", "trainer.steps=100"],
     )
     run_pretrain(cfg, out)
     return out

@@ -58,8 +58,22 @@ def test_pose_3d_beats_a_constant_predictor_on_held_out_episodes(
     pretrained: Path, pose_store: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "pose3d"
-    r = runner.invoke(app, ["train", "pose", str(pose_store), "--representation", str(pretrained), "--task", "3d",
-                            "--out", str(out), "--preset", "tiny"])
+    r = runner.invoke(
+        app,
+        [
+            "train",
+            "pose",
+            str(pose_store),
+            "--representation",
+            str(pretrained),
+            "--task",
+            "3d",
+            "--out",
+            str(out),
+            "--preset",
+            "tiny",
+        ],
+    )
     assert r.exit_code == 0, r.output
     run = RunDir(out)
     summary = run.read_summary()
@@ -86,8 +100,26 @@ def test_pose_6d_reports_labelled_position_errors_on_the_saved_split(
     finally:
         store.close()
     out = tmp_path / "pose6d"
-    r = runner.invoke(app, ["train", "pose", str(store_copy), "--representation", str(pretrained), "--task", "6d",
-                            "--out", str(out), "--preset", "tiny", "--epochs", "2", "--eval-every", "1"])
+    r = runner.invoke(
+        app,
+        [
+            "train",
+            "pose",
+            str(store_copy),
+            "--representation",
+            str(pretrained),
+            "--task",
+            "6d",
+            "--out",
+            str(out),
+            "--preset",
+            "tiny",
+            "--epochs",
+            "2",
+            "--eval-every",
+            "1",
+        ],
+    )
     assert r.exit_code == 0, r.output
     summary = RunDir(out).read_summary()
     assert summary["split"]["source"] == "saved" and summary["split"]["eval_episodes"] == len(split.val)
@@ -97,28 +129,84 @@ def test_pose_6d_reports_labelled_position_errors_on_the_saved_split(
 
 
 @pytest.mark.parametrize("backbone", ["cnn-scratch", "resnet34-scratch"])
-def test_from_scratch_baselines_train_end_to_end(backbone: str, pose_store: Path, tmp_path: Path) -> None:
+def test_from_scratch_baselines_train_end_to_end(
+    backbone: str, pretrained: Path, pose_store: Path, tmp_path: Path
+) -> None:
     out = tmp_path / backbone
-    r = runner.invoke(app, ["train", "pose", str(pose_store), "--backbone", backbone, "--out", str(out),
-                            "--preset", "tiny", "--steps", "2", "--batch-size", "2",
-                            "--set", "data.max_frames=8"])
+    # cnn-scratch takes the encoder architecture (not the weights) of --representation: tiny here.
+    args = ["--representation", str(pretrained)] if backbone == "cnn-scratch" else []
+    r = runner.invoke(
+        app,
+        [
+            "train",
+            "pose",
+            str(pose_store),
+            "--backbone",
+            backbone,
+            "--out",
+            str(out),
+            "--preset",
+            "tiny",
+            "--steps",
+            "2",
+            "--batch-size",
+            "2",
+            *args,
+        ],
+    )
     assert r.exit_code == 0, r.output
     summary = RunDir(out).read_summary()
     assert summary["backbone"] == backbone and summary["steps"] == 2
-    assert summary["trainable_parameters"] > (20e6 if backbone == "resnet34-scratch" else 25e6)
+    tiny_encoder_and_head = 23_183 + 26_468
+    assert summary["trainable_parameters"] == (
+        21_301_220 if backbone == "resnet34-scratch" else tiny_encoder_and_head
+    )
 
 
-def test_classify_from_episode_metadata_and_finetune(pretrained: Path, mixed_store: Path, tmp_path: Path) -> None:
+def test_classify_from_episode_metadata_and_finetune(
+    pretrained: Path, mixed_store: Path, tmp_path: Path
+) -> None:
     out = tmp_path / "cls"
-    r = runner.invoke(app, ["train", "classify", str(mixed_store), "--representation", str(pretrained),
-                            "--out", str(out), "--preset", "tiny"])
+    r = runner.invoke(
+        app,
+        [
+            "train",
+            "classify",
+            str(mixed_store),
+            "--representation",
+            str(pretrained),
+            "--out",
+            str(out),
+            "--preset",
+            "tiny",
+            "--epochs",
+            "40",
+            "--eval-every",
+            "4",
+        ],
+    )
     assert r.exit_code == 0, r.output
     summary = RunDir(out).read_summary()
     assert summary["classes"] == ["bar", "disc"] and "episode metadata" in summary["label_source"]
-    assert summary["final"]["accuracy"] >= 0.9
+    assert summary["final"]["accuracy"] >= summary["constant_baseline"]["accuracy"] + 0.5, summary
     ft = tmp_path / "cls_ft"
-    r = runner.invoke(app, ["train", "classify", str(mixed_store), "--representation", str(pretrained),
-                            "--out", str(ft), "--preset", "tiny", "--finetune", "--steps", "3"])
+    r = runner.invoke(
+        app,
+        [
+            "train",
+            "classify",
+            str(mixed_store),
+            "--representation",
+            str(pretrained),
+            "--out",
+            str(ft),
+            "--preset",
+            "tiny",
+            "--finetune",
+            "--steps",
+            "3",
+        ],
+    )
     assert r.exit_code == 0, r.output
     fsum = RunDir(ft).read_summary()
     assert fsum["finetune"] is True and fsum["trainable_parameters"] > summary["trainable_parameters"]

@@ -114,3 +114,14 @@ def test_sampling_noise_depends_on_the_seed() -> None:
     b = sched.sample(zero_eps, shape, global_cond=cond, generator=torch.Generator().manual_seed(2))
     assert a.shape == shape
     assert not torch.equal(a, b)
+
+
+def test_sample_prediction_steps_with_the_predicted_clean_sequence() -> None:
+    sched = DDIMScheduler(DDIMConfig(prediction="sample"))
+    x0 = torch.rand(2, 16, 3) * 2 - 1
+    eps = torch.randn(2, 16, 3)
+    xt = sched.add_noise(x0, eps, torch.full((2,), 40))
+    prev = sched.step(x0, 40, xt, prev_t=36)  # the network output IS the clean sample here
+    assert torch.allclose(prev, sched.add_noise(x0, eps, torch.full((2,), 36)), atol=1e-5)
+    assert torch.equal(sched.training_target(x0, eps), x0)
+    assert torch.equal(DDIMScheduler().training_target(x0, eps), eps)

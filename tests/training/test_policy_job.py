@@ -4,6 +4,8 @@ store error, and the frozen encoder staying frozen."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,9 +13,11 @@ import pytest
 import torch
 
 from training.config import PretrainConfig, build_config
+from training.data import resolve_split
 from training.policy.config import POLICY_PRESETS, PolicyConfig, PolicyDataConfig
 from training.policy.data import PolicyDataError, discover_keys
 from training.policy.job import PolicyJob, train_policy
+from training.policy.runner import PolicyRunner
 from training.rundir import RunDir
 from training.trainer import save_checkpoint, setup_runtime
 from training.vqgan import VQGAN
@@ -46,13 +50,14 @@ def unit_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A store in the UniT authors' policy layout: action[t] = qpos[t + 1] (a learnable relation)."""
     path = tmp_path_factory.mktemp("policy") / "aloha"
     rng = np.random.default_rng(0)
-    store = EpisodeStore.create(path)
+    store = EpisodeStore.create(path, durable=False)  # test data: no os.sync per episode
     try:
         for _ in range(N_EPISODES):
             traj = _trajectory(rng, N_FRAMES, 14)
             arrays = {
                 "tactile_left_image": _tactile_frames(rng, N_FRAMES),
-                "cam_high": np.full((N_FRAMES, 64, 64, 3), 90, np.uint8) + rng.integers(0, 8, (N_FRAMES, 64, 64, 3), dtype=np.uint8),
+                "cam_high": np.full((N_FRAMES, 64, 64, 3), 90, np.uint8)
+                + rng.integers(0, 8, (N_FRAMES, 64, 64, 3), dtype=np.uint8),
                 "qpos": traj[:-1],
                 "action": traj[1:],
             }
@@ -67,7 +72,7 @@ def our_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One of our recording stores: tactile_image + 6Dpose + timestamp, no action key."""
     path = tmp_path_factory.mktemp("policy") / "ours"
     rng = np.random.default_rng(1)
-    store = EpisodeStore.create(path)
+    store = EpisodeStore.create(path, durable=False)  # test data: no os.sync per episode
     try:
         for e in range(4):
             pose = np.zeros((N_FRAMES, 7), dtype=np.float32)
@@ -97,13 +102,15 @@ def representation(tmp_path_factory: pytest.TempPathFactory, unit_store: Path) -
 def _config(dataset: Path, representation: Path, **flags: object) -> PolicyConfig:
     data = {"data": {"dataset": str(dataset)}, "representation": str(representation)}
     trainer = {"threads": 1, **flags.pop("trainer", {})}  # one thread: tiny ops on a shared 2-core machine
-    return build_config(PolicyConfig, preset="tiny", presets=POLICY_PRESETS, flags={**data, **flags, "trainer": trainer})
+    return build_config(
+        PolicyConfig, preset="tiny", presets=POLICY_PRESETS, flags={**data, **flags, "trainer": trainer}
+    )
 
 
 def test_tiny_policy_on_the_unit_layout_beats_constant_predictors(
     unit_store: Path, representation: Path, tmp_path: Path
 ) -> None:
-    cfg = _config(unit_store, representation, trainer={"steps": 150})
+    cfg = _config(unit_store, representation, trainer={"steps": 40})
     summary = train_policy(cfg, tmp_path / "run")
 
     run = RunDir(tmp_path / "run")
@@ -113,21 +120,38 @@ def test_tiny_policy_on_the_unit_layout_beats_constant_predictors(
     metrics = run.read_metrics()
     assert any(m["kind"] == "train" and "loss" in m for m in metrics)
     evals = [m for m in metrics if m["kind"] == "eval"]
-    assert evals and evals[-1]["step"] == 150
+    assert evals and evals[-1]["step"] == 40
     assert run.latest_checkpoint.is_file() and run.best_checkpoint.is_file()
     assert summary["keys"]["tactile"] == ["tactile_left_image"]
     assert summary["keys"]["camera"] == ["cam_high"]
     assert summary["keys"]["lowdim"] == ["qpos"]
     final = summary["final"]
     # Held-out episodes: the learnt policy must clearly beat predicting zeros or the training mean.
-    assert final["action_mse"] < 0.7 * final["baseline_mean_mse"], final
-    assert final["action_mse"] < 0.7 * final["baseline_zero_mse"], final
+    assert final["action_mse"] < 0.25 * final["baseline_mean_mse"], final
+    assert final["action_mse"] < 0.25 * final["baseline_zero_mse"], final
     # The training loss fell.
     losses = [m["loss"] for m in metrics if m["kind"] == "train"]
     assert np.mean(losses[-3:]) < 0.6 * losses[0]
 
+    # The saved policy runs on raw observations of a held-out episode, as a rollout would.
+    runner = PolicyRunner.load(tmp_path / "run")
+    held_out = resolve_split(unit_store, val_ratio=cfg.split.val_ratio, seed=cfg.split.seed).split.val[0]
+    with EpisodeStore.open(unit_store) as store:
+        frames = store.episode_slice(held_out)
+        obs = {k: store.read_range(k, frames.start + 4, frames.start + 6) for k in runner.keys.lowdim}
+        obs |= {
+            k: store.read_range(k, frames.start + 4, frames.start + 6)
+            for k in ("tactile_left_image", "cam_high")
+        }
+        true = store.read_range("action", frames.start + 5, frames.start + 13)
+    executed = runner.executed(runner.predict(obs))
+    assert executed.shape == (8, 14)
+    assert np.mean((executed - true) ** 2) < 0.25 * np.mean(true**2)
 
-def test_our_store_derives_actions_from_the_next_pose(our_store: Path, representation: Path, tmp_path: Path) -> None:
+
+def test_our_store_derives_actions_from_the_next_pose(
+    our_store: Path, representation: Path, tmp_path: Path
+) -> None:
     cfg = _config(our_store, representation, trainer={"steps": 6, "log_every": 3})
     summary = train_policy(cfg, tmp_path / "run")
     assert summary["keys"] == {
@@ -141,9 +165,11 @@ def test_our_store_derives_actions_from_the_next_pose(our_store: Path, represent
 
 
 def test_store_without_actions_lists_the_keys_present(tmp_path: Path, representation: Path) -> None:
-    store = EpisodeStore.create(tmp_path / "bad")
+    store = EpisodeStore.create(tmp_path / "bad", durable=False)
     rng = np.random.default_rng(2)
-    store.add_episode({"tactile_left_image": _tactile_frames(rng, 20), "qpos": np.zeros((20, 14), np.float32)})
+    store.add_episode(
+        {"tactile_left_image": _tactile_frames(rng, 20), "qpos": np.zeros((20, 14), np.float32)}
+    )
     store.close()
     cfg = _config(tmp_path / "bad", representation)
     with pytest.raises(PolicyDataError, match=r"no action key 'action'.*qpos.*tactile_left_image"):
@@ -165,7 +191,7 @@ def test_key_discovery_rules() -> None:
     assert found.tactile == ["tactile_left_image", "tactile_right_image"]
     assert found.camera == ["cam_high", "cam_low"]
     assert (found.lowdim, found.action, found.action_from) == (["qpos"], "action", None)
-    with pytest.raises(PolicyDataError, match="camera keys .*'cam_side'.* keys present: action"):
+    with pytest.raises(PolicyDataError, match=r"camera keys .*'cam_side'.* keys present: action"):
         discover_keys(keys, PolicyDataConfig(dataset=Path("."), camera_keys=["cam_side"]))
     no_fallback = PolicyDataConfig(dataset=Path("."), action_key="act", action_fallback=None)
     with pytest.raises(PolicyDataError, match="no action key 'act'"):
@@ -196,3 +222,33 @@ def test_the_encoder_stays_frozen_while_the_policy_trains(
     encoder_ids = {id(p) for p in encoder.parameters()}
     assert not encoder_ids & {id(p) for p in job.net.parameters()}
     assert not any(k.startswith("encoder.") for k in job.state()["model"])
+
+
+def test_resume_continues_from_the_latest_checkpoint(
+    our_store: Path, representation: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "run"
+    train_policy(_config(our_store, representation, trainer={"steps": 4, "log_every": 2}), out)
+    first = torch.load(RunDir(out).latest_checkpoint, weights_only=False)
+    assert first["step"] == 4
+    longer = build_config(PolicyConfig, base=RunDir(out).read_config(), flags={"trainer": {"steps": 8}})
+    summary = train_policy(longer, out, resume=True)
+    assert summary["steps"] == 8
+    steps = [m["step"] for m in RunDir(out).read_metrics() if m["kind"] == "train"]
+    assert steps == [2, 4, 6, 8]
+    with pytest.raises(Exception, match="already holds a run"):
+        train_policy(longer, out)
+
+
+def test_the_cli_trains_a_tiny_policy(our_store: Path, representation: Path, tmp_path: Path) -> None:
+    out = tmp_path / "cli_run"
+    cmd = [
+        str(Path(sys.executable).with_name("unit-collect")), "train", "policy", str(our_store),
+        "--representation", str(representation), "--out", str(out), "--tiny", "--steps", "2",
+        "--set", "trainer.threads=1",
+    ]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    headline = json.loads(done.stdout.strip().splitlines()[-1])
+    assert headline["steps"] == 2 and "action_mse" in headline
+    assert RunDir(out).read_summary()["keys"]["action_from"] == "6Dpose"

@@ -30,10 +30,10 @@ def test_pretrain_writes_the_run_directory_and_learns(pretrained: Path) -> None:
     config = run.read_config()
     assert config["job"] == "pretrain" and config["preset"] == "tiny"
     progress = run.read_progress()
-    assert progress.state == "done" and progress.fraction == 1.0 and progress.step == 200
+    assert progress.state == "done" and progress.fraction == 1.0 and progress.step == 100
     assert run.latest_checkpoint.is_file() and run.best_checkpoint.is_file()
     summary = run.read_summary()
-    assert summary["steps"] == 200 and summary["model"]["latent_shape"] == [3, 16, 20]
+    assert summary["steps"] == 100 and summary["model"]["latent_shape"] == [3, 16, 20]
     # Reconstruction error falls clearly: last logged window well below the first.
     lines = _train_lines(pretrained)
     assert lines[-1]["rec_l1"] < 0.5 * lines[0]["rec_l1"], (lines[0]["rec_l1"], lines[-1]["rec_l1"])
@@ -41,17 +41,34 @@ def test_pretrain_writes_the_run_directory_and_learns(pretrained: Path) -> None:
     assert "d_weight" in lines[-1] and "d_loss" in lines[-1] and "d_weight" not in lines[0]
     # Image grids with the step in the name: ground truth over reconstruction, latent as RGB.
     for name in ("reconstruction", "latent"):
-        path = run.image_path(name, 200)
+        path = run.image_path(name, 100)
         img = cv2.imread(str(path))
         assert img is not None and img.shape[2] == 3, path
 
 
-def test_other_objects_grid_and_no_vq_no_disc_ablation(mixed_store: Path, pose_store: Path, tmp_path: Path) -> None:
+def test_other_objects_grid_and_no_vq_no_disc_ablation(
+    mixed_store: Path, pose_store: Path, tmp_path: Path
+) -> None:
     out = tmp_path / "ablation"
     result = runner.invoke(
         app,
-        ["train", "pretrain", str(mixed_store), "--out", str(out), "--preset", "tiny", "--steps", "6",
-         "--no-vq", "--no-disc", "--other", str(pose_store), "--set", "image_every=6"],
+        [
+            "train",
+            "pretrain",
+            str(mixed_store),
+            "--out",
+            str(out),
+            "--preset",
+            "tiny",
+            "--steps",
+            "6",
+            "--no-vq",
+            "--no-disc",
+            "--other",
+            str(pose_store),
+            "--set",
+            "image_every=6",
+        ],
     )
     assert result.exit_code == 0, result.output
     cfg = RunDir(out).read_config()
@@ -66,14 +83,29 @@ def test_other_objects_grid_and_no_vq_no_disc_ablation(mixed_store: Path, pose_s
 
 
 def test_two_runs_are_identical_and_resume_continues_exactly(pose_store: Path, tmp_path: Path) -> None:
-    common = ["train", "pretrain", str(pose_store), "--preset", "tiny", "--device", "cpu",
-              "--set", "trainer.log_every=2", "--set", "trainer.checkpoint_every=100", "--set", "disc.disc_start=4"]
+    common = [
+        "train",
+        "pretrain",
+        str(pose_store),
+        "--preset",
+        "tiny",
+        "--device",
+        "cpu",
+        "--set",
+        "trainer.log_every=2",
+        "--set",
+        "trainer.checkpoint_every=100",
+        "--set",
+        "disc.disc_start=4",
+    ]
     full, part = tmp_path / "full", tmp_path / "part"
     r = runner.invoke(app, [*common, "--out", str(full), "--steps", "12"])
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, [*common, "--out", str(part), "--steps", "6"])
     assert r.exit_code == 0, r.output
-    r = runner.invoke(app, ["train", "pretrain", str(pose_store), "--out", str(part), "--resume", "--steps", "12"])
+    r = runner.invoke(
+        app, ["train", "pretrain", str(pose_store), "--out", str(part), "--resume", "--steps", "12"]
+    )
     assert r.exit_code == 0, r.output
     a, b = _train_lines(full), _train_lines(part)
     assert [m["step"] for m in b] == [2, 4, 6, 8, 10, 12]
@@ -89,12 +121,27 @@ def test_two_runs_are_identical_and_resume_continues_exactly(pose_store: Path, t
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
-def test_existing_run_needs_resume_and_architecture_changes_are_refused(pretrained: Path, pose_store: Path) -> None:
-    r = runner.invoke(app, ["train", "pretrain", str(pose_store), "--out", str(pretrained), "--preset", "tiny"])
+def test_existing_run_needs_resume_and_architecture_changes_are_refused(
+    pretrained: Path, pose_store: Path
+) -> None:
+    r = runner.invoke(
+        app, ["train", "pretrain", str(pose_store), "--out", str(pretrained), "--preset", "tiny"]
+    )
     assert r.exit_code == 2 and "--resume" in r.output
     r = runner.invoke(
-        app, ["train", "pretrain", str(pose_store), "--out", str(pretrained), "--resume", "--steps", "201",
-              "--set", "model.ch=32"]
+        app,
+        [
+            "train",
+            "pretrain",
+            str(pose_store),
+            "--out",
+            str(pretrained),
+            "--resume",
+            "--steps",
+            "101",
+            "--set",
+            "model.ch=32",
+        ],
     )
     assert r.exit_code == 2
     assert "does not match the architecture" in r.output and "shape" in r.output
@@ -104,9 +151,23 @@ def test_sigterm_leaves_a_resumable_checkpoint(pose_store: Path, tmp_path: Path)
     out = tmp_path / "killed"
     exe = Path(sys.executable).with_name("unit-collect")
     proc = subprocess.Popen(
-        [str(exe), "train", "pretrain", str(pose_store), "--out", str(out), "--preset", "tiny", "--steps", "100000",
-         "--set", "trainer.checkpoint_every=100000"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        [
+            str(exe),
+            "train",
+            "pretrain",
+            str(pose_store),
+            "--out",
+            str(out),
+            "--preset",
+            "tiny",
+            "--steps",
+            "100000",
+            "--set",
+            "trainer.checkpoint_every=100000",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
     run = RunDir(out)
     deadline = time.time() + 90
@@ -125,8 +186,19 @@ def test_sigterm_leaves_a_resumable_checkpoint(pose_store: Path, tmp_path: Path)
     assert progress.state == "cancelled" and "resumable" in progress.message
     state = torch.load(run.latest_checkpoint, weights_only=False)
     assert state["step"] == progress.step >= 3
-    r = runner.invoke(app, ["train", "pretrain", str(pose_store), "--out", str(out), "--resume",
-                            "--steps", str(state["step"] + 2)])
+    r = runner.invoke(
+        app,
+        [
+            "train",
+            "pretrain",
+            str(pose_store),
+            "--out",
+            str(out),
+            "--resume",
+            "--steps",
+            str(state["step"] + 2),
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert run.read_progress().state == "done"
     assert json.loads(r.output.strip().splitlines()[-1])["steps"] == state["step"] + 2

@@ -16,8 +16,8 @@ MM_PER_PX = 0.0625  # GelSight Mini at 320x240
 def pose_frame(yaw: float, x_m: float, y_m: float, shape: str) -> np.ndarray:
     """A 240x320 BGR tactile-like frame: a bright bar (or disc) rotated by ``yaw``, shifted by (x, y)."""
     img = np.full(cv.TACTILE_SHAPE, (90, 110, 100), dtype=np.uint8)
-    cx = int(round(160 + x_m * 1000 / MM_PER_PX))
-    cy = int(round(120 + y_m * 1000 / MM_PER_PX))
+    cx = round(160 + x_m * 1000 / MM_PER_PX)
+    cy = round(120 + y_m * 1000 / MM_PER_PX)
     if shape == "bar":
         cv2.ellipse(img, (cx, cy), (90, 14), float(np.degrees(yaw)), 0, 360, (200, 230, 160), -1)
     else:

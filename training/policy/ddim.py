@@ -126,11 +126,12 @@ class DDIMScheduler:
         device: torch.device | str = "cpu",
     ) -> torch.Tensor:
         """Draw ``shape`` samples: start from N(0, I) and denoise with ``model(x, t, global_cond)``."""
-        x = torch.randn(shape, generator=generator, device=device, dtype=global_cond.dtype)
+        # The chain runs in float32 even under bf16 autocast: 16 small updates would lose precision.
+        x = torch.randn(shape, generator=generator, device=device, dtype=torch.float32)
         steps = self.timesteps.tolist()
         for i, t in enumerate(steps):
             prev_t = steps[i + 1] if i + 1 < len(steps) else -1
             t_batch = torch.full((shape[0],), t, dtype=torch.int64, device=device)
-            out = model(x, t_batch, global_cond)
+            out = model(x, t_batch, global_cond).float()
             x = self.step(out, t, x, prev_t=prev_t, generator=generator)
         return x

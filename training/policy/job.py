@@ -136,7 +136,7 @@ class PolicyJob:
         )
         self.lr_schedule: Any = None  # made once the loop knows its total steps
         logger.info(
-            "policy: keys %s; %d train / %d held-out (%s) episodes; %d / %d windows; %.2f M trainable parameters",
+            "policy: keys %s; %d train / %d held-out (%s) episodes; %d / %d windows; %.2f M trainable",
             asdict(self.keys),
             self.n_train_episodes,
             self.n_heldout_episodes,
@@ -288,8 +288,9 @@ def train_policy(cfg: PolicyConfig, out: Path | str, *, resume: bool = False) ->
     """Run the policy job into run directory ``out`` and return its summary (also ``summary.json``).
 
     With ``resume`` the run continues from ``checkpoints/latest.pt`` (``cfg`` should be the saved config,
-    possibly with a longer schedule: the CLI reloads it). Raises :class:`training.trainer.JobCancelled` after SIGTERM (a resumable checkpoint is
-    written first), :class:`PolicyDataError` for a store that cannot feed the policy.
+    possibly with a longer schedule: the CLI reloads it). Raises :class:`training.trainer.JobCancelled`
+    after SIGTERM (a resumable checkpoint is written first), :class:`PolicyDataError` for a store that
+    cannot feed the policy.
     """
     run = RunDir(out)
     run.prepare(resume=resume)

@@ -84,7 +84,7 @@ class PolicyNet(nn.Module):
     def forward(
         self, obs: dict[str, torch.Tensor], action: torch.Tensor, scheduler: DDIMScheduler
     ) -> torch.Tensor:
-        """Training loss: MSE to the noise (or clean actions) of one batch (noise from the global torch RNG)."""
+        """Training loss of one batch: MSE to the noise (or to the clean actions); global torch RNG."""
         cond = self.obs_encoder(obs)
         noise = torch.randn_like(action)
         # DDPM-IP (released config): perturb only the noise used to build the input, not the target.

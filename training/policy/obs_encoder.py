@@ -48,7 +48,7 @@ class TactileLatents(nn.Module):
         super().__init__()
         self.encoder = encoder
         self.encoder.requires_grad_(False)
-        self.encoder.eval()
+        self.eval()
 
     @property
     def latent_shape(self) -> tuple[int, int, int]:

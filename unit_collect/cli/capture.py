@@ -290,14 +290,18 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 f"{d['speedup']:.1f}x"
             )
         if record:
-            r = figures["recording"] = _bench_recording(
-                minutes=minutes,
-                rate_hz=rate,
-                mocap_rate_hz=mocap_rate,
-                seed=seed,
-                motion=motion,
-                render_size=_size(sim_render_size) if sim_render_size else None,
-            )
+            try:
+                r = figures["recording"] = _bench_recording(
+                    minutes=minutes,
+                    rate_hz=rate,
+                    mocap_rate_hz=mocap_rate,
+                    seed=seed,
+                    motion=motion,
+                    render_size=_size(sim_render_size) if sim_render_size else None,
+                )
+            except RuntimeError as e:
+                typer.echo(f"recording benchmark failed: {e}", err=True)
+                raise typer.Exit(1) from e
             for line in _recording_lines(r):
                 typer.echo(line)
         if parse:
@@ -374,9 +378,14 @@ def _bench_recording(
             rec.wait(duration_s + 60.0)
             cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
             lateness = rec.tick_lateness_s
-            mocap_stats = rig.mocap.stats() if rig.mocap is not None else None
         sim_dropped = int(rig.sensor.info.settings.get("dropped", 0))
+        result = rec.last_result
+        if store.n_episodes == 0:
+            raise RuntimeError(
+                f"the simulated recording committed no episode ({result.reason if result else '?'})"
+            )
         ep, meta = store.episode(0), store.episode_meta(0)
+        numbers = store.raw("mocap", 0)["frame_number"]
         t = ep[TIMESTAMP_KEY]
         valid = ep[POSE_VALID_KEY]
         pose = ep[POSE6D_KEY].astype(np.float64)
@@ -408,10 +417,11 @@ def _bench_recording(
         "rotation_error_rad": _percentiles(rot_err),
         "time_error_ms": _percentiles(np.abs(time_err), 1e3),
         "time_error_frames": int(moving.sum()),
-        "mean_time_shift_ms": float(time_err.mean() * 1e3) if moving.any() else None,
+        "median_time_shift_ms": float(np.median(time_err) * 1e3) if moving.any() else None,
+        "time_error_over_1ms": int((np.abs(time_err) > 1e-3).sum()),
         "cpu_fraction_of_one_core": cpu / wall,
-        "mocap_frames": mocap_stats.frames if mocap_stats else 0,
-        "mocap_drops": mocap_stats.drops if mocap_stats else 0,
+        "mocap_frames": len(numbers),
+        "mocap_frames_missing": int(np.clip(np.diff(numbers) - 1, 0, None).sum()),
     }
 
 
@@ -419,7 +429,7 @@ def _recording_lines(r: dict[str, Any]) -> list[str]:
     def pc(d: dict[str, float | None], unit: str, fmt: str = ".2f") -> str:
         if d["p50"] is None:
             return "n/a"
-        return f"p50 {d['p50']:{fmt}} {unit}, p99 {d['p99']:{fmt}} {unit}"
+        return f"p50 {d['p50']:{fmt}} {unit}, p99 {d['p99']:{fmt}} {unit} (max {d['max']:{fmt}})"
 
     size = "x".join(map(str, r["render_size"]))
     return [
@@ -431,7 +441,7 @@ def _recording_lines(r: dict[str, Any]) -> list[str]:
         f"  alignment vs truth ({100 * r['pose_valid_fraction']:.1f}% valid): position "
         f"{pc(r['position_error_mm'], 'mm', '.4f')}; rotation {pc(r['rotation_error_rad'], 'rad', '.5f')}",
         f"  as time: {pc(r['time_error_ms'], 'ms', '.3f')} over {r['time_error_frames']} moving frames "
-        f"(mean shift {r['mean_time_shift_ms'] or 0:+.3f} ms)",
+        f"(median shift {r['median_time_shift_ms'] or 0:+.3f} ms, {r['time_error_over_1ms']} over 1 ms)",
         f"  CPU {100 * r['cpu_fraction_of_one_core']:.0f}% of one core (everything in this process); "
-        f"mocap frames {r['mocap_frames']}, drops {r['mocap_drops']}",
+        f"mocap frames {r['mocap_frames']}, missing {r['mocap_frames_missing']}",
     ]

@@ -68,12 +68,20 @@ def _fail(message: str, code: int = EXIT_USAGE) -> typer.Exit:
 
 
 def _trainer_flags(
-    epochs: int | None, steps: int | None, batch_size: int | None, device: DeviceName | None, seed: int | None,
+    epochs: int | None,
+    steps: int | None,
+    batch_size: int | None,
+    device: DeviceName | None,
+    seed: int | None,
     num_workers: int | None,
 ) -> dict[str, Any]:
     flags: dict[str, Any] = {}
     for name, value in (
-        ("epochs", epochs), ("steps", steps), ("batch_size", batch_size), ("seed", seed), ("num_workers", num_workers),
+        ("epochs", epochs),
+        ("steps", steps),
+        ("batch_size", batch_size),
+        ("seed", seed),
+        ("num_workers", num_workers),
     ):
         if value is not None:
             flags[name] = value
@@ -97,14 +105,31 @@ def _relaunch_torchrun(nproc: int) -> None:
         if a.startswith("--nproc-per-node="):
             continue
         cleaned.append(a)
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}",
-           "--no-python", sys.argv[0], *cleaned]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        f"--nproc-per-node={nproc}",
+        "--no-python",
+        sys.argv[0],
+        *cleaned,
+    ]
     typer.echo("launching: " + " ".join(cmd), err=True)
     raise typer.Exit(subprocess.call(cmd))
 
 
-def _resolve(model: type, *, preset: str, presets: dict, out: Path, resume: bool, file: Path | None,
-             flags: dict[str, Any], overrides: list[str] | None) -> Any:
+def _resolve(
+    model: type,
+    *,
+    preset: str,
+    presets: dict,
+    out: Path,
+    resume: bool,
+    file: Path | None,
+    flags: dict[str, Any],
+    overrides: list[str] | None,
+) -> Any:
     from training.config import ConfigError, build_config
     from training.rundir import RunDir
 
@@ -115,8 +140,9 @@ def _resolve(model: type, *, preset: str, presets: dict, out: Path, resume: bool
             raise _fail(f"cannot resume: {out} holds no run (no config.json)")
         base = run.read_config()
     try:
-        return build_config(model, preset=preset, presets=presets, file=file, flags=flags, overrides=overrides,
-                            base=base)
+        return build_config(
+            model, preset=preset, presets=presets, file=file, flags=flags, overrides=overrides, base=base
+        )
     except ConfigError as exc:
         raise _fail(str(exc)) from None
 
@@ -157,7 +183,9 @@ def _pretrain(
     seed: int | None = _SEED,
     num_workers: int | None = _WORKERS,
     other: Path | None = typer.Option(None, "--other", help="Store of other objects for the Fig. 3 grids."),
-    lpips: Path | None = typer.Option(None, "--lpips", help="Local LPIPS weights (file or dir); none = L1 only."),
+    lpips: Path | None = typer.Option(
+        None, "--lpips", help="Local LPIPS weights (file or dir); none = L1 only."
+    ),
     nproc_per_node: int | None = _NPROC,
 ) -> None:
     """Pretrain the UniT VQGAN (encoder, quantizer, decoder, PatchGAN) on every frame of DATASET."""
@@ -178,16 +206,32 @@ def _pretrain(
         flags["other_dataset"] = str(other)
     if lpips is not None:
         flags["loss"] = {"lpips_path": str(lpips)}
-    cfg = _resolve(PretrainConfig, preset=preset.value, presets=PRESETS, out=out, resume=resume, file=config,
-                   flags=flags, overrides=set_)
+    cfg = _resolve(
+        PretrainConfig,
+        preset=preset.value,
+        presets=PRESETS,
+        out=out,
+        resume=resume,
+        file=config,
+        flags=flags,
+        overrides=set_,
+    )
     _run(run_pretrain, cfg, out, resume)
 
 
 def _head_flags(
-    dataset: Path, representation: Path | None, backbone: BackboneName, finetune: bool, eval_every: int | None,
+    dataset: Path,
+    representation: Path | None,
+    backbone: BackboneName,
+    finetune: bool,
+    eval_every: int | None,
     trainer: dict[str, Any],
 ) -> dict[str, Any]:
-    flags: dict[str, Any] = {"data": {"dataset": str(dataset)}, "backbone": backbone.value, "finetune": finetune}
+    flags: dict[str, Any] = {
+        "data": {"dataset": str(dataset)},
+        "backbone": backbone.value,
+        "finetune": finetune,
+    }
     if representation is not None:
         flags["representation"] = str(representation)
     if eval_every is not None:
@@ -198,7 +242,9 @@ def _head_flags(
 
 
 _REPR = typer.Option(None, "--representation", help="Pretraining run dir or checkpoint (backbone unit).")
-_BACKBONE = typer.Option(BackboneName.unit, "--backbone", help="unit (pretrained) or a from-scratch baseline.")
+_BACKBONE = typer.Option(
+    BackboneName.unit, "--backbone", help="unit (pretrained) or a from-scratch baseline."
+)
 _FINETUNE = typer.Option(False, "--finetune", help="Train the UniT encoder too (paper's Fine-Tune).")
 _EVAL_EVERY = typer.Option(None, "--eval-every", min=1, help="Epochs between evaluations (paper: 10).")
 
@@ -232,8 +278,16 @@ def _pose(
     trainer = _trainer_flags(epochs, steps, batch_size, device, seed, num_workers)
     flags = _head_flags(dataset, representation, backbone, finetune, eval_every, trainer)
     flags["task"] = task.value
-    cfg = _resolve(PoseConfig, preset=preset.value, presets=HEAD_PRESETS, out=out, resume=resume, file=config,
-                   flags=flags, overrides=set_)
+    cfg = _resolve(
+        PoseConfig,
+        preset=preset.value,
+        presets=HEAD_PRESETS,
+        out=out,
+        resume=resume,
+        file=config,
+        flags=flags,
+        overrides=set_,
+    )
     _run(run_pose, cfg, out, resume)
 
 
@@ -264,8 +318,16 @@ def _classify(
 
     trainer = _trainer_flags(epochs, steps, batch_size, device, seed, num_workers)
     flags = _head_flags(dataset, representation, backbone, finetune, eval_every, trainer)
-    cfg = _resolve(ClassifyConfig, preset=preset.value, presets=HEAD_PRESETS, out=out, resume=resume, file=config,
-                   flags=flags, overrides=set_)
+    cfg = _resolve(
+        ClassifyConfig,
+        preset=preset.value,
+        presets=HEAD_PRESETS,
+        out=out,
+        resume=resume,
+        file=config,
+        flags=flags,
+        overrides=set_,
+    )
     _run(run_classify, cfg, out, resume)
 
 
@@ -287,8 +349,9 @@ def _describe(
     if no_vq:
         flags["model"] = {"use_vq": False}
     try:
-        cfg = build_config(PretrainConfig, preset=preset.value, presets=PRESETS, file=config, flags=flags,
-                           overrides=set_)
+        cfg = build_config(
+            PretrainConfig, preset=preset.value, presets=PRESETS, file=config, flags=flags, overrides=set_
+        )
     except ConfigError as exc:
         raise _fail(str(exc)) from None
     info = describe(cfg)
@@ -307,13 +370,23 @@ def _describe(
 def _bench_train(
     presets: list[str] = typer.Option(["tiny", "paper"], "--preset", help="Presets to measure (repeatable)."),
     device: DeviceName = typer.Option(DeviceName.auto, "--device", help="cpu, cuda or auto."),
-    steps: int = typer.Option(3, "--steps", min=1, help="Timed steps per measurement (after one warm-up)."),
-    batch_size: int | None = typer.Option(None, "--batch-size", min=1, help="Batch (default: 2 CPU, 32 GPU)."),
+    steps: int = typer.Option(2, "--steps", min=1, help="Timed steps per measurement (after one warm-up)."),
+    batch_size: int | None = typer.Option(
+        None, "--batch-size", min=1, help="Batch (default: 2 CPU, 32 GPU)."
+    ),
     loader: bool = typer.Option(True, "--loader/--no-loader", help="Also measure the loader's samples/s."),
+    threads: int | None = typer.Option(
+        None, "--threads", min=1, help="torch CPU threads (default: torch's)."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
     """Pretraining and pose-head images/s per preset (AMP too on GPU), with the loader's samples/s."""
+    import torch
+
     from training.bench import bench_train, format_table
+
+    if threads is not None:
+        torch.set_num_threads(threads)
 
     result = bench_train(presets, device=device.value, steps=steps, batch_size=batch_size, loader=loader)
     typer.echo(json.dumps(result.model_dump(), indent=2) if as_json else format_table(result))
@@ -321,8 +394,9 @@ def _bench_train(
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
     """Add the `train` group (and `policy` from training.policy.cli when present) and `bench train`."""
-    train_app = typer.Typer(help="Train UniT and its downstream heads (run directories: docs/training.md).",
-                            no_args_is_help=True)
+    train_app = typer.Typer(
+        help="Train UniT and its downstream heads (run directories: docs/training.md).", no_args_is_help=True
+    )
     train_app.command("pretrain")(_pretrain)
     train_app.command("pose")(_pose)
     train_app.command("classify")(_classify)

@@ -5,6 +5,7 @@
    ``performance.timeOrigin + performance.now()`` once the JPEG is decoded and drawn, minus the frame's
    capture timestamp from its header (same host clock). Reported: p50/p95/max and the frames per second
    the page received.
+   The same for a Python client over the WebSocket and over ``GET /api/live.mjpeg`` (WS vs MJPEG).
 2. **API under load.** While an episode records and a tiny pretraining job trains, ``n_viewers``
    WebSocket clients take and decode every live frame as a browser would, and a client polls the API
    (health, recording, episodes, jobs). Reported: API p50/p99 and the recording's dropped frames.
@@ -52,6 +53,12 @@ class DashboardBench(BaseModel):
     latency_p50_ms: float | None
     latency_p95_ms: float | None
     latency_max_ms: float | None
+    ws_client_p50_ms: float | None = Field(
+        None, description="Python client: capture -> received + decoded (WS)."
+    )
+    ws_client_p95_ms: float | None = None
+    mjpeg_client_p50_ms: float | None = Field(None, description="Same client over GET /api/live.mjpeg.")
+    mjpeg_client_p95_ms: float | None = None
     viewers: int
     viewer_fps: list[float] = Field(description="Frames per second each WebSocket viewer decoded.")
     api_requests: int
@@ -72,6 +79,9 @@ class DashboardBench(BaseModel):
             f"server: unit-collect serve {' '.join(self.server_args)}",
             f"live view (Chromium): {self.live_frames} frames at {self.live_fps:.1f} fps; capture->decoded "
             f"p50 {ms(self.latency_p50_ms)}, p95 {ms(self.latency_p95_ms)}, max {ms(self.latency_max_ms)}",
+            f"WebSocket vs MJPEG (Python client, capture->decoded): WS p50 {ms(self.ws_client_p50_ms)} "
+            f"p95 {ms(self.ws_client_p95_ms)}; MJPEG p50 {ms(self.mjpeg_client_p50_ms)} "
+            f"p95 {ms(self.mjpeg_client_p95_ms)}",
             f"under load ({self.viewers} viewers at {', '.join(f'{f:.1f}' for f in self.viewer_fps)} fps, "
             f"recording, pretraining job {self.job_state}): API {self.api_requests} requests, "
             f"p50 {ms(self.api_p50_ms)}, p99 {ms(self.api_p99_ms)}, max {ms(self.api_max_ms)}",
@@ -104,6 +114,43 @@ def measure_browser_latency(server: ServerProcess, duration_s: float) -> tuple[l
         fps = page.evaluate("window.unitLive.frames") / (time.monotonic() - t0)
         context.close()
     return [float(v) for v in latencies], fps
+
+
+def measure_ws_client(server: ServerProcess, duration_s: float) -> list[float]:
+    """Capture -> received and decoded (ms) for a Python WebSocket client of /ws/live."""
+    from websockets.sync.client import connect
+
+    out: list[float] = []
+    deadline = time.monotonic() + duration_s
+    with connect(server.base.replace("http://", "ws://") + "/ws/live", max_size=2**22) as ws:
+        while time.monotonic() < deadline:
+            message = ws.recv(timeout=5)
+            if isinstance(message, bytes):
+                header, jpeg = unpack_frame(message)
+                cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+                out.append(1e3 * (time.time() - header["t"]))
+    return out
+
+
+def measure_mjpeg_client(server: ServerProcess, duration_s: float) -> list[float]:
+    """Capture -> received and decoded (ms) for a client of GET /api/live.mjpeg."""
+    out: list[float] = []
+    deadline = time.monotonic() + duration_s
+    with urllib.request.urlopen(server.base + "/api/live.mjpeg", timeout=10) as stream:
+        while time.monotonic() < deadline:
+            headers: dict[str, str] = {}
+            line = stream.readline()
+            while line.strip() != b"":  # the boundary line, then the part headers up to a blank line
+                key, _, value = line.decode().partition(":")
+                headers[key.strip().lower()] = value.strip()
+                line = stream.readline()
+            if "content-length" not in headers:
+                continue
+            jpeg = stream.read(int(headers["content-length"]))
+            stream.readline()
+            cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+            out.append(1e3 * (time.time() - float(headers["x-capture-time"])))
+    return out
 
 
 async def _viewer(url: str, stop: asyncio.Event, counts: list[int], k: int) -> None:
@@ -207,6 +254,8 @@ def run_dashboard_bench(
         start_server(Path(data), args=args) as srv,
     ):
         latencies, fps = measure_browser_latency(srv, duration_s)
+        ws_client = measure_ws_client(srv, duration_s / 2)
+        mjpeg_client = measure_mjpeg_client(srv, duration_s / 2)
         load = measure_under_load(srv, duration_s, n_viewers)
     api = load["latencies"]
     notes = []
@@ -219,6 +268,10 @@ def run_dashboard_bench(
         latency_p50_ms=_pct(latencies, 50),
         latency_p95_ms=_pct(latencies, 95),
         latency_max_ms=max(latencies) if latencies else None,
+        ws_client_p50_ms=_pct(ws_client, 50),
+        ws_client_p95_ms=_pct(ws_client, 95),
+        mjpeg_client_p50_ms=_pct(mjpeg_client, 50),
+        mjpeg_client_p95_ms=_pct(mjpeg_client, 95),
         viewers=n_viewers,
         viewer_fps=load["viewer_fps"],
         api_requests=len(api),

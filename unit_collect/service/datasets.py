@@ -20,8 +20,7 @@ from unit_collect.conventions import POSE6D_KEY, POSE_VALID_KEY, TACTILE_KEY, TI
 from unit_collect.service.errors import Conflict, Invalid, NotFound
 from unit_collect.service.models import DatasetInfo, EpisodeInfo, EpisodeSeries, ObjectMinutes
 from unit_collect.service.paths import safe_child
-from unit_collect.store.meta import EpisodeMeta
-from unit_collect.store.store import EpisodeStore
+from unit_collect.store import EpisodeMeta, EpisodeStore
 
 logger = logging.getLogger(__name__)
 

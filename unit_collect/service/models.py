@@ -166,19 +166,6 @@ class RecordingStatus(BaseModel):
     sensor_error: str | None = None
 
 
-# --- splits ------------------------------------------------------------------------------------------------
-
-
-class SplitCreate(_Body):
-    mode: Literal["unit", "stable"] = "unit"
-    val_ratio: float = Field(0.1, ge=0, lt=1)
-    test_ratio: float = Field(0.0, ge=0, lt=1)
-    seed: int = Field(42, ge=0, le=2**32 - 1)
-    group_by: SafeName | None = Field(None, description="Episode field whose groups stay on one side.")
-    max_train_episodes: int | None = Field(None, ge=1)
-    freeze: bool = Field(False, description="Save it as the dataset's split (else only preview).")
-
-
 # --- jobs --------------------------------------------------------------------------------------------------
 
 

@@ -127,6 +127,7 @@ class Rig:
                 sensor_serial=getattr(info, "serial", None),
                 camera=dict(getattr(info, "settings", {}) or {}),
             )
+            # The countdown is chosen per episode on the page; the recorder reads it when the episode starts.
             recorder.config = recorder.config.model_copy(update={"countdown_s": request.countdown_s})
             try:
                 recorder.start_episode(meta, duration_s=request.duration_s)

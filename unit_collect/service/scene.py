@@ -76,6 +76,8 @@ class LiveScene:
         self._episode_object = scene.add_frame("/episode/object", axes_length=0.006, axes_radius=0.0004)
         self._remove_frame = rig.add_frame_listener(self._on_frame)
         self._mocap = rig.mocap
+        config = rig.recorder_config()
+        self._bodies = ((config.sensor_body, self._sensor), (config.object_body, self._object))
         if self._mocap is not None:
             self._mocap.add_listener(self._on_mocap)
 
@@ -116,9 +118,8 @@ class LiveScene:
         """Mocap receive thread: move the live bodies to their world poses."""
         if self.mode != "live" or not self._due():
             return
-        config = self.rig.recorder_config()
         with self._lock, self.server.atomic():
-            for name, handle in ((config.sensor_body, self._sensor), (config.object_body, self._object)):
+            for name, handle in self._bodies:
                 sample = frame.bodies.get(name) if name else None
                 if sample is not None and sample.valid and np.all(np.isfinite(sample.pose)):
                     handle.position = tuple(sample.pose[:3])

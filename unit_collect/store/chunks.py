@@ -236,7 +236,7 @@ def open_handle(array: zarr.Array, array_dir: Path, name: str) -> ArrayHandle:
 
 def write_file_atomic(path: Path, data: bytes, *, fsync: bool = False) -> None:
     """Write ``data`` to ``path`` through a temporary file and a rename, so a reader or a crash sees the
-    old file or the new one, never half of one."""
+    old file or the new one, never half of one. ``fsync`` also flushes the file and the directory."""
     tmp = path.with_name(f"{path.name}.{uuid.uuid4().hex[:12]}{PARTIAL_SUFFIX}")
     try:
         with open(tmp, "wb") as f:
@@ -248,6 +248,12 @@ def write_file_atomic(path: Path, data: bytes, *, fsync: bool = False) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    if fsync:  # make the rename itself durable too
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
 
 
 def remove_partial_files(root: Path) -> int:

@@ -491,6 +491,7 @@ class MergeReport(BaseModel):
     added: list[int] = Field(default_factory=list, description="Indices of the new episodes in this store.")
     skipped_duplicates: list[str] = Field(default_factory=list, description="uuids already in this store.")
     skipped_deleted: int = 0
+    skipped_empty: int = Field(0, description="Episodes with no frames (possible in other tools' stores).")
 
 
 def merge_store(store: EpisodeStore, other: EpisodeStore | str | os.PathLike) -> MergeReport:
@@ -520,24 +521,44 @@ def merge_store(store: EpisodeStore, other: EpisodeStore | str | os.PathLike) ->
             if src.is_native and meta.uuid in have:
                 report.skipped_duplicates.append(meta.uuid)
                 continue
-            episode = src.episode(i)
-            raw = {s: src.raw(s, i) for s in src.raw_streams if meta.raw_samples.get(s, 0) > 0}
             data = _trimmed_meta(meta, meta.n_frames or 0)
             data.update(n_frames=None, raw_samples={})
             if not src.is_native:
                 data.pop("uuid")  # foreign episodes get fresh uuids (theirs are only positional)
                 data["extra"] = {**data["extra"], "merged_from": str(src.zarr_path), "source_index": i}
             try:
-                index = store.add_episode(episode.data, EpisodeMeta.model_validate(data), raw=raw)
+                index = _copy_episode(src, i, store, EpisodeMeta.model_validate(data))
             except FrameError as exc:
                 raise IncompatibleStoreError(f"cannot merge episode {i} of {src.zarr_path}: {exc}") from exc
-            report.added.append(index)
-            have.add(store._metas[index].uuid)
+            if index is None:
+                report.skipped_empty += 1
+            else:
+                report.added.append(index)
+            have.add(meta.uuid)
         logger.info("merged %d episodes from %s into %s", len(report.added), src.zarr_path, store.zarr_path)
         return report
     finally:
         if src is not other:
             src.close()
+
+
+MERGE_BLOCK_FRAMES = 64
+
+
+def _copy_episode(src: EpisodeStore, i: int, dst: EpisodeStore, meta: EpisodeMeta) -> int | None:
+    """Copy episode ``i`` of ``src`` (trimmed range, raw streams) into ``dst`` block by block, so
+    memory stays bounded however long the episode; a crash mid-copy drops the partial copy."""
+    sl = src.episode_slice(i)
+    with dst._begin(meta, flush_frames=MERGE_BLOCK_FRAMES, recoverable=False) as ep:
+        for start in range(sl.start, sl.stop, MERGE_BLOCK_FRAMES):
+            stop = min(sl.stop, start + MERGE_BLOCK_FRAMES)
+            block = {k: src.read_range(k, start, stop) for k in src.keys}
+            for j in range(stop - start):
+                ep.append({k: v[j] for k, v in block.items()})
+        for stream in src.raw_streams:
+            if src._metas[i].raw_samples.get(stream, 0) > 0:
+                ep.extend_raw(stream, src.raw(stream, i))
+    return ep.index  # None for an empty episode (nothing is stored)
 
 
 def _describe(specs: dict[str, Any]) -> str:

@@ -28,8 +28,9 @@ Reading API for other modules (stable):
   safe to call from several threads or DataLoader workers (the store pickles in read mode).
 - ``store.episode(i, keys=None) -> Episode`` (arrays of the trimmed range + meta),
   ``store.raw(stream, i) -> dict[str, np.ndarray]``.
-- ``store.get_attr(key, default)``, ``store.set_attr(key, value)``: JSON attributes in the root
-  ``.zattrs`` (written atomically), for e.g. the frozen split.
+- ``store.get_attr(key, default)``, ``store.set_attr(key, value)``, ``store.del_attr(key)``,
+  ``store.attrs`` (a copy of all of them): JSON user attributes in the root ``.zattrs`` (written
+  atomically), for e.g. the frozen split.
 """
 
 from __future__ import annotations
@@ -506,8 +507,9 @@ class EpisodeStore:
         """Rows of ``data/<key>`` at global frame ``indices``: ``(len(indices), *frame_shape)``.
 
         Decodes chunk files directly (each needed chunk once per call) instead of going through
-        zarr's indexing, which is ~5x faster for 1-frame image chunks. ``out`` may be a preallocated
-        array of that shape and dtype. Indices must lie in ``[0, n_frames)``.
+        zarr's indexing: about 3x the rate per CPU-second for 1-frame image chunks, and free of zarr's
+        per-call thread hop. ``out`` may be a preallocated array of that shape and dtype. Indices
+        must lie in ``[0, n_frames)`` (committed frames; use :meth:`episode_slice` for an episode's).
         """
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
         if len(idx) and (idx.min() < 0 or idx.max() >= self.n_frames):
@@ -525,6 +527,11 @@ class EpisodeStore:
         return self._array(key).read_range(start, stop)
 
     # ------------------------------------------------------------------ attributes
+    @property
+    def attrs(self) -> dict[str, Any]:
+        """The user attributes (a copy; change them with :meth:`set_attr` / :meth:`del_attr`)."""
+        return json.loads(json.dumps({k: v for k, v in self._attrs.items() if k not in RESERVED_ATTRS}))
+
     def get_attr(self, key: str, default: Any = None) -> Any:
         """A user attribute from the root ``.zattrs`` (e.g. ``"split"``), or ``default``."""
         return self._attrs.get(key, default)
@@ -622,6 +629,7 @@ class EpisodeStore:
             raise write_error(exc, f"creating arrays in {self._zarr_dir}") from exc
 
     def _make_arrays(self, specs: Mapping[str, KeySpec]) -> None:
+        self._truncate()  # rows left by a write whose rollback failed must not survive into this one
         data = self._root["data"]
         for key in list(self._arrays):
             if key not in specs or self.spec(key) != specs[key]:
@@ -913,13 +921,19 @@ class EpisodeStore:
         an exception aborts. Frames reach the disk every ``flush_frames`` frames; a crash loses at most
         the frames since the last flush (the rest are recovered on the next open).
         """
+        return self._begin(meta, flush_frames=flush_frames, recoverable=True)
+
+    def _begin(
+        self, meta: EpisodeMeta | Mapping[str, Any] | None, *, flush_frames: int, recoverable: bool
+    ) -> Any:
+        """A writer; ``recoverable=False`` (copies, e.g. merge) drops a partial episode after a crash."""
         from unit_collect.store.writer import EpisodeWriter  # the writer builds on this class
 
         self._require_writable()
         self._require_no_writer()
         meta = _as_meta(meta)
         self._check_new_uuid(meta.uuid)
-        self._writer = EpisodeWriter(self, meta, flush_frames=flush_frames)
+        self._writer = EpisodeWriter(self, meta, flush_frames=flush_frames, recoverable=recoverable)
         return self._writer
 
     def _require_no_writer(self) -> None:

@@ -27,7 +27,7 @@ import numpy as np
 from unit_collect import conventions as cv
 from unit_collect.store.errors import FrameError, StoreWriteError, WriterStateError
 from unit_collect.store.meta import EpisodeMeta
-from unit_collect.store.schema import KeySpec, coerce
+from unit_collect.store.schema import KeySpec, coerce, coerce_block
 
 if TYPE_CHECKING:
     from unit_collect.store.store import EpisodeStore
@@ -38,18 +38,22 @@ logger = logging.getLogger(__name__)
 class EpisodeWriter:
     """Appends frames of one episode to an :class:`EpisodeStore`; commit or abort to finish."""
 
-    def __init__(self, store: EpisodeStore, meta: EpisodeMeta, *, flush_frames: int = 8):
+    def __init__(
+        self, store: EpisodeStore, meta: EpisodeMeta, *, flush_frames: int = 8, recoverable: bool = True
+    ):
         if flush_frames < 1:
             raise ValueError(f"flush_frames must be >= 1, got {flush_frames}")
         self._store = store
         self.meta = meta
         self._flush_frames = int(flush_frames)
+        # False for copies (merge): a crash drops the partial copy instead of recovering it.
+        self._recoverable = recoverable
         self._start = store.n_frames
         self._specs: dict[str, KeySpec] | None = None
         self._buffer: list[dict[str, np.ndarray]] = []
         self._flushed = 0
         self._raw_specs: dict[str, dict[str, KeySpec]] = {}
-        self._raw_buffer: dict[str, list[dict[str, np.ndarray]]] = {}
+        self._raw_buffer: dict[str, list[dict[str, np.ndarray]]] = {}  # blocks of (S, ...) rows
         self._raw_flushed: dict[str, int] = {}
         self._raw_start: dict[str, int] = {}
         self._first_ts: float | None = None
@@ -123,6 +127,31 @@ class EpisodeWriter:
         """
         self._require_open()
         where = f"{self._where()} (raw {stream!r})"
+        specs = self._raw_stream(stream, sample, where)
+        if set(sample) != set(specs):
+            raise FrameError(f"{where}: fields {sorted(sample)}, expected {sorted(specs)}")
+        row = {k: coerce(f"{stream}/{k}", sample[k], specs[k], where)[None] for k in specs}
+        self._raw_buffer[stream].append(row)
+
+    def extend_raw(self, stream: str, samples: Mapping[str, Any]) -> None:
+        """Add many samples of a raw stream at once: each field maps to an ``(S, ...)`` array."""
+        self._require_open()
+        where = f"{self._where()} (raw {stream!r})"
+        blocks = {k: np.asarray(v) for k, v in samples.items()}
+        lengths = {k: (v.shape[0] if v.ndim else -1) for k, v in blocks.items()}
+        if not blocks or len(set(lengths.values())) != 1 or min(lengths.values()) < 0:
+            raise FrameError(f"{where}: every field needs the same number of samples, got {lengths}")
+        if next(iter(lengths.values())) == 0:
+            return
+        specs = self._raw_stream(stream, {k: v[0] for k, v in blocks.items()}, where)
+        if set(blocks) != set(specs):
+            raise FrameError(f"{where}: fields {sorted(blocks)}, expected {sorted(specs)}")
+        self._raw_buffer[stream].append(
+            {k: coerce_block(f"{stream}/{k}", blocks[k], specs[k], where) for k in specs}
+        )
+
+    def _raw_stream(self, stream: str, sample: Mapping[str, Any], where: str) -> dict[str, KeySpec]:
+        """The field specs of ``stream``, creating the stream on its first sample."""
         if stream not in self._raw_specs:
             specs = self._store._raw_specs(stream, sample, where)
             self._guard(lambda: self._store._ensure_raw(stream, specs))
@@ -130,12 +159,7 @@ class EpisodeWriter:
             self._raw_buffer[stream] = []
             self._raw_flushed[stream] = 0
             self._raw_start[stream] = self._store._raw_committed(stream)
-        specs = self._raw_specs[stream]
-        if set(sample) != set(specs):
-            raise FrameError(f"{where}: fields {sorted(sample)}, expected {sorted(specs)}")
-        self._raw_buffer[stream].append(
-            {k: coerce(f"{stream}/{k}", sample[k], specs[k], where) for k in specs}
-        )
+        return self._raw_specs[stream]
 
     def flush(self) -> None:
         """Write buffered frames and raw samples to disk and record the progress."""
@@ -147,20 +171,20 @@ class EpisodeWriter:
             self._guard(lambda: store._write_rows(self._start + self._flushed, block, what))
             self._flushed += len(self._buffer)
             self._buffer.clear()
-        for stream, rows in self._raw_buffer.items():
-            if not rows:
+        for stream, blocks in self._raw_buffer.items():
+            if not blocks:
                 continue
-            block = {k: np.stack([r[k] for r in rows]) for k in self._raw_specs[stream]}
+            block = {k: np.concatenate([b[k] for b in blocks]) for k in self._raw_specs[stream]}
             at = self._raw_start[stream] + self._raw_flushed[stream]
             self._guard(lambda s=stream, b=block, a=at: store._write_raw_rows(s, a, b, f"writing raw {s!r}"))
-            self._raw_flushed[stream] += len(rows)
-            rows.clear()
+            self._raw_flushed[stream] += len(next(iter(block.values())))
+            blocks.clear()
         self._guard(lambda: store._write_progress(self._progress_record()))
 
     def _progress_record(self) -> dict[str, Any]:
         """What the next open needs to recover this episode's flushed frames after a crash."""
         return {
-            "kind": "live",
+            "kind": "live" if self._recoverable else "bulk",
             "uuid": self.meta.uuid,
             "pid": os.getpid(),
             "start": self._start,

@@ -17,6 +17,7 @@ from unit_collect.splits import (
     save_split,
     split_indices,
 )
+from unit_collect.store import EpisodeStore
 
 router = APIRouter(tags=["splits"])
 
@@ -31,8 +32,8 @@ class SplitView(BaseModel):
     frozen: bool
 
 
-def _view(store: object, split: SavedSplit, frozen: bool) -> SplitView:
-    return SplitView(split=split, indices=split_indices(store, split), frozen=frozen)  # type: ignore[arg-type]
+def _view(store: EpisodeStore, split: SavedSplit, frozen: bool) -> SplitView:
+    return SplitView(split=split, indices=split_indices(store, split), frozen=frozen)
 
 
 @router.post("/api/datasets/{dataset}/split/preview", response_model=SplitView)

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Query
 from pydantic import BaseModel, Field
 
 from unit_collect.conventions import POSE6D_KEY, TRUE_POSE6D_KEY
-from unit_collect.service.deps import DatasetsDep, SceneDep, SettingsDep
+from unit_collect.service.deps import DatasetsDep, SceneDep
 from unit_collect.service.errors import NotFound
 from unit_collect.service.paths import SafeName
 
@@ -29,7 +29,7 @@ class ShowEpisode(BaseModel):
 
 
 @router.get("/api/viewer", response_model=ViewerInfo)
-def viewer_info(scene: SceneDep, settings: SettingsDep) -> ViewerInfo:
+def viewer_info(scene: SceneDep) -> ViewerInfo:
     return ViewerInfo(port=scene.port, mode=scene.mode)  # type: ignore[arg-type]
 
 
