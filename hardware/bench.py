@@ -5,12 +5,14 @@
     bench_decode(n_frames: int = 20, *, crop: str = "1/7", quality: int = 90) -> dict
     bench_sim_render(n_frames: int = 24, *, object_name: str = "usb_plug", render_size=(240, 320),
                      batch_size: int = 4, with_shadow: bool = False) -> dict
+    bench_sim_sensor(duration_s: float = 30.0, *, render_size=(240, 320), rate_hz: float = 10.0) -> dict
 
 ``bench_decode`` times the GelSight Mini frame path on a synthetic, realistic 3280x2464 MJPG frame
 (:func:`synthetic_mini_frame`: gel shading, 7x9 markers, a contact, sensor noise; about 1 MB at JPEG
 quality 90) on ONE core: a full-size decode + crop + resize against the reduced-size decode that
 :func:`hardware.gelsight.decode_frame` does. ``bench_sim_render`` measures the simulated Mini's
-frames per second (taxim + markers, no disk cache) and its start-up time.
+frames per second (taxim + markers, no disk cache) and its start-up time; ``bench_sim_sensor`` runs the
+live simulated sensor and reports the rate it delivered, the frames it skipped and the CPU it used.
 """
 
 from __future__ import annotations
@@ -140,4 +142,48 @@ def bench_sim_render(
         "batch_size": batch_size,
         "with_shadow": with_shadow,
         "n_frames": n_frames,
+    }
+
+
+def bench_sim_sensor(
+    duration_s: float = 30.0, *, render_size: tuple[int, int] = (240, 320), rate_hz: float = 10.0
+) -> dict:
+    """The live simulated Mini (disk cache off) read for ``duration_s``: delivered rate, skips, CPU.
+
+    Returns ``{"rate_hz", "frames", "dropped", "cpu_cores", "connect_s", "render_size", "final_render_size",
+    "duration_s"}``;
+    ``cpu_cores`` is this process's CPU time (all threads) per wall-clock second.
+    """
+    import resource
+
+    from hardware.sim.sensor import SimSensor
+
+    sensor = SimSensor.from_spec(
+        "usb_plug", motion="pose", rate_hz=rate_hz, render_size=render_size, disk_cache=False
+    )
+    t0 = time.perf_counter()
+    sensor.connect()
+    connect_s = time.perf_counter() - t0
+    try:
+        usage0, wall0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+        dropped0 = sensor.dropped
+        stamps = []
+        while time.perf_counter() - wall0 < duration_s:
+            stamps.append(sensor.read(timeout_ms=10_000).timestamp)
+        usage1, wall1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+        dropped = sensor.dropped - dropped0
+        final_size = sensor.info.settings["render_size"]
+    finally:
+        sensor.disconnect()
+    cpu = (usage1.ru_utime - usage0.ru_utime) + (usage1.ru_stime - usage0.ru_stime)
+    span = stamps[-1] - stamps[0] if len(stamps) > 1 else float("nan")
+    return {
+        "rate_hz": round((len(stamps) - 1) / span, 2),
+        "frames": len(stamps),
+        "dropped": dropped,
+        "cpu_cores": round(cpu / (wall1 - wall0), 2),
+        "connect_s": round(connect_s, 2),
+        "render_size": list(render_size),
+        "final_render_size": final_size,  # smaller if the sensor had to degrade (adaptive)
+        "duration_s": duration_s,
     }

@@ -352,6 +352,13 @@ class GelSightConfig(BaseModel):
         crop_fraction(crop)
         return crop
 
+    @field_validator("reduction")
+    @classmethod
+    def _reduction_ok(cls, reduction: int | None) -> int | None:
+        if reduction is not None and reduction not in _REDUCED_FLAGS:
+            raise ValueError(f"reduction must be one of {sorted(_REDUCED_FLAGS)} or None, got {reduction}")
+        return reduction
+
 
 CaptureFactory = Callable[[int | str, int], Any]  # cv2.VideoCapture's signature
 
@@ -386,7 +393,7 @@ class GelSightMini(TactileSensor):
         self._settings: dict[str, Any] = {}
         self._frozen = FrozenDetector(self.config.frozen_after_s)
         self._tracker = MarkerTracker() if self.config.markers else None
-        self._reduction = self.config.reduction or choose_reduction(RAW_WIDTH, RAW_HEIGHT, self.config.crop)
+        self._reduction = self.config.reduction  # None: chosen per frame from the JPEG's own size
         self.corrupt_frames = 0  # frames skipped because their JPEG did not decode
 
     @property
@@ -468,7 +475,7 @@ class GelSightMini(TactileSensor):
             "fourcc": "MJPG",
             "buffer_size": 1,
             "crop": self.config.crop,
-            "reduction": self._reduction,
+            "reduction": self._reduction or choose_reduction(RAW_WIDTH, RAW_HEIGHT, self.config.crop),
         }
         fourcc = int(cap.get(cv2.CAP_PROP_FOURCC) or 0)
         if fourcc:

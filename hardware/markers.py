@@ -60,8 +60,10 @@ class MarkerTracker:
     """Tracks the 7x9 markers from frame to frame and reports their shear against the first frame.
 
     Dark blobs are found against the local background (the gel's shading varies slowly, markers are
-    small and dark), their intensity-weighted centroids are matched to the nearest marker of the
-    previous frame within ``max_step_px``; a marker that is not found keeps its last position.
+    small and dark). In the first frame, 63 blobs are sorted into 7 rows of 9 (so a gel whose grid sits
+    a little differently still works); otherwise they are matched to the nominal grid. Later, each
+    marker moves to the nearest blob within ``max_step_px`` of its previous position; a marker that is
+    not found keeps its last position.
     """
 
     def __init__(
@@ -118,7 +120,9 @@ class MarkerTracker:
         blobs = self.detect(image)
         if self._current is None:
             h, w = image.shape[:2]
-            guess = marker_grid_px(h, w, self.spacing_px * TACTILE_WIDTH / w)
+            guess = self._grid_from_blobs(blobs)
+            if guess is None:  # not exactly 7x9 blobs: start from the nominal grid
+                guess = marker_grid_px(h, w, self.spacing_px * TACTILE_WIDTH / w)
             matched, found = self._match(guess, blobs, self.spacing_px * 0.5)
             self._initial = matched
             self._current = matched.copy()
@@ -132,6 +136,20 @@ class MarkerTracker:
         self._current = matched
         self.found_fraction = float(found.mean())
         return (matched - self.initial_positions).astype(np.float32)
+
+    @staticmethod
+    def _grid_from_blobs(blobs: np.ndarray) -> np.ndarray | None:
+        """Exactly 63 blobs sorted into 7 rows of 9 (any spacing, offset or small rotation), else None."""
+        rows, cols = MARKER_GRID
+        if len(blobs) != rows * cols:
+            return None
+        by_y = blobs[np.argsort(blobs[:, 1])].reshape(rows, cols, 2)
+        grid = np.stack([row[np.argsort(row[:, 0])] for row in by_y])
+        # Accept only a grid whose rows really are rows: each row's spread in y below the row spacing.
+        row_gap = np.diff(grid[..., 1].mean(axis=1)).min()
+        if row_gap <= 0 or np.ptp(grid[..., 1], axis=1).max() > 0.5 * row_gap:
+            return None
+        return grid.astype(np.float32)
 
     @staticmethod
     def _match(previous: np.ndarray, blobs: np.ndarray, max_dist: float) -> tuple[np.ndarray, np.ndarray]:

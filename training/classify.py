@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 
 from training.config import ClassifyConfig
-from training.data import DataError, episode_metas, require_keys
+from training.data import DataError, episode_metas, require_keys, resolve_image_key
 from training.head_job import HeadTask, run_head_job
 
 log = logging.getLogger(__name__)
@@ -61,6 +61,7 @@ def _episode_labels(cfg: ClassifyConfig) -> tuple[dict[int, int], list[str]]:
 
 def classify_task(cfg: ClassifyConfig) -> HeadTask:
     """The :class:`HeadTask` of a classification config (labels from the key or episode metadata)."""
+    cfg.data.image_key = resolve_image_key(cfg.data)
     present = require_keys(cfg.data.dataset, [cfg.data.image_key], job="classify")
     if cfg.label_key in present:
         key = cfg.label_key

@@ -187,7 +187,9 @@ class DataConfig(_Section):
 
     dataset: Path = Field(..., description="Episode store (directory) to train on.")
     image_key: str = Field(TACTILE_KEY, description="Store key of the tactile images.")
-    max_frames: int | None = Field(None, ge=1, description="Use only the first N frames (debugging).")
+    max_frames: int | None = Field(
+        None, ge=1, description="Train on only the first N frames (debugging; evaluation keeps all)."
+    )
 
 
 class PretrainConfig(_Section):
@@ -401,8 +403,12 @@ def validate_config(model: type[M], data: dict[str, Any]) -> M:
 
 def config_schemas() -> dict[str, dict[str, Any]]:
     """JSON schema of each job config, keyed by job name (what the dashboard builds its forms from)."""
+    # Imported here: training.policy.config builds on this module's models.
+    from training.policy.config import PolicyConfig
+
     return {
         "pretrain": PretrainConfig.model_json_schema(),
         "pose": PoseConfig.model_json_schema(),
         "classify": ClassifyConfig.model_json_schema(),
+        "policy": PolicyConfig.model_json_schema(),
     }

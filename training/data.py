@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from training.config import DataConfig
 from unit_collect import conventions as cv
 from unit_collect.loader import LoaderError, LoaderSide, TactileDataset
 from unit_collect.splits import NoSavedSplit, SavedSplit, load_split, make_split
@@ -48,6 +49,19 @@ def require_keys(dataset: Path, keys: Sequence[str], *, job: str) -> list[str]:
             "label_key)"
         )
     return present
+
+
+def resolve_image_key(data: DataConfig) -> str:
+    """``data.image_key`` when the store has it; for the default key in a store that has exactly one other
+    ``*tactile*image*`` key (UniT's pose data: ``tactile_left_image``), that key (logged)."""
+    present = store_keys(data.dataset)
+    if data.image_key in present or data.image_key != cv.TACTILE_KEY:
+        return data.image_key
+    candidates = [k for k in present if "tactile" in k and "image" in k]
+    if len(candidates) == 1:
+        log.info("%s has no %s: using its tactile key %s", data.dataset, data.image_key, candidates[0])
+        return candidates[0]
+    return data.image_key
 
 
 def open_side(

@@ -258,7 +258,7 @@ def _train(cfg: _HeadJobConfig, run: RunDir, task: HeadTask, resume: bool) -> di
         rt,
         cfg.trainer,
         train_ds,
-        np.arange(len(train_ds)),
+        np.arange(min(len(train_ds), cfg.data.max_frames or len(train_ds))),
         job_config=cfg.model_dump(mode="json"),
         state_fn=state_fn,
         load_fn=load_fn,

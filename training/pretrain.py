@@ -27,7 +27,15 @@ import torch
 import torch.nn.functional as F
 
 from training.config import PretrainConfig
-from training.data import episode_metas, evenly_spaced, open_side, read_images, require_keys, sample_episodes
+from training.data import (
+    episode_metas,
+    evenly_spaced,
+    open_side,
+    read_images,
+    require_keys,
+    resolve_image_key,
+    sample_episodes,
+)
 from training.losses import adaptive_weight, generator_loss, hinge_d_loss, load_lpips, ssim
 from training.rundir import RunDir
 from training.trainer import Loop, run_job, setup_runtime, unwrap
@@ -45,6 +53,7 @@ def run_pretrain(cfg: PretrainConfig, out: Path, *, resume: bool = False) -> dic
     """
     run = RunDir(out)
     run.prepare(resume=resume)
+    cfg.data.image_key = resolve_image_key(cfg.data)
     if setup_is_main():
         run.write_config(cfg)
     return run_job(run, lambda: _train(cfg, run, resume))

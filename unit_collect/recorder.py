@@ -37,7 +37,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from hardware.errors import DeviceDisconnected, HardwareError, ReadTimeout, UnknownRigidBody
 from hardware.mocap import MocapFrame, MocapSource
@@ -70,6 +70,8 @@ TAG_CLOCK_JUMP = "clock_jump"
 TAG_MOCAP_SILENT = "mocap_silent"
 TAG_MOCAP_RESTARTED = "mocap_restarted"
 
+_MOCAP_START_WAIT_S = 3.0  # longest an episode start waits for a just-connected mocap stream
+
 
 class RecorderConfig(BaseModel):
     """How to record; the same model drives the CLI, the dashboard form and the episode metadata."""
@@ -95,6 +97,15 @@ class RecorderConfig(BaseModel):
     mocap_silent_s: float = Field(0.5, gt=0, description="No mocap frame for this long: 'silent' (s).")
     clock_jump_s: float = Field(0.2, gt=0, description="A wall-clock step larger than this is logged (s).")
     raw_stream: str = Field("mocap", min_length=1, description="Name of the raw mocap stream in the store.")
+
+    @model_validator(mode="after")
+    def _distinct_bodies(self) -> RecorderConfig:
+        if self.sensor_body == self.object_body:
+            raise ValueError(
+                f"sensor_body and object_body are both {self.object_body!r}; name two rigid bodies, or set "
+                "sensor_body=None for single-body mode"
+            )
+        return self
 
 
 class RecorderStatus(BaseModel):
@@ -691,7 +702,23 @@ class Recorder:
             return
         start = self._start_req
         if start is not None and now >= start[2]:
+            if self._mocap_warming(now - start[2]):
+                return  # still "countdown": the first frames would have no pose yet
             self._begin(start[0], start[1], now)
+
+    def _mocap_warming(self, waited_s: float) -> bool:
+        """True while the mocap stream does not yet cover the last 0.2 s (just connected), for at most
+        ``_MOCAP_START_WAIT_S``; then recording starts anyway and the health line says why poses fail."""
+        if self.mocap is None:
+            return False
+        since = self._wall() - 0.2
+        covered = all((span := b.span()) is not None and span[0] <= since for b in self._buffers.values())
+        if covered:
+            return False
+        if waited_s < _MOCAP_START_WAIT_S:
+            return True
+        log.warning("starting without mocap coverage: no mocap frames for %s yet", ", ".join(self._bodies))
+        return False
 
     def _begin(self, meta: EpisodeMeta, duration_s: float | None, now: float) -> None:
         writer = self.store.begin_episode(meta)

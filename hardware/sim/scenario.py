@@ -298,7 +298,9 @@ class Scenario:
 
         # Height: the lowest point of the (rotated) object is depth_mm below the gel surface.
         rot_z = geo.quat_to_matrix(q)[:, 2, :]  # (n, 3) third rows: z of rotated points
-        lowest = np.min(rot_z @ self._points_mm.T, axis=1)
+        # Yaw leaves the third row alone, so most samples share a few rows: evaluate each row once.
+        rows, inverse = np.unique(np.round(rot_z, 12), axis=0, return_inverse=True)
+        lowest = np.min(rows @ self._points_mm.T, axis=1)[inverse.reshape(-1)]
         z = -np.asarray(depth_mm, np.float64) - lowest
         pos_m = np.concatenate([xy, z[:, None]], axis=-1) * 1e-3
         return np.concatenate([pos_m, geo.canonical_quat(q)], axis=-1)

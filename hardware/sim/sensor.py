@@ -44,6 +44,9 @@ class SimSensorConfig(BaseModel):
     batch_size: int = Field(4, ge=1, le=32, description="frames per taxim call")
     cache_dir: str | None = Field(None, description="cache folder (default ~/.cache/unit_collect)")
     disk_cache: bool = Field(True, description="keep rendered frames on disk")
+    adaptive: bool = Field(
+        True, description="if taxim cannot keep up with rate_hz, halve the render size once (logged)"
+    )
 
 
 def sim_info(
@@ -147,6 +150,7 @@ class SimSensor(TactileSensor):
                 "seed": self.scenario.config.seed,
                 "motion": self.scenario.config.motion,
                 "dropped": self.dropped,
+                "render_size": list(self.renderer.render_size),  # after any adaptive downsizing
             }
         )
         return info
@@ -196,20 +200,25 @@ class SimSensor(TactileSensor):
         ahead = max(1, round(self.config.lookahead_s * self.config.rate_hz))
         batch = self.config.batch_size
         batch_s = 0.0  # how long the last batch took
+        slow = 0  # batches in a row that took longer than the frames they make
         while not self._render_stop.is_set():
             with self._ready:
-                # Never render frames that will be late when done; never run more than `ahead` ahead.
+                # Never render frames that will be late when done; rest when `ahead` frames are ready.
                 due = self._due_k()
-                lead = min(math.ceil(batch_s / self.period_s), ahead - 1)  # frames due while we render
-                start = max(self._render_k, self._next_k, due + 1 + lead)
-                if start > due + ahead:
+                lead = math.ceil(batch_s / self.period_s)  # frames that fall due while a batch renders
+                if self._render_k > due + max(ahead, lead):  # far enough ahead: rest
                     self._ready.wait(self.period_s / 2)
                     continue
+                start = max(self._render_k, self._next_k, due + 1 + lead)
             ks = np.arange(start, start + batch)
             try:
                 t0 = time.perf_counter()
                 rendered = self._render_batch(ks)
                 batch_s = time.perf_counter() - t0
+                slow = slow + 1 if batch_s > 0.9 * batch * self.period_s else 0
+                if slow >= 3 and self.config.adaptive:
+                    slow = 0
+                    self._degrade(batch_s / batch)
             except Exception as exc:  # reported to the reader via _grab
                 log.exception("sim render failed")
                 with self._ready:
@@ -222,6 +231,30 @@ class SimSensor(TactileSensor):
                 for old in [k for k in self._frames if k < self._next_k]:
                     del self._frames[old]
                 self._ready.notify_all()
+
+    def _degrade(self, frame_s: float) -> None:
+        """Render at half the size from now on (down to 120x160), because the CPU cannot hold the rate."""
+        h, w = self.renderer.render_size
+        if h <= 120:
+            return
+        old = self.renderer
+        self.renderer = SimRenderer(
+            render_size=(h // 2, w // 2),
+            with_shadow=old.with_shadow,
+            markers=old.markers,
+            batch_size=old.batch_size,
+            cache_dir=old.cache_root,
+            disk_cache=old.disk_cache,
+        )
+        log.warning(
+            "sim: %.0f ms per frame cannot hold %.0f Hz on this CPU: rendering at %dx%d instead of %dx%d",
+            1000 * frame_s,
+            self.config.rate_hz,
+            h // 2,
+            w // 2,
+            h,
+            w,
+        )
 
     def _render_batch(self, ks: np.ndarray) -> dict[int, TactileFrame]:
         """Frames ``ks`` of the schedule, rendered now."""

@@ -63,7 +63,10 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     page.wait_for_function(
         "document.querySelector('.rec-dot').textContent.match(/REC ([3-9]|\\d\\d)/)", timeout=20_000
     )
+    page.frame_locator("#viewer-live").locator("canvas").first.wait_for(timeout=30_000)  # viser is up
     shot(page, "collect")
+    # Software WebGL (no GPU here) costs the test machine's CPU: hide the 3D view until the next shot.
+    page.click("#viewer-toggle-live")
     page.reload()  # the recording belongs to the server: a reload shows it still running
     page.wait_for_selector("body[data-ready=collect]")
     page.wait_for_selector(".rec-dot:not([hidden])", timeout=10_000)
@@ -117,6 +120,8 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     page.keyboard.press("]")
     end = min(1 + 10, stored - 1) - 1
     page.wait_for_selector(f"text=kept 1–{end}")
+    page.click("#viewer-toggle-episode")  # show the episode's poses in 3D for the screenshot
+    page.frame_locator("#viewer-episode").locator("canvas").first.wait_for(timeout=30_000)
     shot(page, "episodes")
     labelled = api(server, "/api/datasets/e2e/episodes/0")
     assert labelled["object"] == HOSTILE_LABEL and labelled["tags"] == ["e2e", "pressed"]

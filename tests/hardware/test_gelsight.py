@@ -9,10 +9,12 @@ import cv2
 import numpy as np
 import pytest
 from hardware_fakes import FakeCapture, FakeControls, FakeSysfs, mini_jpeg
+from pydantic import ValidationError
 
 from hardware.errors import DeviceDisconnected, DeviceNotFound, ReadTimeout
 from hardware.gelsight import (
     FrameDecodeError,
+    GelSightConfig,
     GelSightMini,
     choose_reduction,
     crop_fraction,
@@ -93,7 +95,7 @@ def test_find_sensors_lists_minis_and_sim(fake_sysfs: FakeSysfs) -> None:
 
 def test_decode_reduced_matches_full_decode() -> None:
     data = mini_jpeg(0)
-    assert jpeg_size(np.frombuffer(data, np.uint8)) == (3280, 2464)
+    assert jpeg_size(np.frombuffer(data, np.uint8)) == (3280, 2464) and 0.7e6 < len(data) < 1.5e6  # ~1 MB
     reduced = decode_frame(data)  # 1/4-scale DCT decode
     full = process_image(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR))
     assert reduced.shape == (240, 320, 3) and reduced.dtype == np.uint8
@@ -109,6 +111,10 @@ def test_bad_crop_and_bad_bytes_are_clear_errors() -> None:
         crop_fraction("wide")
     with pytest.raises(ValueError, match=r"\[0, 0.5\)"):
         crop_fraction("0.6")
+    with pytest.raises(ValidationError, match="reduction must be one of"):
+        GelSightConfig(reduction=3)
+    with pytest.raises(ValidationError, match="crop 'wide'"):
+        open_sensor("gelsight", crop="wide")
     with pytest.raises(FrameDecodeError, match="not a JPEG"):
         decode_frame(b"\x00\x01garbage")
     with pytest.raises(FrameDecodeError, match="did not decode"):

@@ -58,3 +58,16 @@ def test_tracker_on_rendered_contacts_follows_the_simulated_shear() -> None:
 def test_bad_image_is_refused() -> None:
     with pytest.raises(ValueError, match="uint8"):
         MarkerTracker().update(np.zeros((240, 320), np.float32))
+
+
+def test_a_gel_whose_grid_sits_elsewhere_is_still_tracked() -> None:
+    # Another spacing, an offset and a slight rotation: the first frame's 63 blobs define the grid.
+    nominal = marker_grid_px(spacing_px=28.0) - [160, 120]
+    angle = np.deg2rad(2.0)
+    rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    grid = (nominal @ rot.T + [171, 113]).astype(np.float32)
+    tracker = MarkerTracker()
+    tracker.update(draw_markers(_gel(0), grid))
+    assert tracker.found_fraction == 1.0 and np.abs(tracker.initial_positions - grid).max() < 0.3
+    shear = np.broadcast_to(np.float32([2.0, 1.0]), grid.shape)
+    assert np.abs(tracker.update(draw_markers(_gel(1), grid + shear)) - shear).max() < 0.3

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 
@@ -129,3 +130,12 @@ def test_cache_is_pruned_oldest_first(tmp_path) -> None:
         os.utime(path, (1000 + i, 1000 + i))
     assert prune_cache(tmp_path / "sim_frames", max_mb=0.0025) == 3
     assert sorted(p.name for p in folder.iterdir()) == ["3.png", "4.png"]
+
+
+def test_too_slow_renders_degrade_to_half_size_once(caplog) -> None:
+    sensor = SimSensor(Scenario("ball"), disk_cache=False)
+    with caplog.at_level(logging.WARNING):
+        sensor._degrade(0.25)  # what the render thread does after three batches slower than real time
+        sensor._degrade(0.25)
+    assert sensor.renderer.render_size == (120, 160) and sensor.info.settings["render_size"] == [120, 160]
+    assert "250 ms per frame cannot hold 10 Hz" in caplog.text

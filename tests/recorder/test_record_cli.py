@@ -10,6 +10,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from unit_collect import geometry as g
 from unit_collect.conventions import POSE6D_KEY, POSE_VALID_KEY, TIMESTAMP_KEY, TRUE_POSE6D_KEY
@@ -52,7 +53,8 @@ def test_record_writes_aligned_episode_and_raw_mocap(tmp_path: Path) -> None:
     assert set(raw) >= {"sensor_pose", "usb_plug_pose", "sensor_valid", "usb_plug_valid", "frame_number"}
 
 
-def test_sigint_ends_the_episode_cleanly(tmp_path: Path) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_ends_the_episode_cleanly(tmp_path: Path, sig: signal.Signals) -> None:
     """A replayed image folder (the real frame path, no taxim start-up) with the simulated Motive."""
     frames = tmp_path / "frames"
     frames.mkdir()
@@ -75,13 +77,13 @@ def test_sigint_ends_the_episode_cleanly(tmp_path: Path) -> None:
             if not line and proc.poll() is not None:
                 break
         time.sleep(0.5)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         out, err = proc.communicate(timeout=30)
     finally:
         proc.kill()
     assert proc.returncode == 0, err[-3000:]
     out = "".join(lines) + out
-    assert "interrupted (SIGINT)" in out and "episode 0 committed" in out
+    assert f"interrupted ({sig.name})" in out and "episode 0 committed" in out
     store = EpisodeStore.open(dataset)
     assert store.n_episodes == 1 and store.verify().ok
     meta = store.episode_meta(0)

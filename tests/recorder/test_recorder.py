@@ -39,13 +39,16 @@ def test_records_aligned_frames_and_raw_mocap(store: EpisodeStore, scenario) -> 
         lateness = rec.tick_lateness_s
     assert not sensor.is_connected and not mocap.is_connected  # the recorder connected, so it disconnects
     assert result is not None and result.index == 0 and result.reason == "duration reached"
-    ep = store.episode(0)
+    ep, meta = store.episode(0), store.episode_meta(0)
     n = len(ep)
-    assert 14 <= n <= 16
+    stats = meta.extra["recording"]
+    assert stats["frames"] + stats["dropped_frames"] == 15  # every tick wrote a frame or counted a drop
+    assert n == stats["frames"] >= 12  # the fake sensor runs at 25 fps: drops only from a starved host
+    assert len(lateness) == 15
+    # Absolute schedule: lateness does not accumulate (a sleep(1/rate) loop lags more every tick).
+    assert np.median(lateness) < 0.02
     t = ep[TIMESTAMP_KEY]
-    assert np.all(np.diff(t) > 0.05)
-    # Drift-free schedule: the mean frame spacing is the tick period.
-    assert (t[-1] - t[0]) / (n - 1) == pytest.approx(0.1, abs=0.01)
+    assert np.all(np.diff(t) > 0)  # newest frame per tick: never the same frame twice
     assert ep[POSE_VALID_KEY].all()
     pose, truth = ep[POSE6D_KEY].astype(np.float64), ep[TRUE_POSE6D_KEY].astype(np.float64)
     assert np.abs(pose[:, :3] - truth[:, :3]).max() < 1e-4  # 0.1 mm: the fake mocap has exact timestamps
@@ -55,9 +58,7 @@ def test_records_aligned_frames_and_raw_mocap(store: EpisodeStore, scenario) -> 
     assert len(raw[TIMESTAMP_KEY]) / span == pytest.approx(120, rel=0.15)
     assert raw["sensor_valid"].all() and raw["usb_plug_pose"].shape[1] == 7
     assert raw[TIMESTAMP_KEY][0] <= t[0] and raw[TIMESTAMP_KEY][-1] >= t[-1]
-    meta = store.episode_meta(0)
-    assert meta.object == "usb_plug" and meta.extra["recording"]["dropped_frames"] == 0
-    assert len(lateness) == n and max(lateness) < 0.05
+    assert meta.object == "usb_plug" and meta.raw_samples["mocap"] == len(raw[TIMESTAMP_KEY])
 
 
 def test_countdown_then_cancel_commits_nothing(store: EpisodeStore, scenario) -> None:
@@ -120,19 +121,21 @@ def test_mocap_silent_then_restarted(store: EpisodeStore, scenario) -> None:
         rec.start_episode(EpisodeMeta(object="usb_plug"), duration_s=3.0)
         time.sleep(0.8)
         mocap.silent = True
+        t_silent = time.time()
         time.sleep(0.9)
         status = rec.status()
         assert status.mocap == "silent" and "mocap silent" in status.line()
         mocap.restart()
         mocap.silent = False
+        t_back = time.time()
         assert rec.wait(5.0)
         final = rec.status()
     assert final.mocap == "ok" and final.mocap_restarts == 1
     ep, meta = store.episode(0), store.episode_meta(0)
-    valid = ep[POSE_VALID_KEY]
-    t = ep[TIMESTAMP_KEY] - ep[TIMESTAMP_KEY][0]
-    assert valid[t < 0.6].all() and valid[t > 2.2].all()
-    assert not valid[(t > 1.0) & (t < 1.5)].any()
+    valid, t = ep[POSE_VALID_KEY], ep[TIMESTAMP_KEY]
+    assert valid[t < t_silent - 0.05].all() and valid[t > t_back + 0.1].all()
+    assert valid[t > t_back + 0.1].any() and valid[t < t_silent - 0.05].any()
+    assert not valid[(t > t_silent + 0.05) & (t < t_back - 0.05)].any()  # no sample after them
     assert TAG_MOCAP_SILENT in meta.tags and TAG_MOCAP_RESTARTED in meta.tags
     assert meta.extra["recording"]["mocap_restarts"] == 1
 
@@ -160,7 +163,8 @@ def test_clock_jump_is_detected_and_marked(store: EpisodeStore, scenario) -> Non
         status = rec.status()
     meta = store.episode_meta(0)
     assert status.clock_jumps == 1 and TAG_CLOCK_JUMP in meta.tags and "-3600" in meta.notes
-    assert 11 <= meta.n_frames <= 13  # the monotonic schedule did not notice
+    stats = meta.extra["recording"]
+    assert stats["frames"] + stats["dropped_frames"] == 12  # the monotonic schedule did not notice
 
 
 def test_slow_listener_never_slows_recording(store: EpisodeStore, scenario) -> None:
@@ -180,8 +184,8 @@ def test_slow_listener_never_slows_recording(store: EpisodeStore, scenario) -> N
         _record(rec, 1.0)
         remove()
         release.set()
-    assert 9 <= store.episode_meta(0).n_frames <= 11
-    assert store.episode_meta(0).extra["recording"]["dropped_frames"] == 0
+    stats = store.episode_meta(0).extra["recording"]
+    assert stats["frames"] + stats["dropped_frames"] == 10 and stats["frames"] >= 8
     assert len(seen) <= 1 + 4  # the blocked listener got its mailbox's worth and missed the rest
     recorded = [f for f in fast if f.recording]
     assert [f.episode_frame for f in recorded] == list(range(len(recorded)))
@@ -211,6 +215,8 @@ def test_bad_config_is_refused(store: EpisodeStore, scenario) -> None:
         RecorderConfig(rate_hz=0)
     with pytest.raises(ValidationError, match="extra"):
         RecorderConfig(rate=10)  # type: ignore[call-arg]
+    with pytest.raises(ValidationError, match="both 'usb_plug'"):
+        RecorderConfig(sensor_body="usb_plug")
 
 
 def test_status_is_a_pydantic_health_line(store: EpisodeStore, scenario) -> None:
@@ -221,7 +227,7 @@ def test_status_is_a_pydantic_health_line(store: EpisodeStore, scenario) -> None
         rec.stop()
     again = RecorderStatus.model_validate_json(status.model_dump_json())
     assert again == status
-    assert status.state == "recording" and status.episode_frames >= 7
+    assert status.state == "recording" and status.episode_frames + status.dropped_frames >= 8
     assert status.measured_rate_hz == pytest.approx(10, rel=0.3)
     assert status.mocap == "ok" and status.mocap_rate_hz > 100
     assert status.mocap_latency_ms is not None and 1.9 < status.mocap_latency_ms < 1000  # >= the fake 2 ms

@@ -31,20 +31,23 @@ def test_motive_restart_mid_episode(store: EpisodeStore, scenario) -> None:
             rec.start_episode(EpisodeMeta(object="usb_plug"), duration_s=4.0)
             time.sleep(1.0)
             motive.stop()  # Motive closed mid-episode
+            t_stop = time.time()
             time.sleep(1.0)
             assert rec.status().mocap == "silent"
             motive.start()  # ... and opened again on the same ports
+            t_start = time.time()
             assert rec.wait(10.0)
             final = rec.status()
     finally:
         motive.stop()
     assert final.mocap == "ok"
     ep, meta = store.episode(0), store.episode_meta(0)
-    t = ep[TIMESTAMP_KEY] - ep[TIMESTAMP_KEY][0]
-    valid = ep[POSE_VALID_KEY]
-    assert valid[t < 0.8].all()
-    assert not valid[(t > 1.2) & (t < 1.9)].any()
-    assert valid[t > 3.2].all(), "poses must be valid again once the restarted server streams"
+    t, valid = ep[TIMESTAMP_KEY], ep[POSE_VALID_KEY]
+    assert valid[t < t_stop - 0.1].all() and valid[t < t_stop - 0.1].any()
+    assert not valid[(t > t_stop + 0.1) & (t < t_start)].any()
+    # The client finds the server again (keeps asking) and its clock estimate settles within ~1 s.
+    late = t > t_start + 1.2
+    assert late.any() and valid[late].all(), "poses must be valid again once the restarted server streams"
     assert TAG_MOCAP_SILENT in meta.tags
     good = valid.astype(bool)
     pose, truth = ep[POSE6D_KEY][good].astype(np.float64), ep[TRUE_POSE6D_KEY][good].astype(np.float64)

@@ -154,3 +154,34 @@ def _alive(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
     except OSError:
         return False
+
+
+def test_job_stream_over_websocket_until_it_ends(data_dir: Path) -> None:
+    from fastapi.testclient import TestClient
+    from starlette.websockets import WebSocketDisconnect
+
+    from unit_collect.service.app import create_app
+    from unit_collect.service.settings import ServiceSettings
+
+    settings = ServiceSettings(data_dir=data_dir, sensor="none", mocap="none", viewer=False)
+    with TestClient(create_app(settings), base_url="http://127.0.0.1") as client:
+        client.app.state.ctx.jobs.command = STAND_IN  # the queue launches the stand-in trainer
+        job = client.post("/api/jobs", json={"kind": "pretrain", "dataset": "ds", "name": "streamed"}).json()
+        log, metrics, states = "", [], []
+        with client.websocket_connect(f"/ws/jobs/{job['id']}") as ws:
+            try:
+                while True:
+                    message = ws.receive_json()
+                    log += message["log"]
+                    metrics += message["metrics"]
+                    states.append(message["job"]["state"])
+            except WebSocketDisconnect as end:
+                assert end.code == 1000
+        assert states[-1] == "succeeded" and "stand-in pretrain" in log
+        assert [m["step"] for m in metrics] == [1, 2, 3, 4, 5]
+        with (
+            client.websocket_connect("/ws/jobs/no-such-job") as ws,
+            pytest.raises(WebSocketDisconnect) as gone,
+        ):
+            ws.receive_json()
+        assert gone.value.code == 4404

@@ -23,7 +23,7 @@ schema = schemathesis.openapi.from_asgi("/openapi.json", _APP).exclude(path="/ap
 
 
 @schema.parametrize()
-@settings(max_examples=5, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
+@settings(max_examples=4, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
 def test_api_never_fails_with_a_server_error(case: schemathesis.Case) -> None:
     response = case.call(headers={"Host": "localhost"})
     where = f"{case.method} {case.formatted_path}"

@@ -4,6 +4,8 @@ cannot leave the data directory."""
 
 from __future__ import annotations
 
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -11,6 +13,7 @@ from fastapi.testclient import TestClient
 from starlette.testclient import WebSocketDenialResponse
 
 from unit_collect.service.app import create_app
+from unit_collect.service.launch import start_server
 from unit_collect.service.paths import UnsafePath, safe_child
 from unit_collect.service.settings import ServiceSettings, UnsafeSettings
 
@@ -126,3 +129,13 @@ def test_traversal_in_request_bodies_is_refused(client: TestClient) -> None:
         assert client.post("/api/datasets", json=body).status_code == 422
     job = client.post("/api/jobs", json={"kind": "pretrain", "dataset": "../../etc"})
     assert job.status_code == 422
+
+
+def test_serve_on_all_interfaces_generates_and_requires_a_token(tmp_path: Path) -> None:
+    args = ["--host", "0.0.0.0", "--sensor", "none", "--mocap", "none", "--no-viewer"]
+    with start_server(tmp_path, args=args, wait_for_frames=False) as server:
+        assert server.token and len(server.token) >= 16  # printed in the URL at start
+        with pytest.raises(urllib.error.HTTPError) as refused:
+            urllib.request.urlopen(server.base + "/api/health", timeout=10)
+        assert refused.value.code == 401
+        assert server.get_json("/api/health")["auth_required"] is True  # with the token: fine

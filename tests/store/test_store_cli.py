@@ -120,9 +120,6 @@ def test_bench_store_runs_small(tmp_path: Path) -> None:
     )
     assert figures["jpeg_bytes_per_frame"] < figures["bytes_per_frame"]
     codecs = {c["codec"]: c for c in figures["codecs"]}
-    assert len(codecs) == 8 and all(c["encode_per_s"] > 0 and c["ratio"] > 0.9 for c in codecs.values())
-    assert (
-        codecs["jpeg q95 (lossy)"]["ratio"]
-        > 5 * codecs["blosc zstd-1 shuffle 256k blocks (default)"]["ratio"]
-    )
+    assert len(codecs) == 9 and all(c["encode_per_s"] > 0 and c["ratio"] > 0.9 for c in codecs.values())
+    assert codecs["jpeg q95 (lossy)"]["ratio"] > 5 * codecs["blosc lz4-5 bitshuffle (default)"]["ratio"]
     assert list(tmp_path.iterdir()) == []  # cleaned up

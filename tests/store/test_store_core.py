@@ -117,7 +117,17 @@ def test_conventions_override_and_codec_choice(dataset: Path) -> None:
     store.add_episode(episode_arrays(0, 2))
     assert store.conventions["color_order"] == "RGB" and store.image_codec == "lz4"
     zarray = json.loads((store.zarr_path / "data" / "tactile_image" / ".zarray").read_text())
-    assert zarray["compressor"]["cname"] == "lz4"
+    assert (zarray["compressor"]["cname"], zarray["compressor"]["shuffle"]) == ("lz4", 0)
+    default = EpisodeStore.create(dataset.parent / "default", durable=False)
+    default.add_episode(episode_arrays(0, 1))
+    zarray = json.loads((default.zarr_path / "data" / "tactile_image" / ".zarray").read_text())
+    assert zarray["compressor"] == {
+        "id": "blosc",
+        "cname": "lz4",
+        "clevel": 5,
+        "shuffle": 2,
+        "blocksize": 0,
+    }
     with pytest.raises(ValueError, match="unknown image codec"):
         EpisodeStore.create(dataset.parent / "other", image_codec="png")  # type: ignore[arg-type]
 

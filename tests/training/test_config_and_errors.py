@@ -174,3 +174,42 @@ def test_bench_train_runs_on_the_tiny_preset() -> None:
     rows = json.loads(r.output)["rows"]
     assert {row["what"] for row in rows} == {"pretrain", "pose_head", "pose_head_cached"}
     assert all(row["images_per_s"] > 0 for row in rows)
+
+
+def test_lpips_loads_torchvision_and_lpips_files_from_a_directory(tmp_path: Path, pose_store: Path) -> None:
+    from training.losses import LPIPS
+
+    weights = tmp_path / "lpips"
+    weights.mkdir()
+    state = LPIPS().state_dict()
+    torch.manual_seed(0)
+    vgg = {k: torch.randn_like(v) * 0.05 for k, v in state.items() if k.startswith("features.")}
+    lins = {
+        f"lin{k[5]}.model.1.weight": torch.rand_like(v) for k, v in state.items() if k.startswith("lins.")
+    }
+    torch.save(vgg, weights / "vgg16-397923af.pth")  # torchvision naming
+    torch.save(lins, weights / "vgg.pth")  # lpips naming
+    lp = load_lpips(weights)
+    x, y = torch.rand(2, 3, 32, 40), torch.rand(2, 3, 32, 40)
+    assert torch.allclose(lp(x, x), torch.zeros(2), atol=1e-6) and (lp(x, y) > 0).all()
+    out = tmp_path / "run"
+    r = runner.invoke(
+        app,
+        [
+            "train",
+            "pretrain",
+            str(pose_store),
+            "--out",
+            str(out),
+            "--preset",
+            "tiny",
+            "--steps",
+            "2",
+            "--lpips",
+            str(weights),
+            "--set",
+            "trainer.log_every=1",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    assert all("lpips" in m for m in RunDir(out).read_metrics() if m["kind"] == "train")

@@ -126,6 +126,12 @@ def test_pose_6d_reports_labelled_position_errors_on_the_saved_split(
     for key in ("rot_mae_rad", "pos_mae_mm_x", "pos_mae_mm_y", "pos_mae_mm_z", "pos_mae_mm", "pos_euclid_mm"):
         assert key in summary["final"]
     assert summary["final"]["pos_euclid_mm"] >= summary["final"]["pos_mae_mm"] > 0
+    # Resume with a longer schedule: the saved task/backbone stay, the step counter continues.
+    r = runner.invoke(app, ["train", "pose", str(store_copy), "--out", str(out), "--resume", "--epochs", "3"])
+    assert r.exit_code == 0, r.output
+    resumed = RunDir(out).read_summary()
+    assert resumed["task"] == "6d" and resumed["steps"] == summary["steps"] * 3 // 2
+    assert [m["epoch"] for m in RunDir(out).read_metrics() if m["kind"] == "eval"] == [1, 2, 3]
 
 
 @pytest.mark.parametrize("backbone", ["cnn-scratch", "resnet34-scratch"])
@@ -224,3 +230,61 @@ def test_load_encoder_refuses_other_checkpoints(pretrained: Path, tmp_path: Path
     torch.save(state, bad)
     with pytest.raises(CheckpointError, match="missing"):
         load_encoder(bad)
+
+
+def test_classify_reads_the_label_key_when_present(pretrained: Path, tmp_path: Path) -> None:
+    from training_helpers import write_pose_store
+
+    data = write_pose_store(
+        tmp_path / "labelled", episodes=4, frames=8, objects=("bar", "disc"), label_key=True
+    )
+    out = tmp_path / "cls_key"
+    r = runner.invoke(
+        app,
+        [
+            "train",
+            "classify",
+            str(data),
+            "--representation",
+            str(pretrained),
+            "--out",
+            str(out),
+            "--preset",
+            "tiny",
+            "--steps",
+            "4",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    summary = RunDir(out).read_summary()
+    assert summary["label_source"] == "key 'label'" and summary["classes"] == ["10", "11"]
+    assert 0.0 <= summary["final"]["accuracy"] <= 1.0
+
+
+def test_pose_on_the_unit_authors_key_layout(pretrained: Path, tmp_path: Path) -> None:
+    from training_helpers import write_pose_store
+
+    data = write_pose_store(tmp_path / "unit_pose", episodes=4, frames=8, unit_layout=True)
+    out = tmp_path / "pose_unit_layout"
+    r = runner.invoke(
+        app,
+        [
+            "train",
+            "pose",
+            str(data),
+            "--representation",
+            str(pretrained),
+            "--task",
+            "3d",
+            "--out",
+            str(out),
+            "--preset",
+            "tiny",
+            "--steps",
+            "3",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    cfg = RunDir(out).read_config()
+    assert cfg["data"]["image_key"] == "tactile_left_image"
+    assert RunDir(out).read_summary()["target_key"] == "6Dpose"  # its rotation part for the 3d task

@@ -18,9 +18,9 @@ from training.policy.config import POLICY_PRESETS, PolicyConfig, PolicyDataConfi
 from training.policy.data import PolicyDataError, discover_keys
 from training.policy.job import PolicyJob, train_policy
 from training.policy.runner import PolicyRunner
+from training.pretrain import run_pretrain
 from training.rundir import RunDir
-from training.trainer import save_checkpoint, setup_runtime
-from training.vqgan import VQGAN
+from training.trainer import setup_runtime
 from unit_collect.store import EpisodeMeta, EpisodeStore
 
 N_EPISODES, N_FRAMES = 6, 32
@@ -91,12 +91,18 @@ def our_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def representation(tmp_path_factory: pytest.TempPathFactory, unit_store: Path) -> Path:
-    """A tiny pretraining checkpoint (random weights) in the format of `train pretrain`."""
-    cfg = build_config(PretrainConfig, preset="tiny", flags={"data": {"dataset": str(unit_store)}})
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("rep") / "tiny_vqgan.pt"
-    save_checkpoint(path, {"model": VQGAN(cfg.model).state_dict(), "config": cfg.model_dump(mode="json")})
-    return path
+    """A pretraining run directory from the real `train pretrain` job (tiny preset, a few steps)."""
+    cfg = build_config(
+        PretrainConfig,
+        preset="tiny",
+        flags={
+            "data": {"dataset": str(unit_store), "image_key": "tactile_left_image"},
+            "trainer": {"steps": 2},
+        },
+    )
+    out = tmp_path_factory.mktemp("rep") / "pretrain_run"
+    run_pretrain(cfg, out)
+    return out
 
 
 def _config(dataset: Path, representation: Path, **flags: object) -> PolicyConfig:
@@ -224,13 +230,18 @@ def test_the_encoder_stays_frozen_while_the_policy_trains(
     assert not any(k.startswith("encoder.") for k in job.state()["model"])
 
 
-def test_resume_continues_from_the_latest_checkpoint(
+def test_runs_are_deterministic_and_resume_continues_from_the_latest_checkpoint(
     our_store: Path, representation: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "run"
-    train_policy(_config(our_store, representation, trainer={"steps": 4, "log_every": 2}), out)
+    cfg = _config(our_store, representation, trainer={"steps": 4, "log_every": 2})
+    train_policy(cfg, out)
     first = torch.load(RunDir(out).latest_checkpoint, weights_only=False)
     assert first["step"] == 4
+    # Same seed, same config: bit-identical weights (deterministic on CPU).
+    train_policy(cfg, tmp_path / "again")
+    again = torch.load(RunDir(tmp_path / "again").latest_checkpoint, weights_only=False)
+    assert all(torch.equal(v, again["model"][k]) for k, v in first["model"].items())
     longer = build_config(PolicyConfig, base=RunDir(out).read_config(), flags={"trainer": {"steps": 8}})
     summary = train_policy(longer, out, resume=True)
     assert summary["steps"] == 8
@@ -252,3 +263,17 @@ def test_the_cli_trains_a_tiny_policy(our_store: Path, representation: Path, tmp
     headline = json.loads(done.stdout.strip().splitlines()[-1])
     assert headline["steps"] == 2 and "action_mse" in headline
     assert RunDir(out).read_summary()["keys"]["action_from"] == "6Dpose"
+
+
+def test_every_policy_config_field_is_described_for_the_dashboard() -> None:
+    schema = PolicyConfig.model_json_schema()
+    sections = [schema, *schema["$defs"].values()]
+    ours = [s for s in sections if s.get("title", "").startswith(("Policy", "DDIM", "EMA"))]
+    assert len(ours) >= 5
+    undocumented = [
+        f"{s['title']}.{name}"
+        for s in ours
+        for name, prop in s.get("properties", {}).items()
+        if not prop.get("description")
+    ]
+    assert not undocumented

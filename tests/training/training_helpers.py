@@ -26,12 +26,21 @@ def pose_frame(yaw: float, x_m: float, y_m: float, shape: str) -> np.ndarray:
 
 
 def write_pose_store(
-    path: Path, *, episodes: int = 6, frames: int = 16, objects: tuple[str, ...] = ("bar",), seed: int = 0
+    path: Path,
+    *,
+    episodes: int = 6,
+    frames: int = 16,
+    objects: tuple[str, ...] = ("bar",),
+    seed: int = 0,
+    label_key: bool = False,
+    unit_layout: bool = False,
 ) -> Path:
     """A store of ``episodes`` x ``frames`` frames with 3Dpose/6Dpose (yaw about z, xyzw, metres).
 
     The yaw of each frame is drawn in (-75, 75) degrees (the bar is symmetric under 180 degrees); the
-    images follow the pose, so a head can learn it. Episode ``i`` shows ``objects[i % len(objects)]``.
+    images follow the pose, so a head can learn it. Episode ``i`` shows ``objects[i % len(objects)]``;
+    with ``label_key`` each frame also stores that object's index under ``label`` (int64); with
+    ``unit_layout`` the keys are those of UniT's pose data (``tactile_left_image`` + ``6Dpose`` only).
     """
     rng = np.random.default_rng(seed)
     store = EpisodeStore.create(path)
@@ -49,6 +58,10 @@ def write_pose_store(
                 cv.POSE3D_KEY: quat.astype(np.float32),
                 cv.TIMESTAMP_KEY: 1.7e9 + e * 100 + np.arange(frames) / cv.DEFAULT_RATE_HZ,
             }
+            if unit_layout:
+                arrays = {"tactile_left_image": images, cv.POSE6D_KEY: pose6}
+            if label_key:
+                arrays[cv.LABEL_KEY] = np.full(frames, 10 + objects.index(obj), dtype=np.int64)
             store.add_episode(arrays, EpisodeMeta(object=obj, sensor_serial="sim"))
     finally:
         store.close()

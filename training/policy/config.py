@@ -150,16 +150,18 @@ class PolicyModelConfig(_Section):
 class PolicyConfig(_Section):
     """`unit-collect train policy`: diffusion policy on tactile (frozen UniT), camera and low-dim keys."""
 
-    job: Literal["policy"] = "policy"
+    job: Literal["policy"] = Field("policy", description="Job kind (fixed).")
     preset: Literal["paper", "tiny"] = Field("paper", description="Preset the config started from.")
-    data: PolicyDataConfig
+    data: PolicyDataConfig = Field(..., description="The store and which of its keys the policy reads.")
     representation: Path = Field(..., description="Pretraining run directory or checkpoint (frozen encoder).")
-    model: PolicyModelConfig = Field(default_factory=PolicyModelConfig)
-    ddim: DDIMConfig = Field(default_factory=DDIMConfig)
-    ema: EMAConfig = Field(default_factory=EMAConfig)
-    optim: HeadOptimConfig = Field(default_factory=HeadOptimConfig)
-    split: SplitConfig = Field(default_factory=SplitConfig)
-    trainer: TrainerConfig = Field(default_factory=lambda: TrainerConfig(epochs=500, batch_size=128))
+    model: PolicyModelConfig = Field(default_factory=PolicyModelConfig, description="Policy architecture.")
+    ddim: DDIMConfig = Field(default_factory=DDIMConfig, description="Noise schedule and sampler.")
+    ema: EMAConfig = Field(default_factory=EMAConfig, description="EMA of the trainable weights.")
+    optim: HeadOptimConfig = Field(default_factory=HeadOptimConfig, description="AdamW and its schedule.")
+    split: SplitConfig = Field(default_factory=SplitConfig, description="Split used when none is saved.")
+    trainer: TrainerConfig = Field(
+        default_factory=lambda: TrainerConfig(epochs=500, batch_size=128), description="The shared loop."
+    )
     cache_latents: bool = Field(
         True,
         description="Encode every tactile frame once with the frozen encoder and train on the cached "

@@ -44,7 +44,7 @@ from training.policy.obs_encoder import ObsEncoder, TactileLatents
 from training.rundir import RunDir
 from training.trainer import Loop, Runtime, cosine_with_warmup, run_job, setup_runtime
 from training.vqgan import load_encoder, load_state_strict
-from unit_collect.loader import TactileDataset
+from unit_collect.loader import LoaderError, TactileDataset
 from unit_collect.splits import split_indices
 from unit_collect.store import EpisodeStore
 
@@ -84,12 +84,18 @@ class PolicyJob:
         finally:
             store.close()
 
-        window_keys = [self.keys.action, *self.keys.lowdim]
+        window_keys = list(dict.fromkeys([self.keys.action, *self.keys.lowdim]))
         pads = {"horizon": m.horizon, "pad_before": m.n_obs_steps - 1, "pad_after": m.n_action_steps - 1}
-        self.train_frames, self.held_frames = (
-            window_frames(TactileDataset(dataset_dir, side=side, keys=window_keys, split=split, **pads))
-            for side in ("train", self.heldout_side)
-        )
+        try:
+            self.train_frames, self.held_frames = (
+                window_frames(TactileDataset(dataset_dir, side=side, keys=window_keys, split=split, **pads))
+                for side in ("train", self.heldout_side)
+            )
+        except LoaderError as exc:  # e.g. episodes shorter than a window
+            raise PolicyDataError(str(exc)) from None
+        if len(self.held_frames) > cfg.eval_max_samples:
+            pick = np.linspace(0, len(self.held_frames) - 1, cfg.eval_max_samples).round().astype(int)
+            self.held_frames = self.held_frames[pick]
         self.n_train_episodes = len(side_eps["train"])
         self.n_heldout_episodes = len(side_eps[self.heldout_side])
 
@@ -114,9 +120,6 @@ class PolicyJob:
         common = {"n_obs_steps": m.n_obs_steps, "keys": self.keys, "lowdim": lowdim_n, "action": action_n}
         common |= {"latents": latents, "latent_row": latent_row}
         self.train_set = PolicyWindows(dataset_dir, self.train_frames, **common)
-        if len(self.held_frames) > cfg.eval_max_samples:
-            pick = np.linspace(0, len(self.held_frames) - 1, cfg.eval_max_samples).round().astype(int)
-            self.held_frames = self.held_frames[pick]
         self.held_set = PolicyWindows(dataset_dir, self.held_frames, **common)
 
         obs_encoder = ObsEncoder(

@@ -35,20 +35,27 @@ def _size(text: str) -> tuple[int, int]:
     return h, w
 
 
-@contextlib.contextmanager
-def _stop_on_signals(event: threading.Event) -> Iterator[None]:
-    """Set ``event`` on SIGINT/SIGTERM for the duration of the block (restoring the old handlers)."""
+class _Interrupt:
+    """Set by SIGINT/SIGTERM: ``event`` for threads to wait on, ``name`` of the signal for messages."""
 
-    def handler(signum: int, _frame: Any) -> None:
-        event.set()
-        event.signame = signal.Signals(signum).name  # type: ignore[attr-defined]
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.name = ""
 
-    old = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[_Interrupt]:
+        """Catch SIGINT and SIGTERM for the duration of the block (the old handlers come back after)."""
+
+        def handler(signum: int, _frame: Any) -> None:
+            self.name = signal.Signals(signum).name
+            self.event.set()
+
+        old = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield self
+        finally:
+            for sig, h in old.items():
+                signal.signal(sig, h)
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
@@ -115,20 +122,20 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         except (ValueError, KeyError, HardwareError) as e:
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from e
-        stop = threading.Event()
+        interrupt = _Interrupt()
         try:
             store = EpisodeStore.create(dataset, exist_ok=True)
         except (StoreError, OSError) as e:
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from e
-        with store, _stop_on_signals(stop):
+        with store, interrupt.installed():
             try:
                 recorder = Recorder(store, rig.sensor, rig.mocap, config).connect()
             except (ValueError, HardwareError) as e:
                 typer.echo(f"error: {e}", err=True)
                 raise typer.Exit(2) from e
             with recorder:
-                if stop.is_set():  # Ctrl-C while the devices were starting
+                if interrupt.event.is_set():  # Ctrl-C while the devices were starting
                     typer.echo("interrupted before recording: no episode")
                     raise typer.Exit(1)
                 info = rig.sensor.info
@@ -147,8 +154,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 typer.echo(f"recording {object_name!r} for {duration:g} s into {store.path} (Ctrl-C ends it)")
                 next_line = time.monotonic() + health_every
                 while not recorder.wait(0.05):
-                    if stop.is_set():
-                        recorder.stop(reason=f"interrupted ({getattr(stop, 'signame', 'signal')})")
+                    if interrupt.event.is_set():
+                        recorder.stop(reason=f"interrupted ({interrupt.name})")
                         break
                     if time.monotonic() >= next_line:
                         typer.echo(recorder.status().line())
@@ -255,13 +262,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             )
         except ValidationError as e:
             raise typer.BadParameter(str(e)) from e
-        stop = threading.Event()
+        interrupt = _Interrupt()
         mode = "multicast" if multicast else "unicast"
         typer.echo(
             f"simulated Motive on {host}:{command_port}/{data_port} ({mode}, {rate:g} Hz); Ctrl-C stops"
         )
-        with _stop_on_signals(stop):
-            run_sim_motive(config, stop_event=stop)
+        with interrupt.installed():
+            run_sim_motive(config, stop_event=interrupt.event)
 
     @bench.command("capture")
     def bench_capture(

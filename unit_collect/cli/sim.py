@@ -65,9 +65,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         size: str = typer.Option("240x320", help="taxim resolution HxW, e.g. 240x320 or 480x640."),
         batch: int = typer.Option(4, min=1, help="Frames per taxim call."),
         shadow: bool = typer.Option(False, help="taxim shadows."),
+        live: float = typer.Option(0.0, min=0.0, help="Also run the live 10 Hz sensor this many seconds."),
     ) -> None:
-        """Frames per second of the simulated GelSight Mini (no frame cache)."""
-        from hardware.bench import bench_sim_render
+        """Frames per second of the simulated GelSight Mini (no frame cache); --live: the live sensor."""
+        from hardware.bench import bench_sim_render, bench_sim_sensor
 
         try:
             h, w = (int(v) for v in size.lower().split("x"))
@@ -76,3 +77,5 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             raise typer.Exit(2) from exc
         result = bench_sim_render(frames, render_size=(h, w), batch_size=batch, with_shadow=shadow)
         typer.echo(json.dumps(result))
+        if live > 0:
+            typer.echo(json.dumps(bench_sim_sensor(live, render_size=(h, w))))

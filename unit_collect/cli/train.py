@@ -8,7 +8,6 @@ re-launches the same command under torchrun (DDP, one process per GPU).
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import logging
 import os
@@ -163,6 +162,8 @@ def _run(fn: Any, cfg: Any, out: Path, resume: bool) -> None:
         raise _fail(str(exc)) from None
     except Exception as exc:
         raise _fail(f"{type(exc).__name__}: {exc} (see {out}/train.log)", EXIT_FAILED) from None
+    if int(os.environ.get("RANK", "0")) != 0:
+        return  # under torchrun only rank 0 reports
     headline = summary.get("final") or summary.get("final_eval") or {}
     typer.echo(json.dumps({"run_dir": str(out), "steps": summary.get("steps"), **headline}, default=float))
 
@@ -222,16 +223,17 @@ def _pretrain(
 def _head_flags(
     dataset: Path,
     representation: Path | None,
-    backbone: BackboneName,
+    backbone: BackboneName | None,
     finetune: bool,
     eval_every: int | None,
     trainer: dict[str, Any],
 ) -> dict[str, Any]:
-    flags: dict[str, Any] = {
-        "data": {"dataset": str(dataset)},
-        "backbone": backbone.value,
-        "finetune": finetune,
-    }
+    # Only what was given: on --resume, unset options keep the saved config's values.
+    flags: dict[str, Any] = {"data": {"dataset": str(dataset)}}
+    if backbone is not None:
+        flags["backbone"] = backbone.value
+    if finetune:
+        flags["finetune"] = True
     if representation is not None:
         flags["representation"] = str(representation)
     if eval_every is not None:
@@ -243,7 +245,7 @@ def _head_flags(
 
 _REPR = typer.Option(None, "--representation", help="Pretraining run dir or checkpoint (backbone unit).")
 _BACKBONE = typer.Option(
-    BackboneName.unit, "--backbone", help="unit (pretrained) or a from-scratch baseline."
+    None, "--backbone", help="unit (pretrained, the default) or a from-scratch baseline."
 )
 _FINETUNE = typer.Option(False, "--finetune", help="Train the UniT encoder too (paper's Fine-Tune).")
 _EVAL_EVERY = typer.Option(None, "--eval-every", min=1, help="Epochs between evaluations (paper: 10).")
@@ -252,9 +254,11 @@ _EVAL_EVERY = typer.Option(None, "--eval-every", min=1, help="Epochs between eva
 def _pose(
     dataset: Path = typer.Argument(..., help="Episode store with tactile images and 3Dpose/6Dpose."),
     representation: Path | None = _REPR,
-    task: TaskName = typer.Option(TaskName.d3, "--task", help="3d (rotation) or 6d (position + rotation)."),
+    task: TaskName | None = typer.Option(
+        None, "--task", help="3d (rotation, default) or 6d (position + rotation)."
+    ),
     out: Path = _OUT,
-    backbone: BackboneName = _BACKBONE,
+    backbone: BackboneName | None = _BACKBONE,
     finetune: bool = _FINETUNE,
     preset: PresetName = _PRESET,
     epochs: int | None = _EPOCHS,
@@ -277,7 +281,8 @@ def _pose(
 
     trainer = _trainer_flags(epochs, steps, batch_size, device, seed, num_workers)
     flags = _head_flags(dataset, representation, backbone, finetune, eval_every, trainer)
-    flags["task"] = task.value
+    if task is not None:
+        flags["task"] = task.value
     cfg = _resolve(
         PoseConfig,
         preset=preset.value,
@@ -295,7 +300,7 @@ def _classify(
     dataset: Path = typer.Argument(..., help="Episode store with tactile images and labels."),
     representation: Path | None = _REPR,
     out: Path = _OUT,
-    backbone: BackboneName = _BACKBONE,
+    backbone: BackboneName | None = _BACKBONE,
     finetune: bool = _FINETUNE,
     preset: PresetName = _PRESET,
     epochs: int | None = _EPOCHS,
@@ -393,7 +398,7 @@ def _bench_train(
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
-    """Add the `train` group (and `policy` from training.policy.cli when present) and `bench train`."""
+    """Add the `train` group (and `policy` from training.policy.cli) and `bench train`."""
     train_app = typer.Typer(
         help="Train UniT and its downstream heads (run directories: docs/training.md).", no_args_is_help=True
     )
@@ -401,10 +406,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     train_app.command("pose")(_pose)
     train_app.command("classify")(_classify)
     train_app.command("describe")(_describe)
-    # The diffusion policy lives in training/policy (its owner registers `train policy` there).
-    if importlib.util.find_spec("training.policy") and importlib.util.find_spec("training.policy.cli"):
-        from training.policy import cli as policy_cli
+    # The diffusion policy's commands live beside its code in training/policy (torch-free at import).
+    from training.policy import cli as policy_cli
 
-        policy_cli.register(train_app)
+    policy_cli.register(train_app)
     app.add_typer(train_app, name="train")
     bench.command("train")(_bench_train)
+    policy_cli.register_bench(bench)

@@ -40,6 +40,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         app.state.ctx = ctx
         try:
             await ctx.live.start()
+            logger.info("dashboard ready (data directory %s)", settings.data_dir.resolve())
             yield
         finally:
             await ctx.live.stop()

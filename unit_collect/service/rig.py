@@ -19,6 +19,7 @@ from unit_collect.service.datasets import DatasetRegistry
 from unit_collect.service.errors import Conflict, Unavailable
 from unit_collect.service.models import EpisodeEnd, RecordingStart, RecordingStatus
 from unit_collect.service.settings import ServiceSettings
+from unit_collect.store import EpisodeMeta, StoreError
 
 logger = logging.getLogger(__name__)
 
@@ -57,9 +58,11 @@ class Rig:
                 sim_render_size=self.settings.sim_render_size,
             )
         if self.sensor is not None:
-            names = self.datasets.names()
-            name = self.datasets.most_recent() if names else DEFAULT_DATASET
-            self.select(name, self.object_name or devices.default_object(self.settings.sensor))
+            name = self.datasets.most_recent() if self.datasets.names() else DEFAULT_DATASET
+            try:
+                self.select(name, self.object_name or devices.default_object(self.settings.sensor))
+            except StoreError as exc:  # e.g. another process records into it: pick one on the page
+                logger.warning("not recording into %r: %s", name, exc)
 
     def close(self) -> None:
         """Stop any episode (committed), close the recorder, disconnect the devices. Safe twice."""
@@ -105,8 +108,6 @@ class Rig:
 
     def start(self, request: RecordingStart) -> RecordingStatus:
         """Start an episode (after the countdown); 409 when one is already running."""
-        from unit_collect.store.meta import EpisodeMeta
-
         with self._lock:
             if request.dataset is not None or request.object is not None:
                 self.select(
@@ -206,6 +207,8 @@ class Rig:
 
     def _require_recorder(self) -> Recorder:
         if self.recorder is None:
+            if self.sensor is not None:
+                raise Conflict("choose a dataset and an object first (POST /api/recording/select)")
             raise Unavailable(f"cannot record: {self.sensor_error or 'no sensor connected'}")
         return self.recorder
 

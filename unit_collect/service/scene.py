@@ -91,7 +91,9 @@ class LiveScene:
         else:
             port = settings.port + 1 if settings.port else 0
         server = viser.ViserServer(host=settings.host, port=port, label="UniT Collect", verbose=False)
-        server.gui.configure_theme(control_layout="collapsible", show_logo=False, show_share_button=False)
+        server.gui.configure_theme(
+            control_layout="collapsible", control_width="small", show_logo=False, show_share_button=False
+        )
         logger.info("3D viewer on port %d", server.get_port())
         return cls(server, rig)
 
@@ -134,7 +136,7 @@ class LiveScene:
         if first:
             x, y, z = point
             self.server.initial_camera.look_at = point
-            self.server.initial_camera.position = (x + 0.09, y - 0.09, z + 0.07)
+            self.server.initial_camera.position = (x + 0.05, y - 0.05, z + 0.04)
             self._episode.position = point
 
     def _on_frame(self, frame: LiveFrame) -> None:
@@ -170,7 +172,7 @@ class LiveScene:
             if len(good) >= 2:
                 points = np.stack([good[:-1, :3], good[1:, :3]], axis=1).astype(np.float32)
                 self.server.scene.add_line_segments(
-                    "/episode/trajectory", points, colors=(30, 120, 220), thickness=0.0003
+                    "/episode/trajectory", points, colors=(30, 120, 220), thickness=0.0006
                 )
             else:
                 self.server.scene.remove_by_name("/episode/trajectory")

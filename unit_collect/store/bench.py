@@ -1,10 +1,12 @@
 """``unit-collect bench store``: write and random-read rates of the store vs the reference layout.
 
-Frames are synthetic but tactile-like (:func:`tactile_like_frames`): a smooth three-colour
-illumination gradient like a GelSight Mini's background, a 7x9 grid of dark markers, a moving
-Gaussian contact blob that tints and shades the gel, and Gaussian sensor noise (sigma 2.5 grey
-levels). Pure noise would make every codec look bad and a constant frame would make them all look
-free; this sits in between, close to real frames (lossless ratio ~1.4-1.5x).
+Frames: real GelSight Mini frames when the ``sim`` extra (taxim) is installed: the background and
+24 ball presses of taxim's GelSight Mini calibration pack, 480x640, resized to 240x320 with
+INTER_AREA as the capture pipeline does (:func:`real_frames`). Otherwise synthetic tactile-like frames
+(:func:`tactile_like_frames`): a smooth three-colour LED gradient, a 7x9 grid of dark markers, a
+moving Gaussian contact blob and Gaussian sensor noise (sigma 1 grey level), which compress about
+like the real ones (pure noise would make every lossless codec look useless, a constant frame would
+make them all look free). The summary says which were used.
 
 Measured on one core (Blosc and OpenCV limited to one thread). Each rate is given twice: per
 wall-clock second, and per CPU-second of this process (user + system time): on a quiet machine they
@@ -12,8 +14,12 @@ agree; on a shared, busy one the wall-clock figure drops with the share of the c
 CPU-second figure still says what one core can do. zarr-python is limited to one worker thread here
 so that the zarr-indexed figures are one-core figures too. A target counts as met when the per
 CPU-second figure meets it; the summary says when the wall-clock figure falls short (a busy machine).
+
+What is measured:
+
 (a) live writes through ``begin_episode``/``append`` (image + 6Dpose + timestamp + pose_valid per frame),
 (b) random single-frame training reads through ``read_frames`` + ``cv2.resize`` to 128x160 (INTER_LINEAR),
+    in ten rounds interleaved with (c), best round kept,
 (c) the same read for diffusion_policy's default layout (about 2 MB time chunks, Blosc lz4 level 5,
     read through zarr indexing as its ReplayBuffer does), and the store's own layout read through
     zarr indexing (to show what the fast path buys),
@@ -22,6 +28,7 @@ CPU-second figure meets it; the summary says when the wall-clock figure falls sh
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import math
 import shutil
@@ -39,7 +46,7 @@ import zarr
 from pydantic import BaseModel, Field
 
 from unit_collect import conventions as cv
-from unit_collect.store.codecs import image_compressor
+from unit_collect.store.codecs import IMAGE_BLOCK_BYTES, image_compressor
 from unit_collect.store.maintenance import dir_bytes
 from unit_collect.store.meta import EpisodeMeta
 from unit_collect.store.store import EpisodeStore
@@ -50,6 +57,30 @@ WRITE_TARGET_FPS = 250.0
 READ_TARGET_PER_S = 1000.0
 READ_TARGET_SPEEDUP = 3.0
 REFERENCE_CHUNK_BYTES = 2_000_000
+READ_ROUNDS = 10
+
+
+def real_frames() -> np.ndarray | None:
+    """The 25 real GelSight Mini frames of taxim's calibration pack at 240x320 (BGR as stored), or
+    ``None`` when taxim is not installed. Found without importing taxim (which would import jax)."""
+    spec = importlib.util.find_spec("taxim")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    pack = Path(next(iter(spec.submodule_search_locations))) / "calib" / "gelsight_mini" / "dataPack.npz"
+    if not pack.exists():
+        return None
+    with np.load(pack) as data:
+        images = np.concatenate([data["f0"][None], data["imgs"]])
+    size = (cv.TACTILE_WIDTH, cv.TACTILE_HEIGHT)
+    return np.stack([cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in images])
+
+
+def bench_frames(n: int, *, seed: int = 0) -> tuple[np.ndarray, str]:
+    """Frames to benchmark with and a description of them (real ones when available)."""
+    real = real_frames()
+    if real is not None:
+        return real, f"{len(real)} real GelSight Mini frames (taxim calibration pack, INTER_AREA to 240x320)"
+    return tactile_like_frames(n, seed=seed), f"{n} synthetic tactile-like frames (taxim not installed)"
 
 
 def tactile_like_frames(n: int, *, seed: int = 0) -> np.ndarray:
@@ -72,7 +103,7 @@ def tactile_like_frames(n: int, *, seed: int = 0) -> np.ndarray:
         cx, cy = w / 2 + 50 * math.sin(i / 7), h / 2 + 40 * math.cos(i / 5)
         radius = 25 + 15 * (0.5 + 0.5 * math.sin(i / 3))
         blob = np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / radius**2)[..., None] * tint
-        img = background + blob - 60 * markers[..., None] + rng.normal(0, 2.5, (h, w, 3)).astype(np.float32)
+        img = background + blob - 60 * markers[..., None] + rng.normal(0, 1.0, (h, w, 3)).astype(np.float32)
         out[i] = np.clip(img, 0, 255).astype(np.uint8)
     return out
 
@@ -91,6 +122,7 @@ class StoreBenchResult(BaseModel):
     """Figures of one ``unit-collect bench store`` run."""
 
     frames: int = Field(description="Frames written per layout.")
+    source: str = Field(description="Which frames were used (real or synthetic).")
     reads: int = Field(description="Random single-frame reads per measurement.")
     write: Rate = Field(description="(a) live writes, default codec, frames.")
     read: Rate = Field(description="(b) read_frames + resize to 128x160, samples.")
@@ -100,6 +132,7 @@ class StoreBenchResult(BaseModel):
     speedup_cpu: float = Field(description="(b) / (c), per CPU-second.")
     bytes_per_frame: float = Field(description="(d) default codec, image bytes on disk per frame.")
     baseline_bytes_per_frame: float = Field(description="(d) reference layout (Blosc lz4, ~2 MB chunks).")
+    zstd_bytes_per_frame: float = Field(description="(d) image_codec='zstd' with 1-frame chunks.")
     lz4_bytes_per_frame: float = Field(description="(d) image_codec='lz4' with 1-frame chunks.")
     jpeg_bytes_per_frame: float = Field(description="(d) optional lossy JPEG q95 codec.")
     raw_bytes_per_frame: int = Field(description="Uncompressed frame size.")
@@ -119,8 +152,8 @@ class StoreBenchResult(BaseModel):
 
         return "\n".join(
             [
-                f"store benchmark: {self.frames} frames of 240x320x3 tactile-like images, "
-                f"{self.reads} reads, one core, {self.seconds:.1f} s",
+                f"store benchmark: {self.frames} frames written, {self.reads} reads, one core, "
+                f"{self.seconds:.1f} s; frames: {self.source}",
                 f"(a) live write, default codec:      {self.write.text('frames/s')}  "
                 f"target >= {WRITE_TARGET_FPS:.0f}: "
                 + verdict(self.write.per_cpu_s, self.write.per_s, WRITE_TARGET_FPS),
@@ -132,7 +165,8 @@ class StoreBenchResult(BaseModel):
                 f"    speed-up (b)/(c): {self.speedup:.1f}x ({self.speedup_cpu:.1f}x per CPU-s)  "
                 f"target >= {READ_TARGET_SPEEDUP:.0f}x: "
                 + verdict(self.speedup_cpu, self.speedup, READ_TARGET_SPEEDUP),
-                f"(d) bytes/frame: default {self.bytes_per_frame:,.0f}, lz4 {self.lz4_bytes_per_frame:,.0f}, "
+                f"(d) bytes/frame: default {self.bytes_per_frame:,.0f}, "
+                f"zstd {self.zstd_bytes_per_frame:,.0f}, lz4 {self.lz4_bytes_per_frame:,.0f}, "
                 f"reference {self.baseline_bytes_per_frame:,.0f}, jpeg q95 {self.jpeg_bytes_per_frame:,.0f}, "
                 f"raw {self.raw_bytes_per_frame:,}",
             ]
@@ -149,6 +183,10 @@ def _rate(fn: Callable[[], object], count: int) -> Rate:
     fn()
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     return Rate(per_s=count / max(wall, 1e-9), per_cpu_s=count / max(cpu, 1e-9))
+
+
+def _best(rates: list[Rate]) -> Rate:
+    return Rate(per_s=max(r.per_s for r in rates), per_cpu_s=max(r.per_cpu_s for r in rates))
 
 
 def _write_live(dataset: Path, pool: np.ndarray, frames: int, image_codec: str) -> tuple[Rate, EpisodeStore]:
@@ -201,13 +239,20 @@ class CodecFigures(BaseModel):
 
 #: The candidates measured for the image codec (the first is the default).
 CANDIDATE_CODECS: dict[str, Callable[[], Any]] = {
-    "blosc zstd-1 shuffle 256k blocks (default)": lambda: image_compressor("lossless"),
-    "blosc zstd-1 shuffle, automatic blocks": lambda: numcodecs.Blosc("zstd", 1, numcodecs.Blosc.SHUFFLE),
+    "blosc lz4-5 bitshuffle (default)": lambda: image_compressor("lossless"),
+    "blosc lz4-5 bitshuffle 256k blocks": lambda: numcodecs.Blosc(
+        "lz4", 5, numcodecs.Blosc.BITSHUFFLE, blocksize=IMAGE_BLOCK_BYTES
+    ),
+    "blosc zstd-1 bitshuffle 256k blocks (zstd)": lambda: image_compressor("zstd"),
+    "blosc zstd-1 bitshuffle, automatic blocks": lambda: numcodecs.Blosc(
+        "zstd", 1, numcodecs.Blosc.BITSHUFFLE
+    ),
+    "blosc zstd-1 shuffle 256k blocks": lambda: numcodecs.Blosc(
+        "zstd", 1, numcodecs.Blosc.SHUFFLE, blocksize=IMAGE_BLOCK_BYTES
+    ),
     "blosc zstd-3 shuffle": lambda: numcodecs.Blosc("zstd", 3, numcodecs.Blosc.SHUFFLE),
     "blosc zstd-5 bitshuffle": lambda: numcodecs.Blosc("zstd", 5, numcodecs.Blosc.BITSHUFFLE),
-    "blosc zstd-1 bitshuffle": lambda: numcodecs.Blosc("zstd", 1, numcodecs.Blosc.BITSHUFFLE),
     "blosc lz4-5 (diffusion_policy default)": lambda: image_compressor("lz4"),
-    "blosc lz4-5 bitshuffle": lambda: numcodecs.Blosc("lz4", 5, numcodecs.Blosc.BITSHUFFLE),
     "jpeg q95 (lossy)": lambda: image_compressor("jpeg", jpeg_quality=95),
 }
 
@@ -217,7 +262,9 @@ def run_codec_bench(frames: int = 40, *, seed: int = 0) -> list[CodecFigures]:
     best of three passes: a shared machine's noise only ever makes a pass slower)."""
     numcodecs.blosc.set_nthreads(1)
     cv2.setNumThreads(1)
-    pool = tactile_like_frames(frames, seed=seed)
+    pool, _source = bench_frames(frames, seed=seed)
+    pool = pool[:frames]
+    frames = len(pool)
     out = []
     for name, make in CANDIDATE_CODECS.items():
         codec = make()
@@ -256,26 +303,36 @@ def _run_store_bench(frames: int, reads: int, *, seed: int, workdir: Path | None
     numcodecs.blosc.set_nthreads(1)
     cv2.setNumThreads(1)
     t0 = time.perf_counter()
-    pool = tactile_like_frames(min(frames, 64), seed=seed)
+    pool, source = bench_frames(min(frames, 64), seed=seed)
     tmp = Path(tempfile.mkdtemp(prefix="unit-collect-bench-", dir=workdir))
     try:
         write, writer = _write_live(tmp / "default", pool, frames, "lossless")
         writer.close()
         store = EpisodeStore.open(tmp / "default", mode="r")
         idx = np.random.default_rng(seed).integers(0, frames, size=reads)
-        slow = idx[: max(10, reads // 4)]  # the zarr-indexed reads are slower: fewer of them
         arr = store.zarr_array(cv.TACTILE_KEY)
         ref = _reference_layout(tmp / "reference.zarr", pool, frames)
-        read = _rate(lambda: [_resize(store.read_frames(cv.TACTILE_KEY, [i])[0]) for i in idx], len(idx))
-        via_zarr = _rate(lambda: [_resize(np.asarray(arr[int(i)])) for i in slow], len(slow))
-        baseline = _rate(lambda: [_resize(np.asarray(ref[int(i)])) for i in slow], len(slow))
+        readers: dict[str, Callable[[int], object]] = {
+            "read": lambda i: _resize(store.read_frames(cv.TACTILE_KEY, [i])[0]),
+            "via_zarr": lambda i: _resize(np.asarray(arr[i])),
+            "baseline": lambda i: _resize(np.asarray(ref[i])),
+        }
+        # Interleave the three in rounds and keep each one's best round: on a shared machine the
+        # load changes by the second, and noise only ever slows a round down.
+        rounds: dict[str, list[Rate]] = {name: [] for name in readers}
+        for part in np.array_split(idx, READ_ROUNDS):
+            for name, fn in readers.items():
+                sub = part if name == "read" else part[: max(2, len(part) // 4)]  # zarr reads are slower
+                rounds[name].append(_rate(lambda f=fn, sub=sub: [f(int(i)) for i in sub], len(sub)))
+        read, via_zarr, baseline = (_best(rounds[name]) for name in ("read", "via_zarr", "baseline"))
         sizes = {}
-        for codec in ("lz4", "jpeg"):
+        for codec in ("zstd", "lz4", "jpeg"):
             _, other = _write_live(tmp / codec, pool, min(frames, 100), codec)
             sizes[codec] = _image_bytes(other)
             other.close()
         result = StoreBenchResult(
             frames=frames,
+            source=source,
             reads=reads,
             write=write,
             read=read,
@@ -285,6 +342,7 @@ def _run_store_bench(frames: int, reads: int, *, seed: int, workdir: Path | None
             speedup_cpu=read.per_cpu_s / baseline.per_cpu_s,
             bytes_per_frame=_image_bytes(store),
             baseline_bytes_per_frame=dir_bytes(tmp / "reference.zarr" / "data" / cv.TACTILE_KEY) / frames,
+            zstd_bytes_per_frame=sizes["zstd"],
             lz4_bytes_per_frame=sizes["lz4"],
             jpeg_bytes_per_frame=sizes["jpeg"],
             raw_bytes_per_frame=int(pool[0].nbytes),

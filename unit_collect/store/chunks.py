@@ -106,6 +106,24 @@ class ChunkArray:
                 f"cannot decode chunk {self.name}/{self.chunk_key(time_chunk)} ({path}): {exc}"
             ) from exc
 
+    def _decode_frame_into(self, time_chunk: int, dest: np.ndarray) -> None:
+        """Decode a 1-frame chunk straight into ``dest`` (saves an allocation and a copy per frame)."""
+        if self.filters or self.compressor is None or not dest.flags.c_contiguous:
+            dest[...] = self.decode_chunk(time_chunk)[0]
+            return
+        path = self.chunk_path(time_chunk)
+        try:
+            raw = path.read_bytes()
+        except FileNotFoundError:
+            dest[...] = 0 if self.fill_value is None else self.fill_value
+            return
+        try:
+            self.compressor.decode(raw, out=dest)
+        except Exception as exc:  # numcodecs raises many types for a damaged buffer
+            raise CorruptStoreError(
+                f"cannot decode chunk {self.name}/{self.chunk_key(time_chunk)} ({path}): {exc}"
+            ) from exc
+
     def encode_chunk(self, chunk: np.ndarray) -> bytes:
         """Encode one full chunk exactly as zarr format 2 does."""
         data: Any = np.ascontiguousarray(chunk, dtype=self.dtype)
@@ -124,7 +142,7 @@ class ChunkArray:
         step = self.chunks[0]
         if step == 1:
             for j, i in enumerate(indices):
-                out[j] = self.decode_chunk(int(i))[0]
+                self._decode_frame_into(int(i), out[j])
             return out
         # Group the requested rows by chunk (sort once: O(n log n) even for whole-array reads).
         chunk_ids = indices // step

@@ -1,12 +1,18 @@
 """Compressors and chunk sizes for each kind of array, chosen by measurement (docs/benchmarks-store.md).
 
+Measured on real GelSight Mini frames (taxim's calibration pack, 240x320 after INTER_AREA), one core:
+
 - Images (uint8 ``(H, W)`` / ``(H, W, C)`` frames of at least 64x64): one frame per chunk, so a random
-  training read decodes exactly one small file. Default ``"lossless"`` = Blosc zstd level 1 with byte
-  shuffle and 256 KiB blocks (a whole 240x320x3 frame per block): on realistic tactile frames it
-  encodes ~2,900 frames/s and decodes ~3,700/s per core at ~1.44x; Blosc's automatic block size for
-  level 1 (small blocks) is ~15 % slower to encode and ~25 % slower to decode for 2 % less size, and
-  zstd-5 + bitshuffle encodes only ~360/s at ~1.39x (bit-shuffling noisy uint8 pixels hurts).
-- ``"lz4"``: Blosc lz4 level 5 (diffusion_policy's default), faster, ~30 % bigger.
+  training read decodes exactly one small file. Default ``"lossless"`` = Blosc **lz4 level 5 with
+  bit-shuffle** (Blosc's automatic block size; forcing larger blocks changed nothing measurable):
+  ~1.5x smaller than raw, encodes ~3,000-3,500 frames/s, and gives ~3,500-4,000 random reads +
+  resizes per second per core, about 3x diffusion_policy's layout. Real frames are smooth, so
+  bit-shuffling helps them.
+- ``"zstd"``: Blosc zstd level 1, bit-shuffle, 256 KiB blocks (a whole frame per block: 15-40 % faster
+  than zstd's small automatic blocks at level 1): the smallest lossless choice that still records live
+  (~1.8x, ~1,600 frames/s to encode), but random reads are ~30 % slower than the default.
+- ``"lz4"``: Blosc lz4 level 5 without shuffle (diffusion_policy's default): fastest, but does not
+  compress tactile frames at all (1.0x).
 - ``"jpeg"`` (lossy, opt-in): :class:`JpegCodec` via OpenCV, ~10x smaller. A plain zarr reader needs
   ``import unit_collect.store`` (which registers the codec with numcodecs) to decode it.
 - Everything else (poses, timestamps, labels, shear): Blosc zstd level 5 with byte shuffle, time
@@ -24,8 +30,8 @@ from numcodecs.compat import ensure_contiguous_ndarray, ndarray_copy
 
 from unit_collect import conventions as cv
 
-ImageCodecName = Literal["lossless", "lz4", "jpeg"]
-IMAGE_CODECS: tuple[str, ...] = ("lossless", "lz4", "jpeg")
+ImageCodecName = Literal["lossless", "zstd", "lz4", "jpeg"]
+IMAGE_CODECS: tuple[str, ...] = ("lossless", "zstd", "lz4", "jpeg")
 IMAGE_BLOCK_BYTES = 256 * 1024
 
 LOWDIM_CHUNK_BYTES = 64 * 1024
@@ -102,8 +108,10 @@ def is_image(frame_shape: tuple[int, ...], dtype: np.dtype) -> bool:
 def image_compressor(name: str, *, jpeg_quality: int = 95) -> Codec:
     """The compressor for image arrays named by ``name`` (one of :data:`IMAGE_CODECS`)."""
     if name == "lossless":
+        return numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.BITSHUFFLE)
+    if name == "zstd":
         return numcodecs.Blosc(
-            cname="zstd", clevel=1, shuffle=numcodecs.Blosc.SHUFFLE, blocksize=IMAGE_BLOCK_BYTES
+            cname="zstd", clevel=1, shuffle=numcodecs.Blosc.BITSHUFFLE, blocksize=IMAGE_BLOCK_BYTES
         )
     if name == "lz4":
         return numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.NOSHUFFLE)

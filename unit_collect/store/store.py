@@ -159,8 +159,9 @@ class EpisodeStore:
     ) -> EpisodeStore:
         """Make an empty store at ``<dataset_dir>/replay_buffer.zarr`` and open it for writing.
 
-        ``image_codec``: ``"lossless"`` (default, Blosc zstd-1), ``"lz4"`` or ``"jpeg"`` (lossy, see
-        :mod:`unit_collect.store.codecs`). ``conventions`` overrides fields of
+        ``image_codec``: ``"lossless"`` (default, Blosc lz4 + bit-shuffle: fast reads), ``"zstd"``
+        (smaller, slower reads), ``"lz4"`` (diffusion_policy's) or ``"jpeg"`` (lossy), see
+        :mod:`unit_collect.store.codecs`. ``conventions`` overrides fields of
         :func:`unit_collect.conventions.conventions_attrs` (e.g. ``{"color_order": "RGB"}``).
         ``durable=True`` flushes data to the disk (``os.sync``) before each commit, so a power cut
         cannot lose a committed episode either; a killed process never can.

@@ -1,8 +1,12 @@
 // The viser 3D view, embedded with an iframe (viser runs its own server on the port next to the API's).
+// It can be hidden (remembered across pages): without a GPU the browser renders WebGL in software,
+// which costs a laptop's CPU.
 
 import { api, el } from "./api.js";
 
-/** An iframe showing the 3D view in `mode` ("live" or "episode"), or a note when the viewer is off. */
+const KEY = "viewer.hidden";
+
+/** A panel body showing the 3D view in `mode` ("live" or "episode"), with a Hide/Show toggle. */
 export async function viewerFrame(mode) {
   let info;
   try {
@@ -12,5 +16,17 @@ export async function viewerFrame(mode) {
     return el("p", { class: "muted" }, `3D view unavailable: ${err.message}`);
   }
   const src = `${location.protocol}//${location.hostname}:${info.port}/`;
-  return el("iframe", { class: "viewer", src, title: "3D view", id: `viewer-${mode}` });
+  const box = el("div", { class: "viewer-box" });
+  const toggle = el("button", { class: "viewer-toggle", id: `viewer-toggle-${mode}` });
+  const render = () => {
+    const hidden = localStorage.getItem(KEY) === "1";
+    toggle.textContent = hidden ? "Show 3D view" : "Hide 3D view";
+    box.replaceChildren(hidden ? el("p", { class: "muted" }, "3D view hidden.") : el("iframe", { class: "viewer", src, title: "3D view", id: `viewer-${mode}` }));
+  };
+  toggle.addEventListener("click", () => {
+    localStorage.setItem(KEY, localStorage.getItem(KEY) === "1" ? "0" : "1");
+    render();
+  });
+  render();
+  return el("div", {}, toggle, box);
 }
