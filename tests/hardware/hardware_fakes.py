@@ -115,3 +115,46 @@ class FakeControls:
     def apply(self, wanted: dict[str, int]) -> dict:
         FakeControls.applied.append(dict(wanted))
         return {k: (v + 1 if k in self.ignore else v) for k, v in wanted.items()}
+
+
+FAKE_V4L2_CTL = '''#!{python}
+"""A stand-in for v4l2-ctl on a GelSight Mini with an older kernel's control names."""
+import json, sys
+from pathlib import Path
+
+state_file = Path(__file__).with_suffix(".json")
+state = json.loads(state_file.read_text()) if state_file.exists() else {{
+    "gain": 0, "white_balance_temperature_auto": 1, "white_balance_temperature": 4600,
+    "exposure_auto": 3, "exposure_absolute": 157,
+}}
+limits = {{"white_balance_temperature": (2800, 4000)}}  # this unit cannot go warmer than 4000 K
+args = sys.argv[1:]
+if args[:1] != ["-d"] or len(args) != 3:
+    sys.exit("usage: v4l2-ctl -d DEV CMD")
+cmd = args[2]
+if cmd == "--list-ctrls":
+    for name, value in state.items():
+        print(f"{{name:>32}} 0x0098{{abs(hash(name)) % 10000:04d}} (int)    : value={{value}}")
+elif cmd.startswith("--set-ctrl="):
+    name, value = cmd[len("--set-ctrl="):].split("=")
+    if name not in state:
+        sys.exit(f"unknown control '{{name}}'")
+    lo, hi = limits.get(name, (-10**9, 10**9))
+    state[name] = min(max(int(value), lo), hi)
+    state_file.write_text(json.dumps(state))
+elif cmd.startswith("--get-ctrl="):
+    name = cmd[len("--get-ctrl="):]
+    print(f"{{name}}: {{state[name]}}")
+else:
+    sys.exit(f"unknown command {{cmd}}")
+'''
+
+
+def make_fake_v4l2_ctl(folder: Path) -> str:
+    """Write the fake v4l2-ctl executable into ``folder``; returns its path."""
+    import sys
+
+    path = folder / "v4l2-ctl"
+    path.write_text(FAKE_V4L2_CTL.format(python=sys.executable))
+    path.chmod(0o755)
+    return str(path)

@@ -8,7 +8,7 @@ import time
 import cv2
 import numpy as np
 import pytest
-from hardware_fakes import FakeCapture, FakeControls, FakeSysfs, mini_jpeg
+from hardware_fakes import FakeCapture, FakeControls, FakeSysfs, make_fake_v4l2_ctl, mini_jpeg
 from pydantic import ValidationError
 
 from hardware.errors import DeviceDisconnected, DeviceNotFound, ReadTimeout
@@ -16,6 +16,7 @@ from hardware.gelsight import (
     FrameDecodeError,
     GelSightConfig,
     GelSightMini,
+    V4L2Controls,
     choose_reduction,
     crop_fraction,
     decode_frame,
@@ -225,3 +226,36 @@ def test_open_sensor_gelsight_spec_and_read_timeout(fake_sysfs: FakeSysfs) -> No
         mini.read(timeout_ms=5000)  # (a frame grabbed before the slow-down)
         with pytest.raises(ReadTimeout, match="no new frame within 50 ms"):
             mini.read(timeout_ms=50)
+
+
+def test_v4l2_ctl_sets_reads_back_and_knows_old_control_names(fake_sysfs: FakeSysfs, tmp_path) -> None:
+    exe = make_fake_v4l2_ctl(tmp_path)  # a real subprocess, with the names of kernels before 5.x
+    controls = V4L2Controls("/dev/video4", executable=exe)
+    assert controls.available and "exposure_absolute" in controls.names()
+    wanted = {"auto_exposure": 1, "exposure": 180, "auto_white_balance": 0, "white_balance": 4500, "gain": 0}
+    assert controls.apply(wanted) == {**wanted, "white_balance": 4000}  # clamped by the camera
+    _rig(fake_sysfs)
+    mini = _mini(fake_sysfs, FakeCapture([mini_jpeg(0), mini_jpeg(1)]))
+    mini._controls_factory = lambda dev: V4L2Controls(dev, executable=exe)
+    with mini:
+        mini.read(timeout_ms=3000)
+    settings = mini.info.settings
+    assert (
+        settings["via"] == "v4l2-ctl"
+        and settings["exposure"] == 180
+        and settings["ignored"] == ["white_balance"]
+    )
+
+
+def test_without_v4l2_ctl_settings_go_through_opencv(fake_sysfs: FakeSysfs) -> None:
+    _rig(fake_sysfs)
+    cap = FakeCapture([mini_jpeg(0), mini_jpeg(1)])
+    mini = _mini(fake_sysfs, cap, exposure=150, white_balance_k=None)
+    missing = V4L2Controls("/dev/video4")
+    missing.executable = None  # as on a machine without v4l-utils
+    mini._controls_factory = lambda dev: missing
+    with mini:
+        mini.read(timeout_ms=3000)
+    settings = mini.info.settings
+    assert settings["via"] == "opencv" and settings["exposure"] == 150 and "white_balance" not in settings
+    assert cap.props[cv2.CAP_PROP_AUTO_EXPOSURE] == 1 and cap.props[cv2.CAP_PROP_EXPOSURE] == 150

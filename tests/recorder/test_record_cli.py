@@ -53,7 +53,7 @@ def test_record_writes_aligned_episode_and_raw_mocap(tmp_path: Path) -> None:
     assert set(raw) >= {"sensor_pose", "usb_plug_pose", "sensor_valid", "usb_plug_valid", "frame_number"}
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_signal_ends_the_episode_cleanly(tmp_path: Path, sig: signal.Signals) -> None:
     """A replayed image folder (the real frame path, no taxim start-up) with the simulated Motive."""
     frames = tmp_path / "frames"

@@ -168,7 +168,8 @@ def test_job_stream_over_websocket_until_it_ends(data_dir: Path) -> None:
         client.app.state.ctx.jobs.command = STAND_IN  # the queue launches the stand-in trainer
         job = client.post("/api/jobs", json={"kind": "pretrain", "dataset": "ds", "name": "streamed"}).json()
         log, metrics, states = "", [], []
-        with client.websocket_connect(f"/ws/jobs/{job['id']}") as ws:
+        local = {"Host": "127.0.0.1"}  # the test client's WebSocket would say Host: testserver
+        with client.websocket_connect(f"/ws/jobs/{job['id']}", headers=dict(local)) as ws:
             try:
                 while True:
                     message = ws.receive_json()
@@ -180,7 +181,7 @@ def test_job_stream_over_websocket_until_it_ends(data_dir: Path) -> None:
         assert states[-1] == "succeeded" and "stand-in pretrain" in log
         assert [m["step"] for m in metrics] == [1, 2, 3, 4, 5]
         with (
-            client.websocket_connect("/ws/jobs/no-such-job") as ws,
+            client.websocket_connect("/ws/jobs/no-such-job", headers=dict(local)) as ws,
             pytest.raises(WebSocketDisconnect) as gone,
         ):
             ws.receive_json()

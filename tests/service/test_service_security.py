@@ -82,12 +82,15 @@ def test_loopback_server_refuses_foreign_host_header(client: TestClient) -> None
 def test_cross_origin_post_and_websocket_are_refused(client: TestClient) -> None:
     response = client.post("/api/recording/stop", headers={"Origin": "http://evil.example"})
     assert response.status_code == 403 and "cross-origin" in response.json()["detail"]
+    local = {"Host": "127.0.0.1"}  # the test client's WebSocket would say Host: testserver
     with (
         pytest.raises(WebSocketDenialResponse) as info,
-        client.websocket_connect("/ws/live", headers={"Origin": "http://evil.example"}),
+        client.websocket_connect("/ws/live", headers={**local, "Origin": "http://evil.example"}),
     ):
         pass
-    assert info.value.status_code == 403
+    assert info.value.status_code == 403 and "cross-origin" in info.value.json()["detail"]
+    with client.websocket_connect("/ws/live", headers={**local, "Origin": "http://127.0.0.1"}) as ws:
+        assert ws.receive_json()["type"] == "status"  # same origin: fine
     same = client.post("/api/recording/stop", headers={"Origin": "http://127.0.0.1"})
     assert same.status_code != 403
 

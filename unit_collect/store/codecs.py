@@ -8,8 +8,8 @@ Measured on real GelSight Mini frames (taxim's calibration pack, 240x320 after I
   ~1.5x smaller than raw, encodes ~3,000-3,500 frames/s, and gives ~3,500-4,000 random reads +
   resizes per second per core, about 3x diffusion_policy's layout. Real frames are smooth, so
   bit-shuffling helps them.
-- ``"zstd"``: Blosc zstd level 1, bit-shuffle, 256 KiB blocks (a whole frame per block: 15-40 % faster
-  than zstd's small automatic blocks at level 1): the smallest lossless choice that still records live
+- ``"zstd"``: Blosc zstd level 1, bit-shuffle, 256 KiB blocks (a whole frame per block: as fast as
+  the automatic blocks and 3 % smaller): the smallest lossless choice that still records live
   (~1.8x, ~1,600 frames/s to encode), but random reads are ~30 % slower than the default.
 - ``"lz4"``: Blosc lz4 level 5 without shuffle (diffusion_policy's default): fastest, but does not
   compress tactile frames at all (1.0x).

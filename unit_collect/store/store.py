@@ -508,7 +508,7 @@ class EpisodeStore:
         """Rows of ``data/<key>`` at global frame ``indices``: ``(len(indices), *frame_shape)``.
 
         Decodes chunk files directly (each needed chunk once per call) instead of going through
-        zarr's indexing: about 3x the rate per CPU-second for 1-frame image chunks, and free of zarr's
+        zarr's indexing: ~2.7x the rate per CPU-second for 1-frame image chunks, and free of zarr's
         per-call thread hop. ``out`` may be a preallocated array of that shape and dtype. Indices
         must lie in ``[0, n_frames)`` (committed frames; use :meth:`episode_slice` for an episode's).
         """

@@ -63,6 +63,8 @@ function drawPlot() {
     ? ["x", "y", "z"].map((name, k) => ({ name: `${name} (mm)`, x, y: pose.map((p) => (p && p[k] !== null ? p[k] * 1000 : null)) }))
     : [];
   plot(ui.plot, lines, { cursor: x[frame], shade, title: series.pose ? "object in sensor frame (mocap)" : series.true_pose ? "object in sensor frame (simulator truth)" : "no pose recorded" });
+  const quats = pose ? ["qx", "qy", "qz", "qw"].map((name, k) => ({ name, x, y: pose.map((p) => (p && p[3 + k] !== null ? p[3 + k] : null)) })) : [];
+  plot(ui.rotPlot, quats, { cursor: x[frame], shade, title: "rotation (quaternion, xyzw)" });
 }
 
 function showFrame(i) {
@@ -194,9 +196,10 @@ export async function show(page) {
   ui.scrub = el("input", { type: "range", min: 0, max: 0, value: 0, id: "scrubber", "aria-label": "frame", oninput: (e) => showFrame(Number(e.target.value)) });
   ui.frameNo = el("div", { class: "muted mono", id: "frame-no" });
   ui.plot = el("canvas", { class: "plot", id: "pose-plot" });
+  ui.rotPlot = el("canvas", { class: "plot", id: "rotation-plot" });
   ui.labels = el("div");
   ui.player = el("div", { class: "row player", hidden: true },
-    el("div", { class: "panel" }, ui.image, ui.scrub, ui.frameNo, ui.plot),
+    el("div", { class: "panel" }, ui.image, ui.scrub, ui.frameNo, ui.plot, ui.rotPlot),
     el("div", { class: "panel" }, el("h3", {}, "Poses in 3D"), await viewerFrame("episode")),
     ui.labels);
   clear(page,
