@@ -99,13 +99,13 @@ function flatten(summary) {
 
 function renderDetail(job) {
   const p = job.progress || {};
-  ui.detailHead.replaceChildren(el("h3", {}, job.name, " ", badge(job.state)),
+  clear(ui.detailHead, el("h3", {}, job.name, " ", badge(job.state)),
     el("div", { class: "row", style: "align-items:center" }, progressBar(job.state === "succeeded" ? 1 : p.fraction),
       el("span", { class: "mono", id: "job-progress" }, `${fmt(100 * (job.state === "succeeded" ? 1 : p.fraction || 0), 0)} %  step ${p.step ?? 0}/${p.total_steps ?? "?"}  ${p.eta_s && job.state === "running" ? `ETA ${duration(p.eta_s)}` : ""}  ${p.message || ""}`)),
     job.error ? el("p", { class: "badge failed" }, job.error) : null);
   if (job.summary) {
     clear(ui.summary, el("h3", {}, "Final metrics"), el("table", { class: "data", id: "job-summary" },
-      el("tbody", {}, flatten(job.summary).map(([k, v]) => el("tr", {}, el("td", {}, k), el("td", { class: "mono" }, typeof v === "number" ? fmt(v, 4) : String(v)))))));
+      el("tbody", {}, flatten(job.summary).map(([k, v]) => el("tr", {}, el("td", {}, k), el("td", { class: "mono" }, typeof v === "number" && !Number.isInteger(v) ? fmt(v, 4) : String(v)))))));
   }
   const shown = new Set([...ui.images.querySelectorAll("img")].map((i) => i.dataset.name));
   const latest = {};
