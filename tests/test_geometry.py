@@ -41,7 +41,9 @@ def test_quat_multiply_matches_matrix_product(a: np.ndarray, b: np.ndarray, v: n
 
 @settings(max_examples=60, deadline=None)
 @given(positions, quats, positions, quats)
-def test_relative_pose_recovers_object(ps: np.ndarray, qs: np.ndarray, po: np.ndarray, qo: np.ndarray) -> None:
+def test_relative_pose_recovers_object(
+    ps: np.ndarray, qs: np.ndarray, po: np.ndarray, qo: np.ndarray
+) -> None:
     world_sensor, world_object = _pose(ps, qs), _pose(po, qo)
     rel = g.relative_pose(world_sensor, world_object)
     back = g.pose_compose(world_sensor, rel)

@@ -53,7 +53,8 @@ class TrainBench(BaseModel):
     loader_note: str = ""
 
 
-def _time(fn: Callable[[], None], steps: int, device: torch.device) -> float:
+def time_per_call(fn: Callable[[], None], steps: int, device: torch.device) -> float:
+    """Seconds per call of ``fn``: the mean of ``steps`` calls after one warm-up (CUDA synchronised)."""
     fn()  # warm-up (allocations, cudnn autotune)
     if device.type == "cuda":
         torch.cuda.synchronize()
@@ -145,7 +146,7 @@ def bench_train(
                 ("pose_head", full),
                 ("pose_head_cached", cached),
             ):
-                sec = _time(fn, steps, dev)
+                sec = time_per_call(fn, steps, dev)
                 rows.append(
                     BenchRow(
                         what=what,

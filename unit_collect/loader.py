@@ -87,7 +87,28 @@ def collate_samples(samples: Sequence[dict[str, torch.Tensor]]) -> dict[str, tor
     return {k: torch.from_numpy(np.stack([s[k].numpy() for s in samples])) for k in samples[0]}
 
 
-class TactileDataset(Dataset):
+class PerProcessStore:
+    """Mixin of the datasets that read the store at ``self.dataset_dir``: one read-only handle per process.
+
+    zarr/file handles must not cross a fork, so each process (a DataLoader worker) opens its own on first
+    use, and pickling (spawned workers) leaves the handle behind.
+    """
+
+    dataset_dir: Path
+    _store: EpisodeStore | None = None
+    _pid: int | None = None
+
+    def _handle(self) -> EpisodeStore:
+        if self._store is None or self._pid != os.getpid():
+            self._store = EpisodeStore.open(self.dataset_dir, mode="r")
+            self._pid = os.getpid()
+        return self._store
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_store": None, "_pid": None}
+
+
+class TactileDataset(PerProcessStore, Dataset):
     """Frames (or windows of frames) of one side of a store's split, as dicts of tensors.
 
     Args:
@@ -129,8 +150,6 @@ class TactileDataset(Dataset):
         self.horizon = horizon
         self.image_hw = image_hw
         self.with_index = with_index
-        self._store: EpisodeStore | None = None
-        self._pid: int | None = None
 
         store = EpisodeStore.open(self.dataset_dir, mode="r")
         try:
@@ -241,19 +260,6 @@ class TactileDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self._first)
-
-    def _handle(self) -> EpisodeStore:
-        # zarr/file handles must not cross fork: each process (DataLoader worker) opens its own.
-        if self._store is None or self._pid != os.getpid():
-            self._store = EpisodeStore.open(self.dataset_dir, mode="r")
-            self._pid = os.getpid()
-        return self._store
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state["_store"] = None
-        state["_pid"] = None
-        return state
 
     def frame_indices(self, i: int) -> np.ndarray:
         """Global frame indices of sample ``i``: ``(horizon,)``, or ``(1,)`` for single frames."""

@@ -7,18 +7,9 @@ from collections.abc import Iterator
 
 import pytest
 
+from unit_collect.service.bench import launch_chromium
 from unit_collect.service.launch import ServerProcess, start_server
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--disable-quic",
-]
 # Small renders keep the simulated Mini at 10 Hz on a busy machine (frames are still 240x320).
 SERVER_ARGS = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80"]
 
@@ -36,13 +27,7 @@ def browser(tmp_path_factory: pytest.TempPathFactory) -> Iterator[object]:
 
     profile = tmp_path_factory.mktemp("chromium-profile")
     with sync_playwright() as pw:
-        context = pw.chromium.launch_persistent_context(
-            str(profile),
-            executable_path=CHROMIUM,
-            headless=True,
-            args=CHROMIUM_ARGS,
-            viewport={"width": 1400, "height": 1000},
-        )
+        context = launch_chromium(pw, profile, viewport={"width": 1400, "height": 1000})
         yield context
         context.close()
 

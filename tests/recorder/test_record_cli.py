@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
@@ -91,3 +92,16 @@ def test_signal_ends_the_episode_cleanly(tmp_path: Path, sig: signal.Signals) ->
     assert TRUE_POSE6D_KEY not in store.keys  # real-sensor path: no simulator truth
     assert store.episode(0)[POSE_VALID_KEY].mean() > 0.9  # the simulated Motive streamed throughout
     assert len(store.raw("mocap", 0)[TIMESTAMP_KEY]) > 60
+
+
+def test_bench_capture_runs_and_reports_its_figures(tmp_path: Path) -> None:
+    """A smoke run of the benchmark's recording part (figures are measured, never asserted here)."""
+    out = tmp_path / "bench.json"
+    cmd = [CLI, "bench", "capture", "--minutes", "0.02", "--no-decode", "--no-parse", "--json", str(out)]
+    run = subprocess.run([*cmd, "--sim-render-size", "60x80"], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "alignment vs truth" in run.stdout and "as time:" in run.stdout
+    figures = json.loads(out.read_text())["recording"]
+    assert figures["ticks"] == 12 and figures["frames"] + figures["frames_lost"] == 12
+    assert set(figures["time_error_ms"]) == {"p50", "p99", "max"}
+    assert 0 < figures["cpu_fraction_of_one_core"] < 2.5

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from typer.testing import CliRunner
+from training_helpers import metrics_of, run_cli, train_tiny, write_episodes
 
 from training.config import (
     ConfigError,
@@ -20,14 +20,11 @@ from training.config import (
 from training.losses import LPIPSWeightsError, load_lpips, ssim
 from training.rundir import RunDir
 from training.trainer import ResumableBatchSampler
-from unit_collect.cli import app
-from unit_collect.store import EpisodeMeta, EpisodeStore
-
-runner = CliRunner()
+from unit_collect.store import EpisodeMeta
 
 
 def test_describe_paper_matches_the_reference_counts() -> None:
-    r = runner.invoke(app, ["train", "describe", "--preset", "paper", "--json"])
+    r = run_cli("train", "describe", "--preset", "paper", "--json")
     assert r.exit_code == 0, r.output
     info = json.loads(r.output)
     p = info["parameters"]
@@ -37,7 +34,7 @@ def test_describe_paper_matches_the_reference_counts() -> None:
     assert p["quantizer"] == 1024 * 3
     assert info["latent_shape"] == [3, 16, 20] and info["input_shape"] == [3, 128, 160]
     assert abs(p["pose_head_3d"] / 1e6 - 2.08) < 0.01
-    no_vq = json.loads(runner.invoke(app, ["train", "describe", "--no-vq", "--json"]).output)
+    no_vq = json.loads(run_cli("train", "describe", "--no-vq", "--json").output)
     assert no_vq["parameters"]["quantizer"] == 0 and no_vq["parameters"]["encoder"] < p["encoder"]
 
 
@@ -84,66 +81,19 @@ def test_preset_file_flags_and_overrides_resolve_in_order(tmp_path: Path) -> Non
 
 
 def test_bad_store_error_lists_the_keys_present(tmp_path: Path) -> None:
-    store = EpisodeStore.create(tmp_path / "nopose")
-    try:
-        store.add_episode(
-            {"tactile_image": np.zeros((3, 240, 320, 3), np.uint8), "timestamp": np.arange(3) / 10 + 1.7e9},
-            EpisodeMeta(object="x"),
-        )
-    finally:
-        store.close()
-    r = runner.invoke(
-        app,
-        [
-            "train",
-            "pose",
-            str(tmp_path / "nopose"),
-            "--backbone",
-            "cnn-scratch",
-            "--out",
-            str(tmp_path / "run"),
-            "--preset",
-            "tiny",
-            "--task",
-            "6d",
-        ],
-    )
+    arrays = {"tactile_image": np.zeros((3, 240, 320, 3), np.uint8), "timestamp": np.arange(3) / 10 + 1.7e9}
+    nopose = write_episodes(tmp_path / "nopose", [(arrays, EpisodeMeta(object="x"))])
+    r = train_tiny("pose", nopose, tmp_path / "run", "--backbone", "cnn-scratch", "--task", "6d")
     assert r.exit_code == 2
     assert "6Dpose" in r.output and "tactile_image, timestamp" in r.output
-    r = runner.invoke(
-        app,
-        [
-            "train",
-            "pretrain",
-            str(tmp_path / "nopose"),
-            "--out",
-            str(tmp_path / "run2"),
-            "--preset",
-            "tiny",
-            "--set",
-            "data.image_key=gel",
-        ],
-    )
+    r = train_tiny("pretrain", nopose, tmp_path / "run2", "--set", "data.image_key=gel")
     assert r.exit_code == 2 and "gel" in r.output and "tactile_image" in r.output
     assert RunDir(tmp_path / "run2").read_progress().state == "failed"
 
 
 def test_lpips_asked_for_and_missing_names_the_path(tmp_path: Path, pose_store: Path) -> None:
     missing = tmp_path / "weights" / "vgg_lpips.pth"
-    r = runner.invoke(
-        app,
-        [
-            "train",
-            "pretrain",
-            str(pose_store),
-            "--out",
-            str(tmp_path / "run"),
-            "--preset",
-            "tiny",
-            "--lpips",
-            str(missing),
-        ],
-    )
+    r = train_tiny("pretrain", pose_store, tmp_path / "run", "--lpips", missing)
     assert r.exit_code == 2 and str(missing) in r.output
     partial = tmp_path / "partial.pth"
     torch.save({"lin0.model.1.weight": torch.zeros(1, 64, 1, 1)}, partial)
@@ -169,7 +119,7 @@ def test_resumable_sampler_resumes_mid_epoch_and_shards() -> None:
 
 
 def test_bench_train_runs_on_the_tiny_preset() -> None:
-    r = runner.invoke(app, ["bench", "train", "--preset", "tiny", "--steps", "1", "--no-loader", "--json"])
+    r = run_cli("bench", "train", "--preset", "tiny", "--steps", "1", "--no-loader", "--json")
     assert r.exit_code == 0, r.output
     rows = json.loads(r.output)["rows"]
     assert {row["what"] for row in rows} == {"pretrain", "pose_head", "pose_head_cached"}
@@ -193,23 +143,8 @@ def test_lpips_loads_torchvision_and_lpips_files_from_a_directory(tmp_path: Path
     x, y = torch.rand(2, 3, 32, 40), torch.rand(2, 3, 32, 40)
     assert torch.allclose(lp(x, x), torch.zeros(2), atol=1e-6) and (lp(x, y) > 0).all()
     out = tmp_path / "run"
-    r = runner.invoke(
-        app,
-        [
-            "train",
-            "pretrain",
-            str(pose_store),
-            "--out",
-            str(out),
-            "--preset",
-            "tiny",
-            "--steps",
-            "2",
-            "--lpips",
-            str(weights),
-            "--set",
-            "trainer.log_every=1",
-        ],
+    r = train_tiny(
+        "pretrain", pose_store, out, "--steps", "2", "--lpips", weights, "--set", "trainer.log_every=1"
     )
     assert r.exit_code == 0, r.output
-    assert all("lpips" in m for m in RunDir(out).read_metrics() if m["kind"] == "train")
+    assert all("lpips" in m for m in metrics_of(out))

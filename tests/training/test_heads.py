@@ -8,18 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from typer.testing import CliRunner
+from training_helpers import metrics_of, run_cli, train_tiny, write_pose_store
 
 from training.config import HeadConfig
 from training.pose import quaternion_angle_loss
 from training.pose_head import PoseHead, count_trainable
 from training.rundir import RunDir
 from training.vqgan import CheckpointError, load_encoder
-from unit_collect.cli import app
 from unit_collect.splits import SplitConfig, make_split, save_split
 from unit_collect.store import EpisodeStore
-
-runner = CliRunner()
 
 
 def test_paper_head_has_about_2_08_m_parameters() -> None:
@@ -58,26 +55,11 @@ def test_pose_3d_beats_a_constant_predictor_on_held_out_episodes(
     pretrained: Path, pose_store: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "pose3d"
-    r = runner.invoke(
-        app,
-        [
-            "train",
-            "pose",
-            str(pose_store),
-            "--representation",
-            str(pretrained),
-            "--task",
-            "3d",
-            "--out",
-            str(out),
-            "--preset",
-            "tiny",
-        ],
-    )
+    r = train_tiny("pose", pose_store, out, "--representation", pretrained, "--task", "3d")
     assert r.exit_code == 0, r.output
     run = RunDir(out)
     summary = run.read_summary()
-    evals = [m for m in run.read_metrics() if m["kind"] == "eval"]
+    evals = metrics_of(out, "eval")
     assert len(evals) == 10  # 20 epochs, every 2
     # final metric = mean of the last three (tiny preset's final_last_n) evaluations
     assert summary["final"]["rot_mae_rad"] == pytest.approx(np.mean([e["rot_mae_rad"] for e in evals[-3:]]))
@@ -100,26 +82,8 @@ def test_pose_6d_reports_labelled_position_errors_on_the_saved_split(
     finally:
         store.close()
     out = tmp_path / "pose6d"
-    r = runner.invoke(
-        app,
-        [
-            "train",
-            "pose",
-            str(store_copy),
-            "--representation",
-            str(pretrained),
-            "--task",
-            "6d",
-            "--out",
-            str(out),
-            "--preset",
-            "tiny",
-            "--epochs",
-            "2",
-            "--eval-every",
-            "1",
-        ],
-    )
+    args = ("--representation", pretrained, "--task", "6d", "--epochs", "2", "--eval-every", "1")
+    r = train_tiny("pose", store_copy, out, *args)
     assert r.exit_code == 0, r.output
     summary = RunDir(out).read_summary()
     assert summary["split"]["source"] == "saved" and summary["split"]["eval_episodes"] == len(split.val)
@@ -127,11 +91,11 @@ def test_pose_6d_reports_labelled_position_errors_on_the_saved_split(
         assert key in summary["final"]
     assert summary["final"]["pos_euclid_mm"] >= summary["final"]["pos_mae_mm"] > 0
     # Resume with a longer schedule: the saved task/backbone stay, the step counter continues.
-    r = runner.invoke(app, ["train", "pose", str(store_copy), "--out", str(out), "--resume", "--epochs", "3"])
+    r = run_cli("train", "pose", store_copy, "--out", out, "--resume", "--epochs", "3")
     assert r.exit_code == 0, r.output
     resumed = RunDir(out).read_summary()
     assert resumed["task"] == "6d" and resumed["steps"] == summary["steps"] * 3 // 2
-    assert [m["epoch"] for m in RunDir(out).read_metrics() if m["kind"] == "eval"] == [1, 2, 3]
+    assert [m["epoch"] for m in metrics_of(out, "eval")] == [1, 2, 3]
 
 
 @pytest.mark.parametrize("backbone", ["cnn-scratch", "resnet34-scratch"])
@@ -141,24 +105,8 @@ def test_from_scratch_baselines_train_end_to_end(
     out = tmp_path / backbone
     # cnn-scratch takes the encoder architecture (not the weights) of --representation: tiny here.
     args = ["--representation", str(pretrained)] if backbone == "cnn-scratch" else []
-    r = runner.invoke(
-        app,
-        [
-            "train",
-            "pose",
-            str(pose_store),
-            "--backbone",
-            backbone,
-            "--out",
-            str(out),
-            "--preset",
-            "tiny",
-            "--steps",
-            "2",
-            "--batch-size",
-            "2",
-            *args,
-        ],
+    r = train_tiny(
+        "pose", pose_store, out, "--backbone", backbone, "--steps", "2", "--batch-size", "2", *args
     )
     assert r.exit_code == 0, r.output
     summary = RunDir(out).read_summary()
@@ -173,46 +121,14 @@ def test_classify_from_episode_metadata_and_finetune(
     pretrained: Path, mixed_store: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "cls"
-    r = runner.invoke(
-        app,
-        [
-            "train",
-            "classify",
-            str(mixed_store),
-            "--representation",
-            str(pretrained),
-            "--out",
-            str(out),
-            "--preset",
-            "tiny",
-            "--epochs",
-            "40",
-            "--eval-every",
-            "4",
-        ],
-    )
+    args = ("--representation", pretrained, "--epochs", "40", "--eval-every", "4")
+    r = train_tiny("classify", mixed_store, out, *args)
     assert r.exit_code == 0, r.output
     summary = RunDir(out).read_summary()
     assert summary["classes"] == ["bar", "disc"] and "episode metadata" in summary["label_source"]
     assert summary["final"]["accuracy"] >= summary["constant_baseline"]["accuracy"] + 0.5, summary
     ft = tmp_path / "cls_ft"
-    r = runner.invoke(
-        app,
-        [
-            "train",
-            "classify",
-            str(mixed_store),
-            "--representation",
-            str(pretrained),
-            "--out",
-            str(ft),
-            "--preset",
-            "tiny",
-            "--finetune",
-            "--steps",
-            "3",
-        ],
-    )
+    r = train_tiny("classify", mixed_store, ft, "--representation", pretrained, "--finetune", "--steps", "3")
     assert r.exit_code == 0, r.output
     fsum = RunDir(ft).read_summary()
     assert fsum["finetune"] is True and fsum["trainable_parameters"] > summary["trainable_parameters"]
@@ -233,28 +149,11 @@ def test_load_encoder_refuses_other_checkpoints(pretrained: Path, tmp_path: Path
 
 
 def test_classify_reads_the_label_key_when_present(pretrained: Path, tmp_path: Path) -> None:
-    from training_helpers import write_pose_store
-
     data = write_pose_store(
         tmp_path / "labelled", episodes=4, frames=8, objects=("bar", "disc"), label_key=True
     )
     out = tmp_path / "cls_key"
-    r = runner.invoke(
-        app,
-        [
-            "train",
-            "classify",
-            str(data),
-            "--representation",
-            str(pretrained),
-            "--out",
-            str(out),
-            "--preset",
-            "tiny",
-            "--steps",
-            "4",
-        ],
-    )
+    r = train_tiny("classify", data, out, "--representation", pretrained, "--steps", "4")
     assert r.exit_code == 0, r.output
     summary = RunDir(out).read_summary()
     assert summary["label_source"] == "key 'label'" and summary["classes"] == ["10", "11"]
@@ -262,28 +161,9 @@ def test_classify_reads_the_label_key_when_present(pretrained: Path, tmp_path: P
 
 
 def test_pose_on_the_unit_authors_key_layout(pretrained: Path, tmp_path: Path) -> None:
-    from training_helpers import write_pose_store
-
     data = write_pose_store(tmp_path / "unit_pose", episodes=4, frames=8, unit_layout=True)
     out = tmp_path / "pose_unit_layout"
-    r = runner.invoke(
-        app,
-        [
-            "train",
-            "pose",
-            str(data),
-            "--representation",
-            str(pretrained),
-            "--task",
-            "3d",
-            "--out",
-            str(out),
-            "--preset",
-            "tiny",
-            "--steps",
-            "3",
-        ],
-    )
+    r = train_tiny("pose", data, out, "--representation", pretrained, "--task", "3d", "--steps", "3")
     assert r.exit_code == 0, r.output
     cfg = RunDir(out).read_config()
     assert cfg["data"]["image_key"] == "tactile_left_image"

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from training_helpers import metrics_of, write_episodes
 
 from training.config import PretrainConfig, build_config
 from training.data import resolve_split
@@ -48,45 +49,41 @@ def _trajectory(rng: np.random.Generator, n: int, dim: int = 14) -> np.ndarray:
 @pytest.fixture(scope="module")
 def unit_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A store in the UniT authors' policy layout: action[t] = qpos[t + 1] (a learnable relation)."""
-    path = tmp_path_factory.mktemp("policy") / "aloha"
     rng = np.random.default_rng(0)
-    store = EpisodeStore.create(path, durable=False)  # test data: no os.sync per episode
-    try:
-        for _ in range(N_EPISODES):
-            traj = _trajectory(rng, N_FRAMES, 14)
-            arrays = {
-                "tactile_left_image": _tactile_frames(rng, N_FRAMES),
-                "cam_high": np.full((N_FRAMES, 64, 64, 3), 90, np.uint8)
-                + rng.integers(0, 8, (N_FRAMES, 64, 64, 3), dtype=np.uint8),
-                "qpos": traj[:-1],
-                "action": traj[1:],
-            }
-            store.add_episode(arrays, EpisodeMeta(object="legs"))
-    finally:
-        store.close()
-    return path
+
+    def episode() -> tuple[dict[str, np.ndarray], EpisodeMeta]:
+        traj = _trajectory(rng, N_FRAMES, 14)
+        arrays = {
+            "tactile_left_image": _tactile_frames(rng, N_FRAMES),
+            "cam_high": np.full((N_FRAMES, 64, 64, 3), 90, np.uint8)
+            + rng.integers(0, 8, (N_FRAMES, 64, 64, 3), dtype=np.uint8),
+            "qpos": traj[:-1],
+            "action": traj[1:],
+        }
+        return arrays, EpisodeMeta(object="legs")
+
+    path = tmp_path_factory.mktemp("policy") / "aloha"
+    return write_episodes(path, (episode() for _ in range(N_EPISODES)), durable=False)
 
 
 @pytest.fixture(scope="module")
 def our_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One of our recording stores: tactile_image + 6Dpose + timestamp, no action key."""
-    path = tmp_path_factory.mktemp("policy") / "ours"
     rng = np.random.default_rng(1)
-    store = EpisodeStore.create(path, durable=False)  # test data: no os.sync per episode
-    try:
-        for e in range(4):
-            pose = np.zeros((N_FRAMES, 7), dtype=np.float32)
-            pose[:, :3] = _trajectory(rng, N_FRAMES, 3)[:-1] * 0.01
-            pose[:, 6] = 1.0
-            arrays = {
-                "tactile_image": _tactile_frames(rng, N_FRAMES),
-                "6Dpose": pose,
-                "timestamp": 1.7e9 + e * 100 + np.arange(N_FRAMES) / 10.0,
-            }
-            store.add_episode(arrays, EpisodeMeta(object="allen_key"))
-    finally:
-        store.close()
-    return path
+
+    def episode(e: int) -> tuple[dict[str, np.ndarray], EpisodeMeta]:
+        pose = np.zeros((N_FRAMES, 7), dtype=np.float32)
+        pose[:, :3] = _trajectory(rng, N_FRAMES, 3)[:-1] * 0.01
+        pose[:, 6] = 1.0
+        arrays = {
+            "tactile_image": _tactile_frames(rng, N_FRAMES),
+            "6Dpose": pose,
+            "timestamp": 1.7e9 + e * 100 + np.arange(N_FRAMES) / 10.0,
+        }
+        return arrays, EpisodeMeta(object="allen_key")
+
+    path = tmp_path_factory.mktemp("policy") / "ours"
+    return write_episodes(path, (episode(e) for e in range(4)), durable=False)
 
 
 @pytest.fixture(scope="module")
@@ -245,7 +242,7 @@ def test_runs_are_deterministic_and_resume_continues_from_the_latest_checkpoint(
     longer = build_config(PolicyConfig, base=RunDir(out).read_config(), flags={"trainer": {"steps": 8}})
     summary = train_policy(longer, out, resume=True)
     assert summary["steps"] == 8
-    steps = [m["step"] for m in RunDir(out).read_metrics() if m["kind"] == "train"]
+    steps = [m["step"] for m in metrics_of(out)]
     assert steps == [2, 4, 6, 8]
     with pytest.raises(Exception, match="already holds a run"):
         train_policy(longer, out)

@@ -13,16 +13,9 @@ from pathlib import Path
 import cv2
 import pytest
 import torch
-from typer.testing import CliRunner
+from training_helpers import metrics_of, run_cli, train_tiny
 
 from training.rundir import RunDir
-from unit_collect.cli import app
-
-runner = CliRunner()
-
-
-def _train_lines(run: Path) -> list[dict]:
-    return [m for m in RunDir(run).read_metrics() if m["kind"] == "train"]
 
 
 def test_pretrain_writes_the_run_directory_and_learns(pretrained: Path) -> None:
@@ -35,7 +28,7 @@ def test_pretrain_writes_the_run_directory_and_learns(pretrained: Path) -> None:
     summary = run.read_summary()
     assert summary["steps"] == 100 and summary["model"]["latent_shape"] == [3, 16, 20]
     # Reconstruction error falls clearly: last logged window well below the first.
-    lines = _train_lines(pretrained)
+    lines = metrics_of(pretrained)
     assert lines[-1]["rec_l1"] < 0.5 * lines[0]["rec_l1"], (lines[0]["rec_l1"], lines[-1]["rec_l1"])
     # From disc_start (50) the GAN terms are logged, with the adaptive weight.
     assert "d_weight" in lines[-1] and "d_loss" in lines[-1] and "d_weight" not in lines[0]
@@ -50,26 +43,8 @@ def test_other_objects_grid_and_no_vq_no_disc_ablation(
     mixed_store: Path, pose_store: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "ablation"
-    result = runner.invoke(
-        app,
-        [
-            "train",
-            "pretrain",
-            str(mixed_store),
-            "--out",
-            str(out),
-            "--preset",
-            "tiny",
-            "--steps",
-            "6",
-            "--no-vq",
-            "--no-disc",
-            "--other",
-            str(pose_store),
-            "--set",
-            "image_every=6",
-        ],
-    )
+    args = ("--steps", "6", "--no-vq", "--no-disc", "--other", pose_store, "--set", "image_every=6")
+    result = train_tiny("pretrain", mixed_store, out, *args)
     assert result.exit_code == 0, result.output
     cfg = RunDir(out).read_config()
     assert cfg["model"]["use_vq"] is False and cfg["disc"]["enabled"] is False
@@ -99,15 +74,13 @@ def test_two_runs_are_identical_and_resume_continues_exactly(pose_store: Path, t
         "disc.disc_start=4",
     ]
     full, part = tmp_path / "full", tmp_path / "part"
-    r = runner.invoke(app, [*common, "--out", str(full), "--steps", "12"])
+    r = run_cli(*common, "--out", full, "--steps", "12")
     assert r.exit_code == 0, r.output
-    r = runner.invoke(app, [*common, "--out", str(part), "--steps", "6"])
+    r = run_cli(*common, "--out", part, "--steps", "6")
     assert r.exit_code == 0, r.output
-    r = runner.invoke(
-        app, ["train", "pretrain", str(pose_store), "--out", str(part), "--resume", "--steps", "12"]
-    )
+    r = run_cli("train", "pretrain", pose_store, "--out", part, "--resume", "--steps", "12")
     assert r.exit_code == 0, r.output
-    a, b = _train_lines(full), _train_lines(part)
+    a, b = metrics_of(full), metrics_of(part)
     assert [m["step"] for m in b] == [2, 4, 6, 8, 10, 12]
     keys = ("rec_l1", "codebook", "loss", "g_loss", "d_loss")
     for x, y in zip(a, b, strict=True):
@@ -124,24 +97,19 @@ def test_two_runs_are_identical_and_resume_continues_exactly(pose_store: Path, t
 def test_existing_run_needs_resume_and_architecture_changes_are_refused(
     pretrained: Path, pose_store: Path
 ) -> None:
-    r = runner.invoke(
-        app, ["train", "pretrain", str(pose_store), "--out", str(pretrained), "--preset", "tiny"]
-    )
+    r = train_tiny("pretrain", pose_store, pretrained)
     assert r.exit_code == 2 and "--resume" in r.output
-    r = runner.invoke(
-        app,
-        [
-            "train",
-            "pretrain",
-            str(pose_store),
-            "--out",
-            str(pretrained),
-            "--resume",
-            "--steps",
-            "101",
-            "--set",
-            "model.ch=32",
-        ],
+    r = run_cli(
+        "train",
+        "pretrain",
+        pose_store,
+        "--out",
+        pretrained,
+        "--resume",
+        "--steps",
+        "101",
+        "--set",
+        "model.ch=32",
     )
     assert r.exit_code == 2
     assert "does not match the architecture" in r.output and "shape" in r.output
@@ -186,19 +154,7 @@ def test_sigterm_leaves_a_resumable_checkpoint(pose_store: Path, tmp_path: Path)
     assert progress.state == "cancelled" and "resumable" in progress.message
     state = torch.load(run.latest_checkpoint, weights_only=False)
     assert state["step"] == progress.step >= 3
-    r = runner.invoke(
-        app,
-        [
-            "train",
-            "pretrain",
-            str(pose_store),
-            "--out",
-            str(out),
-            "--resume",
-            "--steps",
-            str(state["step"] + 2),
-        ],
-    )
+    r = run_cli("train", "pretrain", pose_store, "--out", out, "--resume", "--steps", str(state["step"] + 2))
     assert r.exit_code == 0, r.output
     assert run.read_progress().state == "done"
     assert json.loads(r.output.strip().splitlines()[-1])["steps"] == state["step"] + 2

@@ -14,12 +14,12 @@ On CUDA the training step is also measured with bf16 autocast.
 from __future__ import annotations
 
 import logging
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import torch
 from pydantic import BaseModel
 
+from training.bench import time_per_call
 from training.config import build_config
 from training.policy.config import POLICY_PRESETS, PolicyConfig
 from training.policy.ddim import DDIMScheduler
@@ -47,19 +47,6 @@ class PolicyBenchRow(BaseModel):
     ms: float
     trainable_parameters: int
     torch_threads: int
-
-
-def _time(fn: Callable[[], None], steps: int, device: torch.device) -> float:
-    """Seconds per call of ``fn`` after one warm-up call."""
-    fn()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        fn()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    return (time.perf_counter() - t0) / steps
 
 
 def bench_policy(
@@ -131,13 +118,13 @@ def _bench_preset(
             opt.step()
             ema.update(net)
 
-        sec = _time(train_step, steps, dev)
+        sec = time_per_call(train_step, steps, dev)
         rows.append(
             PolicyBenchRow(what="train_step", amp=amp, batch_size=bs, per_s=1 / sec, ms=sec * 1e3, **common)
         )
         logger.info("%s train step (%s, amp %s): %.1f ms", preset, dev.type, amp, sec * 1e3)
     net.eval()
-    sec = _time(lambda: net.predict(one_obs, sched), steps, dev)
+    sec = time_per_call(lambda: net.predict(one_obs, sched), steps, dev)
     rows.append(
         PolicyBenchRow(what="predict", amp=False, batch_size=1, per_s=1 / sec, ms=sec * 1e3, **common)
     )

@@ -1,12 +1,12 @@
 """`unit-collect train policy` and `unit-collect bench policy`, registered by :mod:`unit_collect.cli.train`.
 
 Same conventions as the other training commands (config resolution, exit codes 0/1/2/3, --resume,
---nproc-per-node): the commands reuse that module's options and helpers rather than repeating them, and
+--nproc-per-node): the commands reuse that module's public pieces (``job_command``, ``JobOptions``,
+``relaunch_under_torchrun``, ``run_job``, the shared options) rather than repeating them, and
 are built inside :func:`register` so that importing this module never imports the CLI package first.
 """
 
 # No `from __future__ import annotations`: typer must see the option types of commands built in register().
-import os
 from enum import Enum
 from pathlib import Path
 from typing import Any
@@ -23,6 +23,7 @@ def register(train_app: typer.Typer) -> None:
     """Add `policy` to the `train` command group."""
     from unit_collect.cli import train as common
 
+    @common.job_command
     def policy(
         dataset: Path = typer.Argument(
             ...,
@@ -32,48 +33,35 @@ def register(train_app: typer.Typer) -> None:
         representation: Path = typer.Option(
             ..., "--representation", help="Pretraining run dir or checkpoint."
         ),
-        out: Path = common._OUT,
+        out: Path = common.OUT_OPTION,
         preset: PolicyPreset = typer.Option(
             PolicyPreset.paper, "--preset", help="paper, or tiny (CPU tests)."
         ),
         tiny: bool = typer.Option(False, "--tiny", help="Shorthand for --preset tiny."),
-        epochs: int | None = common._EPOCHS,
-        steps: int | None = common._STEPS,
-        batch_size: int | None = common._BATCH,
-        device: common.DeviceName | None = common._DEVICE,
-        resume: bool = common._RESUME,
-        config: Path | None = common._CONFIG,
-        set_: list[str] | None = common._SET,
-        seed: int | None = common._SEED,
-        num_workers: int | None = common._WORKERS,
         eval_every: int | None = typer.Option(
             None, "--eval-every", min=1, help="Epochs between held-out evaluations."
         ),
-        nproc_per_node: int | None = common._NPROC,
+        *,
+        job: common.JobOptions,
     ) -> None:
         """Train a diffusion policy on the frozen UniT encoder; action MSE on held-out episodes."""
-        if nproc_per_node and "LOCAL_RANK" not in os.environ:
-            common._relaunch_torchrun(nproc_per_node)
+        common.relaunch_under_torchrun(job)
         from training.policy.config import POLICY_PRESETS, PolicyConfig
         from training.policy.job import train_policy
 
         flags: dict[str, Any] = {"data": {"dataset": str(dataset)}, "representation": str(representation)}
-        trainer = common._trainer_flags(epochs, steps, batch_size, device, seed, num_workers)
-        if trainer:
-            flags["trainer"] = trainer
         if eval_every is not None:
             flags["eval_every"] = eval_every
-        cfg = common._resolve(
+        preset_name = "tiny" if tiny else preset.value
+        common.run_job(
+            train_policy,
             PolicyConfig,
-            preset="tiny" if tiny else preset.value,
+            preset=preset_name,
             presets=POLICY_PRESETS,
             out=out,
-            resume=resume,
-            file=config,
+            job=job,
             flags=flags,
-            overrides=set_,
         )
-        common._run(train_policy, cfg, out, resume)
 
     train_app.command("policy")(policy)
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import fnmatch
 import logging
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +29,7 @@ from torch.utils.data import Dataset
 
 from training.data import DataError
 from training.policy.config import PolicyDataConfig
-from unit_collect.loader import TactileDataset
+from unit_collect.loader import PerProcessStore, TactileDataset
 from unit_collect.store import EpisodeStore
 
 logger = logging.getLogger(__name__)
@@ -139,7 +138,7 @@ def next_frame_index(ranges: Sequence[tuple[int, int]], n_frames: int) -> np.nda
     return nxt
 
 
-class PolicyWindows(Dataset):
+class PolicyWindows(PerProcessStore, Dataset):
     """Window ``i`` as ``{"obs": {key: (n_obs, ...)}, "action": (horizon, D)}``.
 
     ``frames`` ``(n_windows, horizon)`` are global frame indices. Low-dim and action arrays ``(N, D)``
@@ -169,21 +168,9 @@ class PolicyWindows(Dataset):
         self.latents = latents
         self.latent_row = latent_row
         self.image_keys = list(keys.camera) + ([] if latents is not None else list(keys.tactile))
-        self._store: EpisodeStore | None = None
-        self._pid: int | None = None
 
     def __len__(self) -> int:
         return len(self.frames)
-
-    def _handle(self) -> EpisodeStore:
-        # One store handle per process: zarr handles must not cross a DataLoader worker's fork.
-        if self._store is None or self._pid != os.getpid():
-            self._store = EpisodeStore.open(self.dataset_dir, mode="r")
-            self._pid = os.getpid()
-        return self._store
-
-    def __getstate__(self) -> dict:
-        return {**self.__dict__, "_store": None, "_pid": None}
 
     def __getitem__(self, i: int) -> dict:
         return self.__getitems__([i])[0]

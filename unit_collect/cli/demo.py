@@ -56,7 +56,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             typer.echo(f"port {port} (or {port + 1} for the 3D view) is taken: using free ports")
             port = 0
         run_server(
-            data=data,
+            data_dir=data,
             sensor="sim",
             mocap="sim",
             host="127.0.0.1",

@@ -4,25 +4,19 @@ from __future__ import annotations
 
 import secrets
 from pathlib import Path
+from typing import Any
 
 import typer
 
 
-def run_server(
-    *,
-    data: Path,
-    sensor: str,
-    mocap: str,
-    host: str,
-    port: int,
-    token: str | None,
-    viewer: bool = True,
-    viewer_port: int | None = None,
-    job_slots: int = 1,
-    gpus: list[str] | None = None,
-    sim_render_size: tuple[int, int] | None = None,
-) -> None:
-    """Validate the settings, print the URL (and the token), and serve until Ctrl-C."""
+def run_server(*, host: str, token: str | None, **fields: Any) -> None:
+    """Validate the settings, print the URL (and the token), and serve until Ctrl-C.
+
+    ``fields`` are the other :class:`~unit_collect.service.settings.ServiceSettings` fields (``data_dir``,
+    ``sensor``, ``mocap``, ``port``, ``viewer``, ``gpus``, ``sim_render_size`` ...); those not given come
+    from the ``UNIT_COLLECT_*`` environment or the defaults. A token is generated when ``host`` is not
+    loopback and none was given.
+    """
     import socket
 
     import uvicorn
@@ -34,21 +28,11 @@ def run_server(
         token = secrets.token_urlsafe(24)
         typer.echo(f"binding {host}: generated access token {token}")
     try:
-        settings = ServiceSettings(
-            data_dir=data,
-            sensor=sensor,
-            mocap=mocap,
-            host=host,
-            port=port,
-            token=token,
-            viewer=viewer,
-            viewer_port=viewer_port,
-            job_slots=job_slots,
-            gpus=gpus or [],
-        )
+        settings = ServiceSettings(host=host, token=token, **fields)
     except (UnsafeSettings, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
+    port = settings.port
     # Bind first so that port 0 resolves to a real port before the URL is printed.
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
@@ -106,7 +90,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     ) -> None:
         """Start the dashboard: REST API, live view, 3D viewer and the training job queue."""
         run_server(
-            data=data,
+            data_dir=data,
             sensor=sensor,
             mocap=mocap,
             host=host,

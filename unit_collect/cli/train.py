@@ -4,18 +4,27 @@ Each job resolves its config (preset < --config FILE < flags < --set key=value),
 (docs/training.md) and exits 0 when done, 1 when it failed (progress.json says why), 2 for bad
 arguments or inputs, 3 when stopped by SIGTERM/SIGINT (resumable with --resume). ``--nproc-per-node N``
 re-launches the same command under torchrun (DDP, one process per GPU).
+
+Public pieces for other job commands (``training.policy.cli`` uses them): :func:`job_command` adds the
+shared trainer options (gathered in :class:`JobOptions`), :func:`relaunch_under_torchrun` handles
+``--nproc-per-node``, :func:`run_job` resolves the config and runs the job with these exit codes, and
+``OUT_OPTION`` / ``PRESET_OPTION`` / ``CONFIG_OPTION`` / ``SET_OPTION`` are the shared typer options.
 """
 
 from __future__ import annotations
 
+import functools
+import inspect
 import json
 import logging
 import os
 import subprocess
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
-from typing import Any
+from typing import Any, get_type_hints
 
 import typer
 
@@ -47,18 +56,104 @@ class BackboneName(str, Enum):
     cnn = "cnn-scratch"
 
 
-_PRESET = typer.Option(PresetName.paper, "--preset", help="Architecture/schedule preset (tiny: CPU tests).")
-_EPOCHS = typer.Option(None, "--epochs", min=1, help="Epochs to train.")
-_STEPS = typer.Option(None, "--steps", min=1, help="Optimiser steps to train (wins over --epochs).")
-_BATCH = typer.Option(None, "--batch-size", min=1, help="Per-process batch size.")
-_DEVICE = typer.Option(None, "--device", help="cpu, cuda or auto (default: the config's, auto).")
-_RESUME = typer.Option(False, "--resume", help="Continue the run in --out from checkpoints/latest.pt.")
-_CONFIG = typer.Option(None, "--config", help="JSON or YAML file shaped like config.json.")
-_SET = typer.Option(None, "--set", help="Override a field: section.field=value (repeatable).")
-_SEED = typer.Option(None, "--seed", min=0, help="Seed of everything, data order included.")
-_WORKERS = typer.Option(None, "--num-workers", min=0, help="DataLoader worker processes.")
-_NPROC = typer.Option(None, "--nproc-per-node", min=1, help="Re-launch under torchrun with N processes.")
-_OUT = typer.Option(..., "--out", help="Run directory to write.")
+PRESET_OPTION = typer.Option(
+    PresetName.paper, "--preset", help="Architecture/schedule preset (tiny: CPU tests)."
+)
+CONFIG_OPTION = typer.Option(None, "--config", help="JSON or YAML file shaped like config.json.")
+SET_OPTION = typer.Option(None, "--set", help="Override a field: section.field=value (repeatable).")
+OUT_OPTION = typer.Option(..., "--out", help="Run directory to write.")
+
+
+@dataclass(frozen=True)
+class JobOptions:
+    """The options every training job takes, as added by :func:`job_command` (None: not given)."""
+
+    epochs: int | None
+    steps: int | None
+    batch_size: int | None
+    device: DeviceName | None
+    resume: bool
+    config: Path | None
+    overrides: list[str] | None
+    seed: int | None
+    num_workers: int | None
+    nproc_per_node: int | None
+
+    def trainer_flags(self) -> dict[str, Any]:
+        """The ``trainer`` section of the config flags: only what was given (``--resume`` keeps the rest)."""
+        flags: dict[str, Any] = {}
+        for name in ("epochs", "steps", "batch_size", "seed", "num_workers"):
+            value = getattr(self, name)
+            if value is not None:
+                flags[name] = value
+        if self.device is not None:
+            flags["device"] = self.device.value
+        return flags
+
+
+# The options of JobOptions as typer parameters, in --help order (``--set`` fills ``overrides``).
+_JOB_PARAMETERS = (
+    ("epochs", int | None, typer.Option(None, "--epochs", min=1, help="Epochs to train.")),
+    (
+        "steps",
+        int | None,
+        typer.Option(None, "--steps", min=1, help="Optimiser steps to train (wins over --epochs)."),
+    ),
+    ("batch_size", int | None, typer.Option(None, "--batch-size", min=1, help="Per-process batch size.")),
+    (
+        "device",
+        DeviceName | None,
+        typer.Option(None, "--device", help="cpu, cuda or auto (default: the config's, auto)."),
+    ),
+    (
+        "resume",
+        bool,
+        typer.Option(False, "--resume", help="Continue the run in --out from checkpoints/latest.pt."),
+    ),
+    ("config", Path | None, CONFIG_OPTION),
+    ("overrides", list[str] | None, SET_OPTION),
+    (
+        "seed",
+        int | None,
+        typer.Option(None, "--seed", min=0, help="Seed of everything, data order included."),
+    ),
+    (
+        "num_workers",
+        int | None,
+        typer.Option(None, "--num-workers", min=0, help="DataLoader worker processes."),
+    ),
+    (
+        "nproc_per_node",
+        int | None,
+        typer.Option(None, "--nproc-per-node", min=1, help="Re-launch under torchrun with N processes."),
+    ),
+)
+
+
+def job_command(fn: Callable[..., None]) -> Callable[..., None]:
+    """Give a training command the options of :class:`JobOptions`, passed to ``fn`` as ``job=``.
+
+    ``fn`` declares its own arguments and options plus a last parameter ``job: JobOptions``; typer sees
+    ``fn``'s parameters (without ``job``) followed by the shared ones, so every job spells --epochs,
+    --resume, --nproc-per-node ... the same way. Works with string annotations (``from __future__``).
+    """
+    hints = get_type_hints(fn)
+    own = [p for p in inspect.signature(fn).parameters.values() if p.name != "job"]
+    shared = [
+        inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=kind)
+        for name, kind, option in _JOB_PARAMETERS
+    ]
+    names = [name for name, _, _ in _JOB_PARAMETERS]
+
+    @functools.wraps(fn)
+    def command(**kwargs: Any) -> None:
+        job = JobOptions(**{name: kwargs.pop(name) for name in names})
+        fn(**kwargs, job=job)
+
+    params = [p.replace(annotation=hints[p.name], kind=inspect.Parameter.KEYWORD_ONLY) for p in own]
+    command.__signature__ = inspect.Signature([*params, *shared], return_annotation=None)  # type: ignore[attr-defined]
+    command.__annotations__ = {p.name: p.annotation for p in (*params, *shared)} | {"return": None}
+    return command
 
 
 def _fail(message: str, code: int = EXIT_USAGE) -> typer.Exit:
@@ -66,35 +161,14 @@ def _fail(message: str, code: int = EXIT_USAGE) -> typer.Exit:
     return typer.Exit(code)
 
 
-def _trainer_flags(
-    epochs: int | None,
-    steps: int | None,
-    batch_size: int | None,
-    device: DeviceName | None,
-    seed: int | None,
-    num_workers: int | None,
-) -> dict[str, Any]:
-    flags: dict[str, Any] = {}
-    for name, value in (
-        ("epochs", epochs),
-        ("steps", steps),
-        ("batch_size", batch_size),
-        ("seed", seed),
-        ("num_workers", num_workers),
-    ):
-        if value is not None:
-            flags[name] = value
-    if device is not None:
-        flags["device"] = device.value
-    return flags
-
-
-def _relaunch_torchrun(nproc: int) -> None:
-    """Run this same command under torchrun with ``nproc`` processes (minus --nproc-per-node) and exit."""
-    args = sys.argv[1:]
+def relaunch_under_torchrun(job: JobOptions) -> None:
+    """With ``--nproc-per-node N`` (and not yet under torchrun): run this same command under torchrun with
+    N processes, minus --nproc-per-node, and exit with its status. Otherwise return at once."""
+    if not job.nproc_per_node or "LOCAL_RANK" in os.environ:
+        return
     cleaned: list[str] = []
     skip = False
-    for a in args:
+    for a in sys.argv[1:]:
         if skip:
             skip = False
             continue
@@ -109,7 +183,7 @@ def _relaunch_torchrun(nproc: int) -> None:
         "-m",
         "torch.distributed.run",
         "--standalone",
-        f"--nproc-per-node={nproc}",
+        f"--nproc-per-node={job.nproc_per_node}",
         "--no-python",
         sys.argv[0],
         *cleaned,
@@ -119,43 +193,56 @@ def _relaunch_torchrun(nproc: int) -> None:
 
 
 def _resolve(
-    model: type,
-    *,
-    preset: str,
-    presets: dict,
-    out: Path,
-    resume: bool,
-    file: Path | None,
-    flags: dict[str, Any],
-    overrides: list[str] | None,
+    model: type, *, preset: str, presets: dict, out: Path, job: JobOptions, flags: dict[str, Any]
 ) -> Any:
     from training.config import ConfigError, build_config
     from training.rundir import RunDir
 
     base = None
-    if resume:
+    if job.resume:
         run = RunDir(out)
         if not run.exists():
             raise _fail(f"cannot resume: {out} holds no run (no config.json)")
         base = run.read_config()
     try:
         return build_config(
-            model, preset=preset, presets=presets, file=file, flags=flags, overrides=overrides, base=base
+            model,
+            preset=preset,
+            presets=presets,
+            file=job.config,
+            flags=flags,
+            overrides=job.overrides,
+            base=base,
         )
     except ConfigError as exc:
         raise _fail(str(exc)) from None
 
 
-def _run(fn: Any, cfg: Any, out: Path, resume: bool) -> None:
-    """Run a job and map its outcome to the exit code; print the summary's headline."""
+def run_job(
+    fn: Callable[..., dict[str, Any]],
+    model: type,
+    *,
+    preset: str,
+    presets: dict,
+    out: Path,
+    job: JobOptions,
+    flags: dict[str, Any],
+) -> None:
+    """Resolve a job's config (``presets[preset]`` < --config < ``flags`` + the trainer flags < --set, or
+    the saved config on --resume), run ``fn(cfg, out, resume=...)``, map its outcome to the exit code and
+    print the summary's headline (rank 0 only). ``flags`` holds the command's own config fields."""
     from training.data import DataError
     from training.losses import LPIPSWeightsError
     from training.rundir import RunDirError
     from training.trainer import JobCancelled
     from training.vqgan import CheckpointError
 
+    trainer = job.trainer_flags()
+    if trainer:
+        flags = {**flags, "trainer": trainer}
+    cfg = _resolve(model, preset=preset, presets=presets, out=out, job=job, flags=flags)
     try:
-        summary = fn(cfg, out, resume=resume)
+        summary = fn(cfg, out, resume=job.resume)
     except JobCancelled as exc:
         raise _fail(f"{exc} (run dir {out})", EXIT_CANCELLED) from None
     except (DataError, CheckpointError, LPIPSWeightsError, RunDirError, FileNotFoundError) as exc:
@@ -168,37 +255,26 @@ def _run(fn: Any, cfg: Any, out: Path, resume: bool) -> None:
     typer.echo(json.dumps({"run_dir": str(out), "steps": summary.get("steps"), **headline}, default=float))
 
 
+@job_command
 def _pretrain(
     dataset: Path = typer.Argument(..., help="Episode store to pretrain on (every frame)."),
-    out: Path = _OUT,
-    preset: PresetName = _PRESET,
+    out: Path = OUT_OPTION,
+    preset: PresetName = PRESET_OPTION,
     no_vq: bool = typer.Option(False, "--no-vq", help="Ablation: no quantizer (encoder -> decoder)."),
     no_disc: bool = typer.Option(False, "--no-disc", help="Ablation: no discriminator."),
-    epochs: int | None = _EPOCHS,
-    steps: int | None = _STEPS,
-    batch_size: int | None = _BATCH,
-    device: DeviceName | None = _DEVICE,
-    resume: bool = _RESUME,
-    config: Path | None = _CONFIG,
-    set_: list[str] | None = _SET,
-    seed: int | None = _SEED,
-    num_workers: int | None = _WORKERS,
     other: Path | None = typer.Option(None, "--other", help="Store of other objects for the Fig. 3 grids."),
     lpips: Path | None = typer.Option(
         None, "--lpips", help="Local LPIPS weights (file or dir); none = L1 only."
     ),
-    nproc_per_node: int | None = _NPROC,
+    *,
+    job: JobOptions,
 ) -> None:
     """Pretrain the UniT VQGAN (encoder, quantizer, decoder, PatchGAN) on every frame of DATASET."""
-    if nproc_per_node and "LOCAL_RANK" not in os.environ:
-        _relaunch_torchrun(nproc_per_node)
+    relaunch_under_torchrun(job)
     from training.config import PRESETS, PretrainConfig
     from training.pretrain import run_pretrain
 
     flags: dict[str, Any] = {"data": {"dataset": str(dataset)}}
-    trainer = _trainer_flags(epochs, steps, batch_size, device, seed, num_workers)
-    if trainer:
-        flags["trainer"] = trainer
     if no_vq:
         flags["model"] = {"use_vq": False}
     if no_disc:
@@ -207,29 +283,28 @@ def _pretrain(
         flags["other_dataset"] = str(other)
     if lpips is not None:
         flags["loss"] = {"lpips_path": str(lpips)}
-    cfg = _resolve(
-        PretrainConfig,
-        preset=preset.value,
-        presets=PRESETS,
-        out=out,
-        resume=resume,
-        file=config,
-        flags=flags,
-        overrides=set_,
-    )
-    _run(run_pretrain, cfg, out, resume)
+    run_job(run_pretrain, PretrainConfig, preset=preset.value, presets=PRESETS, out=out, job=job, flags=flags)
 
 
-def _head_flags(
+def _run_head(
+    fn: Callable[..., dict[str, Any]],
+    model: type,
     dataset: Path,
     representation: Path | None,
     backbone: BackboneName | None,
     finetune: bool,
     eval_every: int | None,
-    trainer: dict[str, Any],
-) -> dict[str, Any]:
+    *,
+    out: Path,
+    preset: PresetName,
+    job: JobOptions,
+    extra: dict[str, Any] | None = None,
+) -> None:
+    """The pose and classify jobs share their head options (``extra``: a job's own config fields)."""
+    from training.config import HEAD_PRESETS
+
     # Only what was given: on --resume, unset options keep the saved config's values.
-    flags: dict[str, Any] = {"data": {"dataset": str(dataset)}}
+    flags: dict[str, Any] = {"data": {"dataset": str(dataset)}, **(extra or {})}
     if backbone is not None:
         flags["backbone"] = backbone.value
     if finetune:
@@ -238,9 +313,7 @@ def _head_flags(
         flags["representation"] = str(representation)
     if eval_every is not None:
         flags["eval_every"] = eval_every
-    if trainer:
-        flags["trainer"] = trainer
-    return flags
+    run_job(fn, model, preset=preset.value, presets=HEAD_PRESETS, out=out, job=job, flags=flags)
 
 
 _REPR = typer.Option(None, "--representation", help="Pretraining run dir or checkpoint (backbone unit).")
@@ -251,96 +324,57 @@ _FINETUNE = typer.Option(False, "--finetune", help="Train the UniT encoder too (
 _EVAL_EVERY = typer.Option(None, "--eval-every", min=1, help="Epochs between evaluations (paper: 10).")
 
 
+@job_command
 def _pose(
     dataset: Path = typer.Argument(..., help="Episode store with tactile images and 3Dpose/6Dpose."),
     representation: Path | None = _REPR,
     task: TaskName | None = typer.Option(
         None, "--task", help="3d (rotation, default) or 6d (position + rotation)."
     ),
-    out: Path = _OUT,
+    out: Path = OUT_OPTION,
     backbone: BackboneName | None = _BACKBONE,
     finetune: bool = _FINETUNE,
-    preset: PresetName = _PRESET,
-    epochs: int | None = _EPOCHS,
-    steps: int | None = _STEPS,
-    batch_size: int | None = _BATCH,
-    device: DeviceName | None = _DEVICE,
-    resume: bool = _RESUME,
-    config: Path | None = _CONFIG,
-    set_: list[str] | None = _SET,
-    seed: int | None = _SEED,
-    num_workers: int | None = _WORKERS,
+    preset: PresetName = PRESET_OPTION,
     eval_every: int | None = _EVAL_EVERY,
-    nproc_per_node: int | None = _NPROC,
+    *,
+    job: JobOptions,
 ) -> None:
     """Train the 3D/6D pose head on the (frozen) UniT latent; metrics on held-out episodes."""
-    if nproc_per_node and "LOCAL_RANK" not in os.environ:
-        _relaunch_torchrun(nproc_per_node)
-    from training.config import HEAD_PRESETS, PoseConfig
+    relaunch_under_torchrun(job)
+    from training.config import PoseConfig
     from training.pose import run_pose
 
-    trainer = _trainer_flags(epochs, steps, batch_size, device, seed, num_workers)
-    flags = _head_flags(dataset, representation, backbone, finetune, eval_every, trainer)
-    if task is not None:
-        flags["task"] = task.value
-    cfg = _resolve(
-        PoseConfig,
-        preset=preset.value,
-        presets=HEAD_PRESETS,
-        out=out,
-        resume=resume,
-        file=config,
-        flags=flags,
-        overrides=set_,
-    )
-    _run(run_pose, cfg, out, resume)
+    extra = None if task is None else {"task": task.value}
+    head = (dataset, representation, backbone, finetune, eval_every)
+    _run_head(run_pose, PoseConfig, *head, out=out, preset=preset, job=job, extra=extra)
 
 
+@job_command
 def _classify(
     dataset: Path = typer.Argument(..., help="Episode store with tactile images and labels."),
     representation: Path | None = _REPR,
-    out: Path = _OUT,
+    out: Path = OUT_OPTION,
     backbone: BackboneName | None = _BACKBONE,
     finetune: bool = _FINETUNE,
-    preset: PresetName = _PRESET,
-    epochs: int | None = _EPOCHS,
-    steps: int | None = _STEPS,
-    batch_size: int | None = _BATCH,
-    device: DeviceName | None = _DEVICE,
-    resume: bool = _RESUME,
-    config: Path | None = _CONFIG,
-    set_: list[str] | None = _SET,
-    seed: int | None = _SEED,
-    num_workers: int | None = _WORKERS,
+    preset: PresetName = PRESET_OPTION,
     eval_every: int | None = _EVAL_EVERY,
-    nproc_per_node: int | None = _NPROC,
+    *,
+    job: JobOptions,
 ) -> None:
     """Train the classification head (labels from the `label` key or episode metadata); accuracy."""
-    if nproc_per_node and "LOCAL_RANK" not in os.environ:
-        _relaunch_torchrun(nproc_per_node)
+    relaunch_under_torchrun(job)
     from training.classify import run_classify
-    from training.config import HEAD_PRESETS, ClassifyConfig
+    from training.config import ClassifyConfig
 
-    trainer = _trainer_flags(epochs, steps, batch_size, device, seed, num_workers)
-    flags = _head_flags(dataset, representation, backbone, finetune, eval_every, trainer)
-    cfg = _resolve(
-        ClassifyConfig,
-        preset=preset.value,
-        presets=HEAD_PRESETS,
-        out=out,
-        resume=resume,
-        file=config,
-        flags=flags,
-        overrides=set_,
-    )
-    _run(run_classify, cfg, out, resume)
+    head = (dataset, representation, backbone, finetune, eval_every)
+    _run_head(run_classify, ClassifyConfig, *head, out=out, preset=preset, job=job)
 
 
 def _describe(
-    preset: PresetName = _PRESET,
+    preset: PresetName = PRESET_OPTION,
     no_vq: bool = typer.Option(False, "--no-vq", help="Describe the w/o-VQ ablation."),
-    config: Path | None = _CONFIG,
-    set_: list[str] | None = _SET,
+    config: Path | None = CONFIG_OPTION,
+    set_: list[str] | None = SET_OPTION,
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
     """Parameter counts (encoder, decoder, quantizer, discriminator, pose head) and the latent shape."""

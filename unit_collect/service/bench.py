@@ -21,6 +21,7 @@ import threading
 import time
 import urllib.request
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -41,6 +42,19 @@ CHROMIUM_ARGS = [
     "--no-first-run",
     "--disable-quic",
 ]
+
+
+def launch_chromium(pw: Any, profile: str | Path, **options: Any) -> Any:
+    """Debian's Chromium, headless, on a fresh ``profile`` directory, with no network services of its own.
+
+    ``pw`` is a started ``sync_playwright()``; ``options`` go to ``launch_persistent_context`` (e.g.
+    ``viewport``). Used by this benchmark and by the browser tests, so both drive the same browser.
+    """
+    return pw.chromium.launch_persistent_context(
+        str(profile), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS, **options
+    )
+
+
 API_PATHS = ("/api/health", "/api/recording", "/api/datasets/bench-train/episodes", "/api/jobs")
 
 
@@ -101,9 +115,7 @@ def measure_browser_latency(server: ServerProcess, duration_s: float) -> tuple[l
     from playwright.sync_api import sync_playwright
 
     with tempfile.TemporaryDirectory(prefix="bench-chromium-") as profile, sync_playwright() as pw:
-        context = pw.chromium.launch_persistent_context(
-            profile, executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS
-        )
+        context = launch_chromium(pw, profile)
         page = context.new_page()
         page.goto(server.url)
         page.wait_for_function("window.unitLive && window.unitLive.frames >= 3", timeout=60_000)
