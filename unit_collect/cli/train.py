@@ -130,30 +130,39 @@ _JOB_PARAMETERS = (
 )
 
 
-def job_command(fn: Callable[..., None]) -> Callable[..., None]:
-    """Give a training command the options of :class:`JobOptions`, passed to ``fn`` as ``job=``.
-
-    ``fn`` declares its own arguments and options plus a last parameter ``job: JobOptions``; typer sees
-    ``fn``'s parameters (without ``job``) followed by the shared ones, so every job spells --epochs,
-    --resume, --nproc-per-node ... the same way. Works with string annotations (``from __future__``).
-    """
+def _with_options(fn: Callable[..., None], holder: str, cls: type, parameters: tuple) -> Callable[..., None]:
+    """``fn`` as a typer command that also takes ``parameters`` (name, type, typer option), gathered into
+    ``cls(**values)`` and passed to ``fn`` as the keyword ``holder``. Works with string annotations."""
     hints = get_type_hints(fn)
-    own = [p for p in inspect.signature(fn).parameters.values() if p.name != "job"]
+    own = [
+        p.replace(annotation=hints[p.name], kind=inspect.Parameter.KEYWORD_ONLY)
+        for p in inspect.signature(fn).parameters.values()
+        if p.name != holder
+    ]
     shared = [
         inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=kind)
-        for name, kind, option in _JOB_PARAMETERS
+        for name, kind, option in parameters
     ]
-    names = [name for name, _, _ in _JOB_PARAMETERS]
+    names = [name for name, _, _ in parameters]
 
     @functools.wraps(fn)
     def command(**kwargs: Any) -> None:
-        job = JobOptions(**{name: kwargs.pop(name) for name in names})
-        fn(**kwargs, job=job)
+        gathered = cls(**{name: kwargs.pop(name) for name in names})  # before the rest is passed on
+        fn(**kwargs, **{holder: gathered})
 
-    params = [p.replace(annotation=hints[p.name], kind=inspect.Parameter.KEYWORD_ONLY) for p in own]
-    command.__signature__ = inspect.Signature([*params, *shared], return_annotation=None)  # type: ignore[attr-defined]
-    command.__annotations__ = {p.name: p.annotation for p in (*params, *shared)} | {"return": None}
+    command.__signature__ = inspect.Signature([*own, *shared], return_annotation=None)  # type: ignore[attr-defined]
+    command.__annotations__ = {p.name: p.annotation for p in (*own, *shared)} | {"return": None}
     return command
+
+
+def job_command(fn: Callable[..., None]) -> Callable[..., None]:
+    """Give a training command the options of :class:`JobOptions`, passed to ``fn`` as ``job=``.
+
+    ``fn`` declares its own arguments and options plus a keyword-only ``job: JobOptions``; typer sees
+    ``fn``'s parameters (without ``job``) followed by the shared ones, so every job spells --epochs,
+    --resume, --nproc-per-node ... the same way. Works with string annotations (``from __future__``).
+    """
+    return _with_options(fn, "job", JobOptions, _JOB_PARAMETERS)
 
 
 def _fail(message: str, code: int = EXIT_USAGE) -> typer.Exit:
@@ -286,57 +295,87 @@ def _pretrain(
     run_job(run_pretrain, PretrainConfig, preset=preset.value, presets=PRESETS, out=out, job=job, flags=flags)
 
 
+@dataclass(frozen=True)
+class HeadOptions:
+    """The options the pose and classify heads share (None/False: not given)."""
+
+    representation: Path | None
+    backbone: BackboneName | None
+    finetune: bool
+    eval_every: int | None
+
+    def flags(self) -> dict[str, Any]:
+        """Config fields of what was given: on --resume, unset options keep the saved config's values."""
+        flags: dict[str, Any] = {}
+        if self.backbone is not None:
+            flags["backbone"] = self.backbone.value
+        if self.finetune:
+            flags["finetune"] = True
+        if self.representation is not None:
+            flags["representation"] = str(self.representation)
+        if self.eval_every is not None:
+            flags["eval_every"] = self.eval_every
+        return flags
+
+
+_HEAD_PARAMETERS = (
+    (
+        "representation",
+        Path | None,
+        typer.Option(None, "--representation", help="Pretraining run dir or checkpoint (backbone unit)."),
+    ),
+    (
+        "backbone",
+        BackboneName | None,
+        typer.Option(None, "--backbone", help="unit (pretrained, the default) or a from-scratch baseline."),
+    ),
+    (
+        "finetune",
+        bool,
+        typer.Option(False, "--finetune", help="Train the UniT encoder too (paper's Fine-Tune)."),
+    ),
+    (
+        "eval_every",
+        int | None,
+        typer.Option(None, "--eval-every", min=1, help="Epochs between evaluations (paper: 10)."),
+    ),
+)
+
+
+def _head_command(fn: Callable[..., None]) -> Callable[..., None]:
+    # The options of HeadOptions, passed as ``head=`` (inside job_command, so they come first in --help).
+    return _with_options(fn, "head", HeadOptions, _HEAD_PARAMETERS)
+
+
 def _run_head(
     fn: Callable[..., dict[str, Any]],
     model: type,
     dataset: Path,
-    representation: Path | None,
-    backbone: BackboneName | None,
-    finetune: bool,
-    eval_every: int | None,
     *,
     out: Path,
     preset: PresetName,
+    head: HeadOptions,
     job: JobOptions,
-    extra: dict[str, Any] | None = None,
+    **fields: Any,
 ) -> None:
-    """The pose and classify jobs share their head options (``extra``: a job's own config fields)."""
+    """Run a head job (pose, classify) on ``dataset``; ``fields``: the job's own config fields."""
     from training.config import HEAD_PRESETS
 
-    # Only what was given: on --resume, unset options keep the saved config's values.
-    flags: dict[str, Any] = {"data": {"dataset": str(dataset)}, **(extra or {})}
-    if backbone is not None:
-        flags["backbone"] = backbone.value
-    if finetune:
-        flags["finetune"] = True
-    if representation is not None:
-        flags["representation"] = str(representation)
-    if eval_every is not None:
-        flags["eval_every"] = eval_every
+    flags: dict[str, Any] = {"data": {"dataset": str(dataset)}, **head.flags(), **fields}
     run_job(fn, model, preset=preset.value, presets=HEAD_PRESETS, out=out, job=job, flags=flags)
 
 
-_REPR = typer.Option(None, "--representation", help="Pretraining run dir or checkpoint (backbone unit).")
-_BACKBONE = typer.Option(
-    None, "--backbone", help="unit (pretrained, the default) or a from-scratch baseline."
-)
-_FINETUNE = typer.Option(False, "--finetune", help="Train the UniT encoder too (paper's Fine-Tune).")
-_EVAL_EVERY = typer.Option(None, "--eval-every", min=1, help="Epochs between evaluations (paper: 10).")
-
-
 @job_command
+@_head_command
 def _pose(
     dataset: Path = typer.Argument(..., help="Episode store with tactile images and 3Dpose/6Dpose."),
-    representation: Path | None = _REPR,
     task: TaskName | None = typer.Option(
         None, "--task", help="3d (rotation, default) or 6d (position + rotation)."
     ),
     out: Path = OUT_OPTION,
-    backbone: BackboneName | None = _BACKBONE,
-    finetune: bool = _FINETUNE,
     preset: PresetName = PRESET_OPTION,
-    eval_every: int | None = _EVAL_EVERY,
     *,
+    head: HeadOptions,
     job: JobOptions,
 ) -> None:
     """Train the 3D/6D pose head on the (frozen) UniT latent; metrics on held-out episodes."""
@@ -344,21 +383,18 @@ def _pose(
     from training.config import PoseConfig
     from training.pose import run_pose
 
-    extra = None if task is None else {"task": task.value}
-    head = (dataset, representation, backbone, finetune, eval_every)
-    _run_head(run_pose, PoseConfig, *head, out=out, preset=preset, job=job, extra=extra)
+    task_field = {} if task is None else {"task": task.value}
+    _run_head(run_pose, PoseConfig, dataset, out=out, preset=preset, head=head, job=job, **task_field)
 
 
 @job_command
+@_head_command
 def _classify(
     dataset: Path = typer.Argument(..., help="Episode store with tactile images and labels."),
-    representation: Path | None = _REPR,
     out: Path = OUT_OPTION,
-    backbone: BackboneName | None = _BACKBONE,
-    finetune: bool = _FINETUNE,
     preset: PresetName = PRESET_OPTION,
-    eval_every: int | None = _EVAL_EVERY,
     *,
+    head: HeadOptions,
     job: JobOptions,
 ) -> None:
     """Train the classification head (labels from the `label` key or episode metadata); accuracy."""
@@ -366,8 +402,7 @@ def _classify(
     from training.classify import run_classify
     from training.config import ClassifyConfig
 
-    head = (dataset, representation, backbone, finetune, eval_every)
-    _run_head(run_classify, ClassifyConfig, *head, out=out, preset=preset, job=job)
+    _run_head(run_classify, ClassifyConfig, dataset, out=out, preset=preset, head=head, job=job)
 
 
 def _describe(
