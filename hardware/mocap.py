@@ -27,6 +27,10 @@ if TYPE_CHECKING:
     from hardware.sim.scenario import Scenario
 
 
+class MocapSpecError(ValueError):
+    """A mocap spec or address that cannot name a source (bad port, no host, unknown option)."""
+
+
 @dataclass(frozen=True, slots=True)
 class RigidBodySample:
     """One rigid body in one frame: ``pose`` (7,) float64 ``T_world_body``, Z up; NaN when untracked."""
@@ -164,34 +168,68 @@ def open_mocap(
         server = SimMotive(config, scenario=scenario)
         return NatNetClient.for_server(server, bodies=bodies, connect_timeout_s=connect_timeout_s)
     if spec.startswith("natnet://"):
-        url = urlsplit(spec)
-        if not url.hostname:
-            raise DeviceNotFound(f"mocap spec {spec!r} names no host; use natnet://HOST[:PORT]")
-        query = {k: v[-1] for k, v in parse_qs(url.query).items()}
-        unknown = set(query) - {"multicast", "up", "local"}
-        if unknown:
-            known = "multicast, up, local"
-            raise ValueError(f"mocap spec {spec!r}: unknown option(s) {sorted(unknown)}; known: {known}")
+        host, port, query = parse_natnet_spec(spec)
         up = query.get("up", "y").lower()
         if up not in ("y", "z"):
-            raise ValueError(f"mocap spec {spec!r}: up must be y or z, got {up!r}")
+            raise MocapSpecError(f"mocap spec {spec!r}: up must be y or z, got {up!r}")
         return NatNetClient(
-            url.hostname,
-            url.port or 1510,
+            host,
+            port,
             multicast=query.get("multicast", "0").lower() in ("1", "true", "yes"),
             local_ip=query.get("local", "0.0.0.0"),
             up_axis=up,
             bodies=bodies,
             connect_timeout_s=connect_timeout_s,
         )
-    raise ValueError(f"unknown mocap spec {spec!r}: use none, sim or natnet://HOST[:PORT]")
+    raise MocapSpecError(f"unknown mocap spec {spec!r}: use none, sim or natnet://HOST[:PORT]")
+
+
+def check_port(port: int | str, where: str) -> int:
+    """``port`` as an int in 1-65535, else ``MocapSpecError`` naming ``where`` (the spec or option)."""
+    try:
+        value = int(port)
+    except (TypeError, ValueError):
+        raise MocapSpecError(f"{where}: port {port!r} is not a number (use 1-65535)") from None
+    if not 1 <= value <= 65535:
+        raise MocapSpecError(f"{where}: port {value} is out of range (use 1-65535)")
+    return value
+
+
+def parse_natnet_spec(spec: str) -> tuple[str, int, dict[str, str]]:
+    """``natnet://HOST[:PORT][?opt=v&...]`` (or plain ``HOST[:PORT]``) -> ``(host, port, options)``.
+
+    The port defaults to Motive's command port 1510; options are checked against the known ones
+    (``multicast``, ``up``, ``local``). Raises ``MocapSpecError`` saying what is wrong.
+    """
+    from hardware.natnet.protocol import DEFAULT_COMMAND_PORT
+
+    text = spec.strip()
+    url = urlsplit(text if "://" in text else "natnet://" + text)
+    if url.scheme != "natnet":
+        raise MocapSpecError(f"mocap spec {spec!r}: use natnet://HOST[:PORT]")
+    if not url.hostname:
+        raise MocapSpecError(f"mocap spec {spec!r} names no host; use natnet://HOST[:PORT]")
+    # The port as typed (urlsplit's .port rejects bad ones with a message that names no spec).
+    after_host = url.netloc.rpartition("]")[2] if url.netloc.startswith("[") else url.netloc
+    _, colon, port_text = after_host.rpartition(":")
+    port = check_port(port_text, f"mocap spec {spec!r}") if colon else DEFAULT_COMMAND_PORT
+    query = {k: v[-1] for k, v in parse_qs(url.query).items()}
+    unknown = set(query) - {"multicast", "up", "local"}
+    if unknown:
+        raise MocapSpecError(
+            f"mocap spec {spec!r}: unknown option(s) {sorted(unknown)}; known: multicast, up, local"
+        )
+    return url.hostname, port, query
 
 
 __all__ = [
     "Listener",
     "MocapFrame",
     "MocapSource",
+    "MocapSpecError",
     "MocapStats",
     "RigidBodySample",
+    "check_port",
     "open_mocap",
+    "parse_natnet_spec",
 ]

@@ -18,13 +18,17 @@ sees half a JSON document.
 from __future__ import annotations
 
 import json
+import logging
 import os
+import shutil
 import tempfile
 import time
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, Field
+
+log = logging.getLogger(__name__)
 
 JobState = Literal["queued", "running", "done", "failed", "cancelled"]
 
@@ -69,6 +73,8 @@ class RunDir:
 
     def __init__(self, path: Path | str) -> None:
         self.path = Path(path)
+        #: State of the earlier run whose files :meth:`prepare` replaced (None: nothing was replaced).
+        self.reused_from: str | None = None
 
     # --- paths ---
     @property
@@ -116,16 +122,40 @@ class RunDir:
         """True when a job already wrote a config here."""
         return self.config_path.is_file()
 
+    def has_checkpoint(self) -> bool:
+        """True when the run saved at least one checkpoint (so it holds training worth keeping)."""
+        return self.checkpoints_dir.is_dir() and any(self.checkpoints_dir.glob("*.pt"))
+
     def prepare(self, *, resume: bool) -> None:
-        """Create the directories; refuse to overwrite an existing run unless resuming."""
-        if self.exists() and not resume:
+        """Create the directories. A run that saved a checkpoint is only continued with ``resume``; one that
+        never did (it failed or was stopped during setup) is started afresh, its old files replaced."""
+        if resume:
+            if not self.exists():
+                raise RunDirError(f"cannot resume: {self.path} holds no run (no config.json)")
+            if not self.latest_checkpoint.is_file():
+                raise RunDirError(
+                    f"cannot resume: {self.latest_checkpoint} does not exist (the run never saved a "
+                    "checkpoint); run the same command without --resume to start it again"
+                )
+        elif self.has_checkpoint():
             raise RunDirError(
                 f"{self.path} already holds a run; pass --resume to continue it or pick another --out"
             )
-        if resume and not self.exists():
-            raise RunDirError(f"cannot resume: {self.path} holds no run (no config.json)")
+        elif self.exists():
+            self._clear()
         self.checkpoints_dir.mkdir(parents=True, exist_ok=True)
         self.images_dir.mkdir(parents=True, exist_ok=True)
+
+    def _clear(self) -> None:
+        """Remove the files of a run that never saved a checkpoint (anything else in the folder stays)."""
+        state = self.read_progress() if self.progress_path.is_file() else None
+        for f in (self.config_path, self.metrics_path, self.progress_path, self.summary_path, self.log_path):
+            f.unlink(missing_ok=True)
+        for d in (self.checkpoints_dir, self.images_dir):
+            shutil.rmtree(d, ignore_errors=True)
+        # Logged before the job's train.log handler exists: the job repeats it there (see note_reuse).
+        self.reused_from = state.state if state is not None else "unknown"
+        log.warning("%s held a run that never saved a checkpoint (%s): starting afresh", self.path, self.reused_from)
 
     # --- config ---
     def write_config(self, config: BaseModel) -> None:

@@ -9,6 +9,10 @@ The service never trains in-process (it must not import torch). A job is a valid
 - **Cancel** sends SIGTERM to the job's process group (the trainer saves a checkpoint and exits), then
   SIGKILL after a grace period.
 - **Resume** requeues a cancelled, failed or interrupted job with ``--resume`` in the same run directory.
+- **Chaining.** A job may depend on another (a head on its pretraining run): it stays queued, with
+  ``waiting_for`` set, until that job succeeds, and does not hold a slot meanwhile. When the job it
+  waits for fails or is cancelled, it is marked failed or cancelled too, with the reason in ``error``.
+  A job it waits for that was interrupted (server restart) keeps it waiting: resume that job.
 - **Restart safety.** The queue and its history live in ``jobs.sqlite``. A job still marked running when
   the queue opens was orphaned by a server that died: it is stopped if it still runs and marked
   ``interrupted`` (resumable). Closing the queue cleanly does the same to its running jobs.
@@ -159,6 +163,10 @@ class JobRecord(BaseModel):
     attempts: int = Field(0, description="Launches so far (1 + resumes).")
     resume_next: bool = Field(False, description="The next launch passes --resume.")
     error: str | None = None
+    depends_on: str | None = Field(None, description="Job that must succeed before this one starts.")
+    waiting_for: str | None = Field(
+        None, description="The job this queued job is waiting on (depends_on until that job succeeded)."
+    )
 
 
 _SCHEMA = """
@@ -178,9 +186,14 @@ CREATE TABLE IF NOT EXISTS jobs (
     slot INTEGER,
     attempts INTEGER NOT NULL DEFAULT 0,
     resume_next INTEGER NOT NULL DEFAULT 0,
-    error TEXT
+    error TEXT,
+    depends_on TEXT
 )
 """
+# Columns added after the first release: (name, SQL type), added to older databases when they open.
+_ADDED_COLUMNS = (("depends_on", "TEXT"),)
+# Reading a job also reads the state of the job it depends on (to tell whether it still waits).
+_SELECT = "SELECT j.*, d.state AS dep_state FROM jobs j LEFT JOIN jobs d ON d.id = j.depends_on"
 
 
 def default_train_command() -> list[str]:
@@ -228,6 +241,10 @@ class JobQueue:
         self._db.row_factory = sqlite3.Row
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute(_SCHEMA)
+        present = {row["name"] for row in self._db.execute("PRAGMA table_info(jobs)")}
+        for column, sql_type in _ADDED_COLUMNS:
+            if column not in present:
+                self._db.execute(f"ALTER TABLE jobs ADD COLUMN {column} {sql_type}")
         self._recover()
 
     # --- life cycle ---------------------------------------------------------------------------------
@@ -276,8 +293,22 @@ class JobQueue:
 
     # --- operations ---------------------------------------------------------------------------------
 
-    def submit(self, kind: str, config: BaseModel, *, dataset: Path, name: str = "") -> JobRecord:
-        """Queue a job for a validated config; writes the config file into a fresh run directory."""
+    def submit(
+        self,
+        kind: str,
+        config: BaseModel,
+        *,
+        dataset: Path,
+        name: str = "",
+        depends_on: str | None = None,
+    ) -> JobRecord:
+        """Queue a job for a validated config; writes the config file into a fresh run directory.
+
+        With ``depends_on`` (a job id) the job starts only once that job succeeded (see the module
+        docstring); :class:`UnknownJob` when there is no such job.
+        """
+        if depends_on is not None:
+            self.get(depends_on)
         job_id = f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
         run_dir = self.runs_dir / job_id
         run_dir.mkdir(parents=True)
@@ -285,8 +316,8 @@ class JobQueue:
         with self._lock:
             seq = self._db.execute("SELECT COALESCE(MAX(seq), 0) + 1 FROM jobs").fetchone()[0]
             self._db.execute(
-                "INSERT INTO jobs (id, seq, kind, name, dataset, state, run_dir, created_at) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                "INSERT INTO jobs (id, seq, kind, name, dataset, state, run_dir, created_at, depends_on) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     job_id,
                     seq,
@@ -296,9 +327,11 @@ class JobQueue:
                     JobState.QUEUED.value,
                     str(run_dir),
                     time.time(),
+                    depends_on,
                 ),
             )
-        logger.info("queued job %s (%s on %s)", job_id, kind, dataset)
+        after = f", after {depends_on}" if depends_on else ""
+        logger.info("queued job %s (%s on %s%s)", job_id, kind, dataset, after)
         self._wake.set()
         return self.get(job_id)
 
@@ -330,7 +363,7 @@ class JobQueue:
             self._update(
                 job_id,
                 state=JobState.QUEUED.value,
-                resume_next=1,
+                resume_next=int(job.attempts > 0),  # a job that never ran has nothing to resume from
                 error=None,
                 returncode=None,
                 finished_at=None,
@@ -341,7 +374,7 @@ class JobQueue:
     def get(self, job_id: str) -> JobRecord:
         """The job with that id (:class:`UnknownJob` otherwise)."""
         with self._lock:
-            row = self._db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            row = self._db.execute(f"{_SELECT} WHERE j.id = ?", (job_id,)).fetchone()
         if row is None:
             raise UnknownJob(f"no job {job_id!r}")
         return self._record(row)
@@ -349,7 +382,7 @@ class JobQueue:
     def list(self) -> list[JobRecord]:
         """Every job, newest first."""
         with self._lock:
-            rows = self._db.execute("SELECT * FROM jobs ORDER BY seq DESC").fetchall()
+            rows = self._db.execute(f"{_SELECT} ORDER BY j.seq DESC").fetchall()
         return [self._record(r) for r in rows]
 
     def run_dir(self, job_id: str) -> Path:
@@ -412,13 +445,37 @@ class JobQueue:
         with self._lock:
             busy = {self._slot_of(j) for j in self._procs}
             free = [i for i in range(len(self.slots)) if i not in busy]
-            if not free:
-                return
             rows = self._db.execute(
-                "SELECT * FROM jobs WHERE state = ? ORDER BY seq LIMIT ?", (JobState.QUEUED.value, len(free))
+                f"{_SELECT} WHERE j.state = ? ORDER BY j.seq", (JobState.QUEUED.value,)
             ).fetchall()
-            for slot, row in zip(free, rows, strict=False):
-                self._launch(self._record(row), slot)
+            # Every queued job is checked even without a free slot, so a failed dependency ends its
+            # dependants at once; a waiting job never holds a slot, the next ready one gets it.
+            ready = [job for job in map(self._record, rows) if self._ready(job)]
+            for slot, job in zip(free, ready, strict=False):
+                self._launch(job, slot)
+
+    def _ready(self, job: JobRecord) -> bool:
+        """Whether a queued job may start; ends it when the job it waits for failed or was cancelled."""
+        if job.depends_on is None or job.waiting_for is None:
+            return True
+        try:
+            dep = self.get(job.depends_on)
+        except UnknownJob:
+            self._update(
+                job.id,
+                state=JobState.FAILED.value,
+                finished_at=time.time(),
+                error=f"job {job.depends_on} it waits for no longer exists",
+            )
+            return False
+        if dep.state in (JobState.FAILED, JobState.CANCELLED):
+            state = JobState.CANCELLED if dep.state == JobState.CANCELLED else JobState.FAILED
+            error = f"waited for job {dep.id}, which {dep.state.value}" + (
+                f": {dep.error}" if dep.error else ""
+            )
+            self._update(job.id, state=state.value, finished_at=time.time(), error=error)
+            logger.info("job %s %s: %s", job.id, state.value, error)
+        return False
 
     def _launch(self, job: JobRecord, slot: int) -> None:
         env = dict(os.environ)
@@ -492,7 +549,7 @@ class JobQueue:
         return f"exit code {code}: {last}"
 
     def _recover(self) -> None:
-        rows = self._db.execute("SELECT * FROM jobs WHERE state = ?", (JobState.RUNNING.value,)).fetchall()
+        rows = self._db.execute(f"{_SELECT} WHERE j.state = ?", (JobState.RUNNING.value,)).fetchall()
         for row in rows:
             job = self._record(row)
             if job.pid is not None and _pid_runs(job.pid, job.run_dir):
@@ -526,7 +583,10 @@ class JobQueue:
     def _record(row: sqlite3.Row) -> JobRecord:
         data = dict(row)
         data.pop("seq", None)
+        dep_state = data.pop("dep_state", None)
         data["resume_next"] = bool(data["resume_next"])
+        waiting = data["state"] == JobState.QUEUED.value and dep_state != JobState.SUCCEEDED.value
+        data["waiting_for"] = data["depends_on"] if waiting else None
         return JobRecord.model_validate(data)
 
 

@@ -41,7 +41,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from hardware.errors import DeviceDisconnected, HardwareError, ReadTimeout, UnknownRigidBody
 from hardware.mocap import MocapFrame, MocapSource
-from hardware.sensor import TactileFrame, TactileSensor
+from hardware.sensor import SensorInfo, TactileFrame, TactileSensor
 from unit_collect.conventions import (
     DEFAULT_RATE_HZ,
     DEFAULT_TARGET_MINUTES,
@@ -436,6 +436,7 @@ class Recorder:
             raise ValueError(
                 f"duration_s must last at least one tick (1/{self.config.rate_hz:g} s), got {duration_s}"
             )
+        self.check_store_keys()
         self.connect()
         with self._lock:
             if self._start_req is not None or self._episode is not None:
@@ -913,11 +914,41 @@ class Recorder:
         return new_base
 
     def _check_rate(self) -> None:
-        fps = self.sensor.info.rate_hz
-        if fps and self.config.rate_hz > float(fps) + 1e-6:
-            raise ValueError(
-                f"rate_hz {self.config.rate_hz} exceeds the frame rate of {self.sensor.info.spec} ({fps} Hz)"
-            )
+        check_rate(self.config, self.sensor.info)
+
+    def frame_keys(self) -> frozenset[str]:
+        """The per-frame keys this rig writes: the image and its time, the poses with a mocap source,
+        ``shear`` from a sensor with markers, ``true_6Dpose`` from the simulator."""
+        info = self.sensor.info
+        keys = {TACTILE_KEY, TIMESTAMP_KEY}
+        if self.mocap is not None:
+            keys |= {POSE6D_KEY, POSE3D_KEY, POSE_VALID_KEY}
+        if info.markers:
+            keys.add(SHEAR_KEY)
+        if info.kind == "sim":
+            keys.add(TRUE_POSE6D_KEY)
+        return frozenset(keys)
+
+    def check_store_keys(self) -> None:
+        """Raise ``FrameError`` when the store already has frames with other keys than this rig writes.
+
+        The store takes one key set, so such an episode could never be committed; saying so before the
+        countdown beats recording for minutes and failing on every frame.
+        """
+        if self.store.n_frames == 0:
+            return
+        have, mine = set(self.store.keys), self.frame_keys()
+        missing, extra = sorted(have - mine), sorted(mine - have)
+        if not (missing or extra):
+            return
+        parts = [f"this rig would not write {missing}"] if missing else []
+        parts += [f"would write {extra}, which the dataset does not have"] if extra else []
+        hint = "record into another dataset"
+        if set(missing) & {POSE6D_KEY, POSE3D_KEY, POSE_VALID_KEY}:
+            hint = "record with mocap (--mocap sim or --mocap natnet://HOST[:PORT]) or into another dataset"
+        elif set(extra) & {POSE6D_KEY, POSE3D_KEY, POSE_VALID_KEY}:
+            hint = "record with --mocap none or into another dataset"
+        raise FrameError(f"{self.store.path} was recorded with other keys: {'; '.join(parts)}; {hint}")
 
     def _check_bodies(self) -> None:
         names = list(self.mocap.rigid_bodies)
@@ -959,6 +990,13 @@ class Recorder:
             return shutil.disk_usage(self.store.path).free / 1e9
         except OSError:
             return None
+
+
+def check_rate(config: RecorderConfig, info: SensorInfo) -> None:
+    """Raise ``ValueError`` when ``config.rate_hz`` exceeds the sensor's frame rate."""
+    fps = info.rate_hz
+    if fps and config.rate_hz > float(fps) + 1e-6:
+        raise ValueError(f"rate_hz {config.rate_hz} exceeds the frame rate of {info.spec} ({fps} Hz)")
 
 
 @dataclass

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from hardware.errors import DeviceNotFound, ReadTimeout, UnknownRigidBody
-from hardware.mocap import MocapFrame, MocapSource, MocapStats, RigidBodySample
+from hardware.mocap import MocapFrame, MocapSource, MocapStats, RigidBodySample, check_port
 from hardware.natnet import protocol as nn
 from hardware.natnet.clock import ClockSync
 from unit_collect.geometry import y_up_to_z_up
@@ -90,6 +90,7 @@ class NatNetClient(MocapSource):
         self._clock_window_s = clock_window_s
         self._clock_warmup_frames = clock_warmup_frames
         self._server: SimMotive | None = None
+        self._ip = host  # the resolved address, set by connect
         self._cmd: socket.socket | None = None
         self._data: socket.socket | None = None
         self._thread: threading.Thread | None = None
@@ -171,6 +172,8 @@ class NatNetClient(MocapSource):
         if self._server is not None:
             self._server.start()
             self.host, self.command_port = self._server.host, self._server.command_port
+        check_port(self.command_port, f"NatNet server {self.address}")
+        self._ip = resolve_host(self.host)
         self._reset_state()
         self._stop.clear()
         self._cmd = self._open_socket((self.local_ip if not self.multicast else "0.0.0.0", 0))
@@ -314,7 +317,7 @@ class NatNetClient(MocapSource):
         if self._cmd is None:
             return
         try:
-            self._cmd.sendto(packet, (self.host, self.command_port))
+            self._cmd.sendto(packet, (self._ip, self.command_port))
         except OSError as exc:  # network down, host unreachable: reported through stats, retried later
             self._error_log.warning("cannot send to NatNet server %s: %s", self.address, exc)
 
@@ -512,19 +515,36 @@ class NatNetClient(MocapSource):
             self._send(nn.pack_request(nn.MessageId.REQUEST_MODEL_DEF))
 
 
+def resolve_host(host: str) -> str:
+    """The IPv4 address of ``host``; ``DeviceNotFound`` saying so when the name does not resolve.
+
+    Resolving up front turns a mistyped host name into that message, instead of a server that
+    "does not answer", and spares a DNS lookup per packet.
+    """
+    try:
+        return socket.getaddrinfo(host, None, socket.AF_INET, socket.SOCK_DGRAM)[0][4][0]
+    except (socket.gaierror, UnicodeError) as exc:
+        raise DeviceNotFound(
+            f"cannot resolve the host name {host!r} ({exc}): check the spelling, or give Motive's IP address"
+        ) from None
+
+
 def probe_natnet(host: str, port: int = nn.DEFAULT_COMMAND_PORT, timeout_s: float = 1.0) -> nn.ServerInfo:
     """Ask the server at ``host:port`` for its server info (``unit-collect devices``).
 
-    Returns the :class:`~hardware.natnet.protocol.ServerInfo`; raises ``DeviceNotFound`` naming the
-    address when nothing answers within ``timeout_s``, or when the answer is not valid NatNet 3.0+.
+    Returns the :class:`~hardware.natnet.protocol.ServerInfo`; raises ``MocapSpecError`` for a port
+    outside 1-65535, ``DeviceNotFound`` when the host name does not resolve, when nothing answers within
+    ``timeout_s``, or when the answer is not valid NatNet 3.0+.
     """
+    port = check_port(port, f"NatNet server {host}:{port}")
+    address = (resolve_host(host), port)
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         s.bind(("0.0.0.0", 0))
         deadline = time.monotonic() + timeout_s
         last_error = "no answer"
         while (left := deadline - time.monotonic()) > 0:
-            s.sendto(nn.pack_request(nn.MessageId.CONNECT, "Ping"), (host, port))
+            s.sendto(nn.pack_request(nn.MessageId.CONNECT, "Ping"), address)
             s.settimeout(min(0.25, left))
             try:
                 packet, _ = s.recvfrom(nn.MAX_PACKET_BYTES)
@@ -535,7 +555,7 @@ def probe_natnet(host: str, port: int = nn.DEFAULT_COMMAND_PORT, timeout_s: floa
                 if message_id == nn.MessageId.SERVER_INFO:
                     info = nn.parse_server_info(payload)
                     # Polite in unicast: Motive would otherwise stream to us until we stop keep-aliving.
-                    s.sendto(nn.pack_request(nn.MessageId.DISCONNECT), (host, port))
+                    s.sendto(nn.pack_request(nn.MessageId.DISCONNECT), address)
                     return info
             except nn.MalformedPacket as exc:
                 last_error = f"invalid answer: {exc}"
@@ -549,4 +569,4 @@ def probe_natnet(host: str, port: int = nn.DEFAULT_COMMAND_PORT, timeout_s: floa
     )
 
 
-__all__ = ["NatNetClient", "probe_natnet"]
+__all__ = ["NatNetClient", "probe_natnet", "resolve_host"]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hardware.errors import DeviceNotFound, UnknownRigidBody
-from hardware.mocap import MocapFrame, open_mocap
+from hardware.mocap import MocapFrame, MocapSpecError, open_mocap
 from hardware.natnet import protocol as nn
 from hardware.natnet.client import NatNetClient, probe_natnet
 from hardware.natnet.sim_motive import SimMotiveConfig
@@ -252,8 +252,22 @@ def test_open_mocap_specs() -> None:
         open_mocap("optitrack")
     with pytest.raises(ValueError, match="unknown option"):
         open_mocap("natnet://host?colour=red")
-    with pytest.raises(DeviceNotFound, match="names no host"):
+    with pytest.raises(MocapSpecError, match="names no host"):
         open_mocap("natnet://")
+    for bad, why in [("99999", "out of range"), ("0", "out of range"), ("abc", "not a number")]:
+        with pytest.raises(MocapSpecError, match=why):
+            open_mocap(f"natnet://127.0.0.1:{bad}")
+
+
+def test_an_unknown_host_name_is_said_to_be_unresolvable() -> None:
+    client = open_mocap("natnet://nohost.invalid", connect_timeout_s=5.0)
+    t0 = time.monotonic()
+    with pytest.raises(DeviceNotFound, match="cannot resolve the host name 'nohost.invalid'"):
+        client.connect()
+    assert time.monotonic() - t0 < 4.0  # said at once, not after the answer time-out
+    assert not client.is_connected
+    with pytest.raises(DeviceNotFound, match="cannot resolve the host name"):
+        probe_natnet("nohost.invalid")
 
 
 def test_wait_frame_times_out_when_frames_stop(start_motive, connect_client) -> None:

@@ -108,3 +108,110 @@ def test_record_refuses_bad_input_clearly(tmp_path: Path, args: list[str], messa
     result = CliRunner().invoke(app, [*base, *args])  # in-process: these fail before any device starts
     assert result.exit_code == 2, result.output
     assert message in result.output
+
+
+def _invoke(*args: str):
+    from typer.testing import CliRunner
+
+    from unit_collect.cli import app
+
+    return CliRunner().invoke(app, list(args))
+
+
+@pytest.mark.parametrize(
+    ("port", "why"), [("99999", "out of range"), ("0", "out of range"), ("abc", "not a number")]
+)
+def test_devices_refuses_a_bad_port_in_one_line(port: str, why: str) -> None:
+    result = _invoke("devices", "--natnet", f"127.0.0.1:{port}", "--timeout", "0.2")
+    assert result.exit_code == 2, result.output
+    assert f"error: --natnet: mocap spec '127.0.0.1:{port}': port" in result.output and why in result.output
+    assert (
+        "Traceback" not in result.output
+        and result.exception is None
+        or isinstance(result.exception, SystemExit)
+    )
+
+
+def test_devices_says_an_unknown_host_does_not_resolve() -> None:
+    result = _invoke("devices", "--natnet", "nohost.invalid", "--timeout", "0.2")
+    assert result.exit_code == 1
+    assert "cannot resolve the host name 'nohost.invalid'" in result.output
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--sensor", "gelsight:NOPE", "--mocap", "none"], "NOPE"),
+        (["--sensor", "video:/nonexistent/press.avi", "--mocap", "none"], "no such file or folder"),
+        (["--sensor", "sim", "--mocap", "natnet://nohost.invalid"], "cannot resolve the host name"),
+        (["--sensor", "sim", "--mocap", "natnet://127.0.0.1:{port}"], "no NatNet server answered"),
+        (["--sensor", "sim", "--mocap", "natnet://127.0.0.1:99999"], "port 99999 is out of range"),
+    ],
+    ids=["no-gelsight", "no-video", "unknown-host", "no-server", "bad-port"],
+)
+def test_a_failed_record_leaves_no_dataset_behind(tmp_path: Path, args: list[str], message: str) -> None:
+    dataset = tmp_path / "d"
+    args = [a.replace("{port}", str(_free_udp_port())) for a in args]
+    result = _invoke("record", str(dataset), "--object", "ball", "--duration", "1", *args)
+    assert result.exit_code == 2, result.output
+    assert message in result.output
+    assert not dataset.exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (
+            ["record", "D", "--object", "ball", "--duration", "1", "--rate", "1000"],
+            "error: --rate: 1000.0 is out of range (allowed: <= 60",
+        ),
+        (["sim-motive", "--rate", "1000"], "error: --rate: 1000.0 is out of range (allowed: <= 360"),
+        (
+            ["sim-dataset", "D", "--motion", "bogus"],
+            "error: --motion: unknown value 'bogus' (allowed: press,",
+        ),
+        (
+            ["sim-dataset", "D", "--image-codec", "webp"],
+            "error: --image-codec: unknown value 'webp' (allowed:",
+        ),
+        (["sim-dataset", "D", "--objects", ""], "error: --objects: name at least one object (allowed: ball,"),
+    ],
+    ids=["record-rate", "sim-motive-rate", "motion", "codec", "no-objects"],
+)
+def test_invalid_options_give_one_error_line(tmp_path: Path, args: list[str], message: str) -> None:
+    args = [str(tmp_path / "d") if a == "D" else a for a in args]
+    result = _invoke(*args)
+    assert result.exit_code == 2, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(message), result.output
+    assert "validation error" not in result.output
+    assert not (tmp_path / "d").exists()
+
+
+def test_sim_dataset_on_an_existing_dataset_points_to_append(tmp_path: Path) -> None:
+    dataset = str(tmp_path / "d")
+    first = _invoke("sim-dataset", dataset, "--episodes", "1", "--frames", "1")
+    assert first.exit_code == 0, first.output
+    again = _invoke("sim-dataset", dataset, "--episodes", "1", "--frames", "1")
+    assert again.exit_code == 2
+    assert again.output.strip().splitlines()[-1].startswith("error: ") and "--append" in again.output
+    assert "exist_ok" not in again.output and "EpisodeStore" not in again.output
+    assert _invoke("sim-dataset", dataset, "--episodes", "1", "--frames", "1", "--append").exit_code == 0
+
+
+def test_record_without_mocap_into_a_dataset_with_poses_is_refused_up_front(tmp_path: Path) -> None:
+    """A dataset recorded with mocap has pose keys that a --mocap none rig cannot write: refuse at once."""
+    dataset = tmp_path / "d"
+    assert _invoke("sim-dataset", str(dataset), "--episodes", "1", "--frames", "2").exit_code == 0
+    t0 = time.monotonic()
+    result = _invoke(
+        "record", str(dataset), "--object", "ball", "--duration", "30", "--sensor", "sim",
+        "--mocap", "none", "--sim-render-size", "60x80",
+    )  # fmt: skip
+    assert result.exit_code == 2, result.output
+    assert "would not write ['3Dpose', '6Dpose', 'pose_valid']" in result.output
+    assert "--mocap sim" in result.output and "recording" not in result.output
+    assert time.monotonic() - t0 < 25  # refused before the 30 s episode, not after it
+    from unit_collect.store import EpisodeStore
+
+    assert EpisodeStore.open(dataset).n_episodes == 1  # the dataset is untouched

@@ -23,7 +23,7 @@ from unit_collect.recorder import (
     RecorderConfig,
     RecorderStatus,
 )
-from unit_collect.store import EpisodeMeta, EpisodeStore
+from unit_collect.store import EpisodeMeta, EpisodeStore, FrameError
 
 
 def _record(rec: Recorder, seconds: float, object_name: str = "usb_plug") -> None:
@@ -200,6 +200,23 @@ def test_single_body_mode_records_world_poses(store: EpisodeStore, scenario) -> 
     assert ep[POSE_VALID_KEY].all()
     _, world_object = scenario.world_poses(ep[TIMESTAMP_KEY])
     assert np.abs(ep[POSE6D_KEY][:, :3] - world_object[:, :3]).max() < 1e-4
+
+
+def test_a_rig_whose_keys_do_not_fit_the_store_is_refused_before_recording(
+    store: EpisodeStore, scenario
+) -> None:
+    with Recorder(store, FakeSensor(scenario), FakeMocap(scenario), RecorderConfig()) as rec:
+        _record(rec, 0.3)
+        _record(rec, 0.3)  # the same rig appends: its keys are the store's
+    assert store.n_episodes == 2
+    assert Recorder(store, FakeSensor(scenario), FakeMocap(scenario)).frame_keys() == set(store.keys)
+    with Recorder(store, FakeSensor(scenario), None) as rec:  # the same store, without mocap
+        with pytest.raises(
+            FrameError, match=r"would not write \['3Dpose', '6Dpose', 'pose_valid'\].*--mocap"
+        ):
+            rec.start_episode(EpisodeMeta(object="usb_plug"), duration_s=0.3)
+        assert rec.state == "idle" and rec.last_result is None  # no countdown, no episode
+    assert store.n_episodes == 2
 
 
 def test_unknown_rigid_body_is_refused_with_the_names(store: EpisodeStore, scenario) -> None:

@@ -168,3 +168,30 @@ def test_frame_range_check_matches_brute_force(items) -> None:
             check_ranges_disjoint(ranges)
     else:
         check_ranges_disjoint(ranges)
+
+
+def test_saving_a_split_into_a_unit_store_adds_only_the_split_key(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from unit_collect.cli import app
+
+    dataset = tmp_path / "unit"
+    _write_unit_store(dataset, [3] * 6)
+    zattrs = dataset / "replay_buffer.zarr" / ".zattrs"
+    before = json.loads(zattrs.read_text()) if zattrs.exists() else {}
+    result = CliRunner().invoke(app, ["split", str(dataset), "--val-ratio", "0.34", "--json"])
+    assert result.exit_code == 0, result.output
+    after = json.loads(zattrs.read_text())
+    assert (
+        set(after) - set(before) == {SPLIT_ATTR} and "unit_collect" not in after and "episodes" not in after
+    )
+    with EpisodeStore.open(dataset) as store:  # still foreign; the positional uuids resolve the split
+        assert not store.is_native and "plain replay buffer" in store.info().summary()
+        indices = split_indices(store, load_split(store))
+        assert (
+            indices["val"]
+            == json.loads(result.stdout)["val"]
+            == np.nonzero(unit_val_mask(6, 0.34, 42))[0].tolist()
+        )
+        assert sorted(indices["train"] + indices["val"]) == list(range(6))
+    assert not (dataset / ".unit_collect_writing.json").exists()

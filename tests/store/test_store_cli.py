@@ -7,11 +7,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+from store_helpers import episode_arrays
 from typer.testing import CliRunner
 
 from unit_collect.cli import app
-from unit_collect.store import EpisodeStore
+from unit_collect.store import EpisodeStore, IncompatibleStoreError, StoreError
 
 runner = CliRunner()
 CLI = Path(sys.executable).with_name("unit-collect")  # the installed console script
@@ -38,7 +40,22 @@ def test_verify_exit_codes(filled, dataset: Path) -> None:
     bad = runner.invoke(app, ["store", "verify", str(dataset)])
     assert bad.exit_code == 1 and "data/tactile_image/1.0.0.0" in bad.output
     quick = runner.invoke(app, ["store", "verify", str(dataset), "--quick", "--json"])
-    assert quick.exit_code == 0 and json.loads(quick.output)["chunks_checked"] == 0
+    report = json.loads(quick.output)  # a damaged chunk is present: only a full verify decodes it
+    full = json.loads(runner.invoke(app, ["store", "verify", str(dataset), "--json"]).output)
+    assert quick.exit_code == 0 and report["decoded"] is False and full["decoded"] is True
+    assert report["chunks_checked"] == full["chunks_checked"] == 3 + 3  # 1 frame/chunk images, 1 chunk each
+
+
+def test_quick_verify_names_a_missing_chunk_file(filled, dataset: Path) -> None:
+    filled(3).close()
+    (dataset / "replay_buffer.zarr" / "data" / "6Dpose" / "0.0").unlink()
+    for args in (["--quick"], []):
+        result = runner.invoke(app, ["store", "verify", str(dataset), *args])
+        assert result.exit_code == 1 and "data/6Dpose/0.0: chunk file is missing" in result.output
+    assert (
+        "chunks present (quick: not decoded)"
+        in runner.invoke(app, ["store", "verify", str(dataset), "--quick"]).output
+    )
 
 
 def test_compact_and_merge(filled, dataset: Path, tmp_path: Path) -> None:
@@ -61,6 +78,84 @@ def test_merge_checks_every_source_before_writing(filled, dataset: Path, tmp_pat
     )
     assert result.exit_code == 2 and "does not exist" in result.output
     assert not (tmp_path / "new").exists()
+
+
+def _labelled_store(path: Path) -> Path:
+    """A store whose frames carry an extra ``label`` key (so it cannot merge with ``filled``'s)."""
+    with EpisodeStore.create(path, durable=False) as store:
+        arrays = episode_arrays(7, 2)
+        store.add_episode({**arrays, "label": np.array([1, 1], np.int64)})
+    return path
+
+
+def test_merge_checks_compatibility_of_all_sources_before_writing(
+    filled, dataset: Path, tmp_path: Path
+) -> None:
+    filled(2, 3).close()
+    rec = _labelled_store(tmp_path / "rec")
+    new = tmp_path / "m1"
+    result = runner.invoke(app, ["store", "merge", str(new), str(dataset), str(rec)])
+    assert result.exit_code == 2 and "keys/shapes/dtypes differ at ['label']" in result.output
+    assert "added" not in result.output and not new.exists()
+    # An existing destination is left exactly as it was when a later source does not fit it.
+    existing = tmp_path / "existing"
+    runner.invoke(app, ["store", "merge", str(existing), str(dataset)])
+    before = sorted(
+        (p.relative_to(existing), p.stat().st_mtime_ns) for p in existing.rglob("*") if p.is_file()
+    )
+    result = runner.invoke(app, ["store", "merge", str(existing), str(dataset), str(rec)])
+    assert result.exit_code == 2 and "differ at ['label']" in result.output
+    after = sorted(
+        (p.relative_to(existing), p.stat().st_mtime_ns) for p in existing.rglob("*") if p.is_file()
+    )
+    assert after == before
+
+
+def test_check_mergeable_reads_only(filled, dataset: Path, tmp_path: Path) -> None:
+    filled(2).close()
+    rec = _labelled_store(tmp_path / "rec")
+    with EpisodeStore.open(dataset) as a, EpisodeStore.open(rec) as b:
+        with pytest.raises(IncompatibleStoreError, match=r"differ at \['label'\]"):
+            a.check_mergeable(b)
+        with pytest.raises(StoreError, match="into itself"):
+            a.check_mergeable(a)
+
+
+def test_errors_speak_to_cli_users_and_never_show_errno(filled, dataset: Path, tmp_path: Path) -> None:
+    filled(2).close()
+    afile = tmp_path / "afile"
+    afile.write_text("not a dataset")
+    for args in (
+        ["info", str(afile)],
+        ["merge", str(afile), str(dataset)],
+        ["merge", str(tmp_path / "m"), str(afile)],
+    ):
+        result = runner.invoke(app, ["store", *args])
+        assert result.exit_code == 2, result.output
+        assert result.output.strip() == f"error: {afile} is a file, not a dataset directory"
+    assert not (tmp_path / "m").exists()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    result = runner.invoke(app, ["store", "info", str(empty)])
+    assert result.exit_code == 2 and "`unit-collect record`" in result.output and "Errno" not in result.output
+
+
+def test_os_errors_are_shown_without_errno_numbers() -> None:
+    from unit_collect.cli.store import _describe_error
+
+    err = FileNotFoundError(2, "No such file or directory", "/x/y")
+    assert _describe_error(err) == "/x/y: no such file or directory"
+
+
+def test_bench_store_creates_a_missing_workdir(tmp_path: Path) -> None:
+    workdir = tmp_path / "not" / "yet"
+    args = ["bench", "store", "--frames", "10", "--reads", "10", "--json", "--workdir", str(workdir)]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert workdir.is_dir() and list(workdir.iterdir()) == []
+    (tmp_path / "blocker").write_text("")
+    result = runner.invoke(app, [*args[:-1], str(tmp_path / "blocker" / "sub")])
+    assert result.exit_code == 2 and "Errno" not in result.output and "blocker" in result.output
 
 
 def test_locked_store_is_a_clear_error(filled, dataset: Path) -> None:

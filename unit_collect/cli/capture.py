@@ -58,6 +58,16 @@ class _Interrupt:
                 signal.signal(sig, h)
 
 
+#: RecorderConfig fields -> `record` options, for error messages.
+_RECORD_OPTIONS = {
+    "rate_hz": "--rate",
+    "countdown_s": "--countdown",
+    "max_gap_s": "--max-gap",
+    "latency_offset_s": "--latency-offset",
+    "target_minutes": "--target-minutes",
+}
+
+
 def register(app: typer.Typer, bench: typer.Typer) -> None:
     """Add this module's commands to the root app and the bench group."""
 
@@ -92,7 +102,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         from pydantic import ValidationError
 
         from hardware.errors import HardwareError
-        from unit_collect.recorder import Recorder, RecorderConfig, open_rig
+        from unit_collect.cli.errors import fail, validation_message
+        from unit_collect.recorder import Recorder, RecorderConfig, check_rate, open_rig
         from unit_collect.store import EpisodeMeta, EpisodeStore, StoreError
 
         try:
@@ -106,7 +117,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 target_minutes=target_minutes,
             )
         except ValidationError as e:
-            raise typer.BadParameter(str(e)) from e
+            raise fail(validation_message(e, _RECORD_OPTIONS)) from None
         try:
             rig = open_rig(
                 sensor,
@@ -119,48 +130,59 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 mocap_rate_hz=mocap_rate,
                 sensor_options={"render_size": _size(sim_render_size)} if sim_render_size else None,
             )
+            check_rate(config, rig.sensor.info)
         except (ValueError, KeyError, HardwareError) as e:
-            typer.echo(f"error: {e}", err=True)
-            raise typer.Exit(2) from e
+            raise fail(str(e)) from None
         interrupt = _Interrupt()
-        try:
-            store = EpisodeStore.create(dataset, exist_ok=True)
-        except (StoreError, OSError) as e:
-            typer.echo(f"error: {e}", err=True)
-            raise typer.Exit(2) from e
-        with store, interrupt.installed():
+        with interrupt.installed(), contextlib.ExitStack() as devices:
+            # Devices first, the dataset after: a sensor or server that is not there leaves nothing behind.
             try:
-                recorder = Recorder(store, rig.sensor, rig.mocap, config).connect()
+                for device in (rig.mocap, rig.sensor):
+                    if device is not None:
+                        device.connect()
+                        devices.callback(device.disconnect)
             except (ValueError, HardwareError) as e:
-                typer.echo(f"error: {e}", err=True)
-                raise typer.Exit(2) from e
-            with recorder:
-                if interrupt.event.is_set():  # Ctrl-C while the devices were starting
-                    typer.echo("interrupted before recording: no episode")
-                    raise typer.Exit(1)
-                info = rig.sensor.info
-                meta = EpisodeMeta(
-                    object=object_name,
-                    sensor_serial=info.serial,
-                    crop_profile=info.crop,
-                    operator=operator,
-                    session=session,
-                    notes=notes,
-                    camera=info.settings,
-                    extra={"sensor": sensor, "mocap": mocap, "recorder": config.model_dump(mode="json")}
-                    | ({"scenario": rig.scenario.config.model_dump(mode="json")} if rig.scenario else {}),
-                )
-                recorder.start_episode(meta, duration_s=duration)
-                typer.echo(f"recording {object_name!r} for {duration:g} s into {store.path} (Ctrl-C ends it)")
-                next_line = time.monotonic() + health_every
-                while not recorder.wait(0.05):
-                    if interrupt.event.is_set():
-                        recorder.stop(reason=f"interrupted ({interrupt.name})")
-                        break
-                    if time.monotonic() >= next_line:
-                        typer.echo(recorder.status().line())
-                        next_line += health_every
-                result = recorder.last_result
+                raise fail(str(e)) from None
+            if interrupt.event.is_set():  # Ctrl-C while the devices were starting
+                typer.echo("interrupted before recording: no episode")
+                raise typer.Exit(1)
+            try:
+                store = EpisodeStore.create(dataset, exist_ok=True)
+            except (StoreError, OSError) as e:
+                raise fail(str(e)) from None
+            with store:
+                try:
+                    recorder = Recorder(store, rig.sensor, rig.mocap, config)
+                    recorder.check_store_keys()  # before any countdown: a misfit would commit nothing
+                    recorder.connect()
+                except (ValueError, HardwareError) as e:
+                    raise fail(str(e)) from None
+                with recorder:
+                    info = rig.sensor.info
+                    meta = EpisodeMeta(
+                        object=object_name,
+                        sensor_serial=info.serial,
+                        crop_profile=info.crop,
+                        operator=operator,
+                        session=session,
+                        notes=notes,
+                        camera=info.settings,
+                        extra={"sensor": sensor, "mocap": mocap, "recorder": config.model_dump(mode="json")}
+                        | ({"scenario": rig.scenario.config.model_dump(mode="json")} if rig.scenario else {}),
+                    )
+                    recorder.start_episode(meta, duration_s=duration)
+                    typer.echo(
+                        f"recording {object_name!r} for {duration:g} s into {store.path} (Ctrl-C ends it)"
+                    )
+                    next_line = time.monotonic() + health_every
+                    while not recorder.wait(0.05):
+                        if interrupt.event.is_set():
+                            recorder.stop(reason=f"interrupted ({interrupt.name})")
+                            break
+                        if time.monotonic() >= next_line:
+                            typer.echo(recorder.status().line())
+                            next_line += health_every
+                    result = recorder.last_result
         if result is None or result.index is None:
             typer.echo("no episode was committed")
             raise typer.Exit(1)
@@ -184,16 +206,21 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         if natnet is None:
             return
         from hardware.errors import HardwareError
-        from hardware.mocap import open_mocap
-        from hardware.natnet.client import probe_natnet
+        from hardware.mocap import MocapSpecError, parse_natnet_spec
+        from hardware.natnet.client import NatNetClient, probe_natnet
+        from unit_collect.cli.errors import fail
 
-        address = natnet.removeprefix("natnet://")
-        host, _, port = address.partition(":")
+        address = natnet.strip().removeprefix("natnet://")
         try:
-            info = probe_natnet(host, int(port) if port else 1510, timeout_s=timeout)
-        except (HardwareError, ValueError) as e:
+            host, port, _ = parse_natnet_spec(address)
+        except MocapSpecError as e:
+            raise fail(f"--natnet: {e}") from None
+        address = f"{host}:{port}"
+        try:
+            info = probe_natnet(host, port, timeout_s=timeout)
+        except HardwareError as e:
             typer.echo(f"natnet  {address}: {e}", err=True)
-            raise typer.Exit(1) from e
+            raise typer.Exit(1) from None
         version = ".".join(map(str, info.natnet_version[:2]))
         app_version = ".".join(map(str, info.app_version))
         mode = f"multicast {info.multicast_group}" if info.multicast else "unicast"
@@ -202,9 +229,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             f"{info.data_port}, clock {info.clock_frequency_hz} Hz"
         )
         # Stream for a second: rigid body names, rate, latency, tracking.
-        source = open_mocap(f"natnet://{address}" + ("?multicast=1" if info.multicast else ""))
-        if source is None:
-            return
+        source = NatNetClient(host, port, multicast=info.multicast)
         try:
             with source:
                 time.sleep(1.0)
@@ -220,6 +245,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             f"natnet  {address}: {st.frames} frames in 1 s ({st.rate_hz:.0f} Hz), drops {st.drops}, "
             f"malformed {st.malformed}, system latency {latency}; rigid bodies: {tracking}"
         )
+        if st.frames == 0:
+            typer.echo(f"natnet  {address}: the server answered but streamed no frames", err=True)
+            raise typer.Exit(1)
 
     @app.command("sim-motive")
     def sim_motive(
@@ -242,6 +270,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         from pydantic import ValidationError
 
         from hardware.natnet.sim_motive import SimMotiveConfig, run_sim_motive
+        from unit_collect.cli.errors import fail, validation_message
 
         try:
             config = SimMotiveConfig(
@@ -261,7 +290,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 loss_prob=loss_prob,
             )
         except ValidationError as e:
-            raise typer.BadParameter(str(e)) from e
+            raise fail(validation_message(e, {"rate_hz": "--rate", "object": "--object"})) from None
         interrupt = _Interrupt()
         mode = "multicast" if multicast else "unicast"
         typer.echo(

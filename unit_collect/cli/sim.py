@@ -31,10 +31,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         from pydantic import ValidationError
 
         from hardware.sim.dataset import write_sim_dataset
-        from hardware.sim.objects import UnknownObject
-        from unit_collect.store import StoreError
+        from hardware.sim.objects import OBJECT_NAMES, UnknownObject
+        from unit_collect.cli.errors import fail, validation_message
+        from unit_collect.store import StoreError, StoreExistsError
 
         names = [o.strip() for o in objects.split(",") if o.strip()]
+        if not names:
+            raise fail(f"--objects: name at least one object (allowed: {', '.join(OBJECT_NAMES)})")
         try:
             summary = write_sim_dataset(
                 dataset,
@@ -50,9 +53,15 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 append=append,
                 image_codec=image_codec,
             )
-        except (ValidationError, UnknownObject, StoreError) as exc:
-            typer.echo(f"sim-dataset: {exc}", err=True)
-            raise typer.Exit(2) from exc
+        except ValidationError as exc:
+            raise fail(validation_message(exc, {"rate_hz": "--rate"})) from None
+        except StoreExistsError:
+            raise fail(
+                f"{dataset} already holds a dataset: pass --append to add episodes to it, or choose "
+                "another folder"
+            ) from None
+        except (UnknownObject, StoreError) as exc:
+            raise fail(str(exc)) from None
         typer.echo(
             f"wrote {summary.episodes} episodes, {summary.frames} frames of {', '.join(summary.objects)} "
             f"to {summary.path} in {summary.seconds:.1f} s "

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import typer
@@ -27,8 +27,18 @@ def _user_errors() -> Iterator[None]:
     try:
         yield
     except (StoreError, OSError, ValueError) as exc:
-        typer.echo(f"error: {exc}", err=True)
+        typer.echo(f"error: {_describe_error(exc)}", err=True)
         raise typer.Exit(EXIT_BAD_INPUT) from None
+
+
+def _describe_error(exc: Exception) -> str:
+    """The message of a store error, or "PATH: reason" for an OS error (never a bare "[Errno N]")."""
+    from unit_collect.store import StoreError
+
+    if isinstance(exc, OSError) and not isinstance(exc, StoreError) and exc.strerror:
+        where = f"{exc.filename}: " if exc.filename is not None else ""
+        return f"{where}{exc.strerror.lower()}"
+    return str(exc)
 
 
 def info(
@@ -84,28 +94,38 @@ def merge(
     dst: Path = typer.Argument(..., help="Dataset to merge into (created if it does not exist)."),
     sources: list[Path] = typer.Argument(..., help="Datasets whose episodes are appended."),
 ) -> None:
-    """Append the episodes of SOURCES to DST (skips soft-deleted ones and uuids DST already has)."""
+    """Append the episodes of SOURCES to DST (skips soft-deleted ones and uuids DST already has).
+
+    Every source is checked against DST and against the other sources before anything is written:
+    on any incompatibility DST is neither created nor changed.
+    """
     from unit_collect.store import EpisodeStore, NotAStoreError
 
-    with _user_errors():
-        for src in sources:  # fail before writing anything if a source is not a store
-            EpisodeStore.open(src, mode="r").close()
+    with _user_errors(), ExitStack() as stack:
+        srcs = [stack.enter_context(EpisodeStore.open(src, mode="r")) for src in sources]
+        for j, later in enumerate(srcs):  # sources must agree with each other (DST may be new or empty)
+            for earlier in srcs[:j]:
+                if earlier.zarr_path.resolve() != later.zarr_path.resolve():
+                    earlier.check_mergeable(later)
         try:
-            store = EpisodeStore.open(dst, mode="a")
+            store = stack.enter_context(EpisodeStore.open(dst, mode="a"))
         except NotAStoreError:
-            if (Path(dst) / "replay_buffer.zarr").exists() or (
-                Path(dst).exists() and any(Path(dst).iterdir())
-            ):
+            # Create DST only where nothing is in the way (a file, or a directory with other content).
+            if dst.exists() and (not dst.is_dir() or any(dst.iterdir())):
                 raise
-            store = EpisodeStore.create(dst)
-        with store:
-            for src in sources:
-                report = store.merge(src)
-                typer.echo(
-                    f"{src}: added {len(report.added)} episodes, skipped {len(report.skipped_duplicates)} "
-                    f"already present and {report.skipped_deleted} deleted"
-                )
-            typer.echo(f"{store.zarr_path}: {store.n_episodes} episodes, {store.n_frames} frames")
+            store = None
+        if store is not None:
+            for src in srcs:
+                store.check_mergeable(src)
+        else:
+            store = stack.enter_context(EpisodeStore.create(dst))
+        for path, src in zip(sources, srcs, strict=True):
+            report = store.merge(src)
+            typer.echo(
+                f"{path}: added {len(report.added)} episodes, skipped {len(report.skipped_duplicates)} "
+                f"already present and {report.skipped_deleted} deleted"
+            )
+        typer.echo(f"{store.zarr_path}: {store.n_episodes} episodes, {store.n_frames} frames")
 
 
 def bench_store(
@@ -119,6 +139,8 @@ def bench_store(
     from unit_collect.store.bench import run_codec_bench, run_store_bench
 
     with _user_errors():
+        if workdir is not None:
+            workdir.mkdir(parents=True, exist_ok=True)  # like mkdir -p; a file in the way is an error
         result = run_store_bench(frames, reads, workdir=workdir)
         table = run_codec_bench(min(frames, 40)) if codecs else []
     if as_json:

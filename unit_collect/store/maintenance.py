@@ -34,6 +34,7 @@ from unit_collect.store.errors import (
     StoreError,
 )
 from unit_collect.store.meta import EpisodeMeta
+from unit_collect.store.schema import KeySpec
 
 if TYPE_CHECKING:
     from unit_collect.store.store import EpisodeStore
@@ -59,7 +60,10 @@ class VerifyReport(BaseModel):
     ok: bool
     n_episodes: int
     n_frames: int
-    chunks_checked: int
+    chunks_checked: int = Field(
+        description="Chunks decoded, or with decode=False (``--quick``) chunk files found on disk."
+    )
+    decoded: bool = Field(True, description="False for a quick check (chunk files listed, not decoded).")
     problems: list[Problem] = Field(default_factory=list)
 
     @property
@@ -71,14 +75,15 @@ class VerifyReport(BaseModel):
         head = "OK" if self.ok else f"{len(self.errors)} ERROR(S)"
         lines = [
             f"{head}: {self.path}: {self.n_episodes} episodes, {self.n_frames} frames, "
-            f"{self.chunks_checked} chunks decoded"
+            f"{self.chunks_checked} chunks {'decoded' if self.decoded else 'present (quick: not decoded)'}"
         ]
         lines += [f"  {p.severity}: {p.where}: {p.message}" for p in self.problems]
         return "\n".join(lines)
 
 
 def _check_array(arr: ArrayHandle, n: int, decode: bool, native: bool, problems: list[Problem]) -> int:
-    """Length and (optionally) every committed chunk of one array; returns chunks decoded."""
+    """Length, presence of every committed chunk file and (with ``decode``) its contents, of one array;
+    returns the chunks checked."""
     name = arr.name
     if arr.shape[0] < n:
         problems.append(
@@ -94,11 +99,13 @@ def _check_array(arr: ArrayHandle, n: int, decode: bool, native: bool, problems:
                 "the next open with mode='a' repairs it)",
             )
         )
-    if not decode or n == 0:
+    if n == 0:
         return 0
     step = arr.chunks[0]
     n_chunks = math.ceil(n / step)
     if not isinstance(arr, ChunkArray):  # not plain zarr 2 time chunks: let zarr decode block by block
+        if not decode:
+            return 0
         for c in range(n_chunks):
             try:
                 arr.read_range(c * step, min(n, (c + 1) * step))
@@ -107,8 +114,10 @@ def _check_array(arr: ArrayHandle, n: int, decode: bool, native: bool, problems:
                     Problem(severity="error", where=f"{name} rows {c * step}..", message=str(exc))
                 )
         return n_chunks
+    present = set(os.listdir(arr.array_dir))  # one listing instead of a stat per chunk
+    checked = 0
     for c in range(n_chunks):
-        if not arr.chunk_path(c).exists():
+        if arr.chunk_key(c) not in present:
             # We write every chunk; other writers may skip chunks equal to the fill value.
             severity: Literal["error", "warning"] = "error" if native else "warning"
             problems.append(
@@ -119,11 +128,14 @@ def _check_array(arr: ArrayHandle, n: int, decode: bool, native: bool, problems:
                 )
             )
             continue
+        checked += 1
+        if not decode:
+            continue
         try:
             arr.decode_chunk(c)
         except CorruptStoreError as exc:
             problems.append(Problem(severity="error", where=f"{name}/{arr.chunk_key(c)}", message=str(exc)))
-    return n_chunks
+    return checked
 
 
 def verify_store(store: EpisodeStore, *, decode: bool = True) -> VerifyReport:
@@ -209,6 +221,7 @@ def verify_store(store: EpisodeStore, *, decode: bool = True) -> VerifyReport:
         n_episodes=store.n_episodes,
         n_frames=n,
         chunks_checked=chunks,
+        decoded=decode,
         problems=problems,
     )
 
@@ -494,24 +507,48 @@ class MergeReport(BaseModel):
     skipped_empty: int = Field(0, description="Episodes with no frames (possible in other tools' stores).")
 
 
+def check_mergeable(store: EpisodeStore, other: EpisodeStore) -> None:
+    """Raise unless ``other``'s episodes can be appended to ``store``; reads only, writes nothing.
+
+    Per-frame keys must match in name, shape and dtype (once both hold frames), and every raw stream
+    both stores have must have the same fields. Either store may be open read-only, so a caller can
+    check several sources against a destination, and against each other, before writing anything.
+    """
+    if other.zarr_path.resolve() == store.zarr_path.resolve():
+        raise StoreError(f"cannot merge {store.zarr_path} into itself")
+    where = f"cannot merge {other.zarr_path} into {store.zarr_path}"
+    if store.n_frames > 0 and other.n_frames > 0:
+        mine = {k: store.spec(k) for k in store.keys}
+        theirs = {k: other.spec(k) for k in other.keys}
+        if mine != theirs:
+            raise IncompatibleStoreError(
+                f"{where}: keys/shapes/dtypes differ at {_differing(mine, theirs)} "
+                f"(here: {_describe(mine)}; there: {_describe(theirs)})"
+            )
+    for stream in sorted(set(store.raw_streams) & set(other.raw_streams)):
+        mine, theirs = _raw_stream_specs(store, stream), _raw_stream_specs(other, stream)
+        if mine != theirs:
+            raise IncompatibleStoreError(
+                f"{where}: raw stream {stream!r} fields differ at {_differing(mine, theirs)} "
+                f"(here: {_describe(mine)}; there: {_describe(theirs)})"
+            )
+
+
+def _raw_stream_specs(store: EpisodeStore, stream: str) -> dict[str, KeySpec]:
+    return {k: KeySpec(tuple(a.shape[1:]), np.dtype(a.dtype)) for k, a in store._raw_arrays[stream].items()}
+
+
+def _differing(mine: dict[str, KeySpec], theirs: dict[str, KeySpec]) -> list[str]:
+    return sorted(set(mine) ^ set(theirs)) or [k for k in sorted(mine) if mine[k] != theirs.get(k)]
+
+
 def merge_store(store: EpisodeStore, other: EpisodeStore | str | os.PathLike) -> MergeReport:
     """Append ``other``'s episodes to ``store`` (see :meth:`EpisodeStore.merge`)."""
     from unit_collect.store.store import EpisodeStore
 
     src = other if isinstance(other, EpisodeStore) else EpisodeStore.open(other, mode="r")
     try:
-        if src.zarr_path.resolve() == store.zarr_path.resolve():
-            raise StoreError(f"cannot merge {store.zarr_path} into itself")
-        if store.n_frames > 0 and src.n_frames > 0:
-            mine = {k: store.spec(k) for k in store.keys}
-            theirs = {k: src.spec(k) for k in src.keys}
-            if mine != theirs:
-                diff = sorted(set(mine) ^ set(theirs)) or [k for k in mine if mine[k] != theirs.get(k)]
-                raise IncompatibleStoreError(
-                    f"cannot merge {src.zarr_path} into {store.zarr_path}: "
-                    f"keys/shapes/dtypes differ at {diff} "
-                    f"(here: {_describe(mine)}; there: {_describe(theirs)})"
-                )
+        check_mergeable(store, src)
         report = MergeReport(source=str(src.zarr_path))
         have = {m.uuid for m in store._metas}
         for i, meta in enumerate(src._metas):

@@ -236,6 +236,9 @@ class EpisodeStore:
     def _check_is_store(dataset: Path, zdir: Path, mode: Mode) -> None:
         if not dataset.exists():
             raise NotAStoreError(f"{dataset} does not exist")
+        for path in (dataset, zdir):
+            if path.exists() and not path.is_dir():
+                raise NotAStoreError(f"{path} is a file, not a dataset directory")
         if not zdir.is_dir():
             # A crash between the two renames of compact() leaves only the backup: open repairs that.
             if (dataset / (ZARR_NAME + ".old")).is_dir():
@@ -245,8 +248,8 @@ class EpisodeStore:
                     f"{zdir} is missing after an interrupted compact; open it once with mode='a' to restore"
                 )
             raise NotAStoreError(
-                f"{dataset} is not an episode store: no {ZARR_NAME} directory inside "
-                f"(make one with `EpisodeStore.create({str(dataset)!r})`)"
+                f"{dataset} is not an episode store: it has no {ZARR_NAME} inside (record one with "
+                f"`unit-collect record` or `unit-collect sim-dataset`, or EpisodeStore.create in Python)"
             )
         if not (zdir / ".zgroup").exists():
             hint = (
@@ -548,7 +551,7 @@ class EpisodeStore:
             raise ValueError(f"attribute {key!r} is not JSON-serialisable: {exc}") from exc
         with self._editing():
             self._attrs[key] = value
-            self._write_attrs()
+            self._write_attrs(records=False)
 
     def del_attr(self, key: str) -> None:
         """Remove a user attribute (no error if absent)."""
@@ -558,7 +561,7 @@ class EpisodeStore:
         if key in self._attrs:
             with self._editing():
                 self._attrs.pop(key)
-                self._write_attrs()
+                self._write_attrs(records=False)
 
     def _require_writable(self) -> None:
         if self._closed:
@@ -569,12 +572,17 @@ class EpisodeStore:
                 f"use EpisodeStore.open({str(self._dataset_dir)!r}, mode='a') to change it"
             )
 
-    def _write_attrs(self) -> None:
-        """The commit point: replace the root ``.zattrs`` (attributes + episode list) atomically."""
-        if not self._native:
+    def _write_attrs(self, *, records: bool = True) -> None:
+        """The commit point: replace the root ``.zattrs`` (attributes + episode list) atomically.
+
+        ``records=False`` writes the user attributes only: a foreign store stays foreign (no episode
+        list, no ``unit_collect`` key), so e.g. saving a split into a UniT store adds just ``split``.
+        """
+        if records and not self._native:
             self._attrs["unit_collect"] = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "adopted": True}
             self._native = True
-        self._attrs["episodes"] = [m.to_json() for m in self._metas]
+        if self._native:
+            self._attrs["episodes"] = [m.to_json() for m in self._metas]
         try:
             write_file_atomic(
                 self._zarr_dir / ".zattrs", json.dumps(self._attrs, indent=1).encode(), fsync=self._durable
@@ -1050,6 +1058,17 @@ class EpisodeStore:
         removed = compact_store(self, drop_rejected=drop_rejected)
         self._load()
         return removed
+
+    def check_mergeable(self, other: EpisodeStore) -> None:
+        """Raise :class:`IncompatibleStoreError` (or :class:`StoreError` for the store itself) unless
+        ``merge(other)`` can append ``other``'s episodes; writes nothing, works on read-only stores.
+
+        Run it over every source first (and over the sources against each other when this store is
+        still empty) so a merge of several stores either starts or changes nothing.
+        """
+        from unit_collect.store.maintenance import check_mergeable
+
+        check_mergeable(self, other)
 
     def merge(self, other: EpisodeStore | str | os.PathLike) -> Any:
         """Append ``other``'s episodes (not soft-deleted, uuid not already here, trims applied) with

@@ -14,7 +14,7 @@ from fastapi.responses import FileResponse
 from training.rundir import RunDir
 from unit_collect.jobs import JOB_KINDS, TERMINAL, JobKind, JobQueue, JobState, build_job_config
 from unit_collect.service.deps import DatasetsDep, JobsDep
-from unit_collect.service.errors import NotFound
+from unit_collect.service.errors import Conflict, NotFound
 from unit_collect.service.models import JobCreate, JobKindInfo, JobOut, LogChunk, MetricsChunk
 from unit_collect.service.paths import NAME_PATTERN, JobId, safe_child
 
@@ -25,6 +25,7 @@ router = APIRouter(tags=["jobs"])
 Offset = Annotated[int, Query(ge=0, le=2**53, description="Byte offset returned by the previous call.")]
 ImageName = Annotated[str, Query(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}\.png$")]
 STREAM_PERIOD_S = 0.5
+_PENDING = frozenset({JobState.QUEUED, JobState.RUNNING})
 
 
 def job_out(jobs: JobQueue, job_id: str) -> JobOut:
@@ -70,9 +71,9 @@ def list_jobs(jobs: JobsDep) -> list[JobOut]:
 def create_job(body: JobCreate, jobs: JobsDep, datasets: DatasetsDep) -> JobOut:
     """Validate the config against the training config model, write it to the run dir and queue the job."""
     dataset = datasets.existing_path(body.dataset)
-    representation = None
+    representation = after = None
     if body.representation is not None:
-        representation = _run_dir_of(jobs, body.representation)
+        representation, after = _representation(jobs, body.representation)
     config = build_job_config(
         body.kind,
         dataset=dataset.resolve(),
@@ -80,7 +81,7 @@ def create_job(body: JobCreate, jobs: JobsDep, datasets: DatasetsDep) -> JobOut:
         overrides=body.config,
         representation=representation,
     )
-    record = jobs.submit(body.kind, config, dataset=dataset.resolve(), name=body.name)
+    record = jobs.submit(body.kind, config, dataset=dataset.resolve(), name=body.name, depends_on=after)
     return job_out(jobs, record.id)
 
 
@@ -170,11 +171,16 @@ def _exists(jobs: JobQueue, job_id: str) -> bool:
     return True
 
 
-def _run_dir_of(jobs: JobQueue, job_id: str) -> Path:
-    """The run directory of a finished pretraining job (what pose/classify/policy jobs load)."""
+def _representation(jobs: JobQueue, job_id: str) -> tuple[Path, str | None]:
+    """The run directory of a pretraining job (what heads and policies load) and the job to wait for.
+
+    A pretraining job still queued or running is accepted: the new job is queued behind it.
+    """
     job = jobs.get(job_id)
     if job.kind != "pretrain":
         raise NotFound(f"job {job_id} is a {job.kind} job; the representation must come from a pretrain job")
-    if job.state != JobState.SUCCEEDED:
-        raise NotFound(f"pretraining job {job_id} is {job.state.value}; wait until it succeeded")
-    return Path(job.run_dir).resolve()
+    if job.state != JobState.SUCCEEDED and job.state not in _PENDING:
+        raise Conflict(
+            f"pretraining job {job_id} is {job.state.value}; resume it first or pick another representation"
+        )
+    return Path(job.run_dir).resolve(), (job.id if job.state in _PENDING else None)
