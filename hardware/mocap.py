@@ -20,8 +20,6 @@ from urllib.parse import parse_qs, urlsplit
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from hardware.errors import DeviceNotFound
-
 if TYPE_CHECKING:
     from hardware.natnet.sim_motive import SimMotiveConfig
     from hardware.sim.scenario import Scenario

@@ -48,8 +48,8 @@ def _episode_labels(cfg: ClassifyConfig) -> tuple[dict[int, int], list[str]]:
         if value is None:
             raise DataError(
                 f"{cfg.data.dataset}: no '{cfg.label_key}' key and episode {ep} has neither class_label nor "
-                f"'{cfg.label_meta}' metadata; label the episodes (store relabel) or add a "
-                f"'{cfg.label_key}' key"
+                f"'{cfg.label_meta}' metadata; label the episodes (store relabel), add a "
+                f"'{cfg.label_key}' key, or choose another with --set label_key=KEY / label_meta=FIELD"
             )
         raw[ep] = str(value)
     names = sorted(set(raw.values()))

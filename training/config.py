@@ -17,7 +17,7 @@ from __future__ import annotations
 import copy
 import json
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any, ClassVar, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -195,6 +195,9 @@ class DataConfig(_Section):
 class PretrainConfig(_Section):
     """`unit-collect train pretrain`: VQGAN representation learning on every frame of a dataset."""
 
+    #: Top-level fields a resumed run must keep (its checkpoint holds weights of this architecture).
+    architecture: ClassVar[tuple[str, ...]] = ("preset", "model", "disc")
+
     job: Literal["pretrain"] = "pretrain"
     preset: Preset = Field("paper", description="Architecture preset the config started from.")
     data: DataConfig
@@ -220,6 +223,9 @@ class SplitConfig(_Section):
 
 
 class _HeadJobConfig(_Section):
+    architecture: ClassVar[tuple[str, ...]] = ("preset", "backbone", "finetune", "head")
+
+    preset: Preset = Field("paper", description="Head/schedule preset the config started from.")
     data: DataConfig
     representation: Path | None = Field(
         None, description="Pretraining run directory or checkpoint (needed for backbone 'unit')."
@@ -242,6 +248,8 @@ class _HeadJobConfig(_Section):
 
 class PoseConfig(_HeadJobConfig):
     """`unit-collect train pose`: 3D (quaternion) or 6D (xyz + quaternion) pose from tactile images."""
+
+    architecture: ClassVar[tuple[str, ...]] = (*_HeadJobConfig.architecture, "task")
 
     job: Literal["pose"] = "pose"
     task: PoseTask = Field("3d", description="3d = rotation only; 6d = position and rotation.")
@@ -399,6 +407,25 @@ def validate_config(model: type[M], data: dict[str, Any]) -> M:
             f"  {'.'.join(str(p) for p in err['loc']) or '<root>'}: {err['msg']}" for err in exc.errors()
         ]
         raise ConfigError(f"invalid {model.__name__}:\n" + "\n".join(lines)) from None
+
+
+def architecture_changes(model: type[BaseModel], saved: dict[str, Any], new: BaseModel) -> list[str]:
+    """``"field: saved -> new"`` for each leaf of ``model.architecture`` where ``new`` differs from the
+    ``saved`` config.json (fields the saved file lacks, from older versions, are not compared)."""
+    fresh = new.model_dump(mode="json")
+    changes: list[str] = []
+
+    def walk(old: Any, cur: Any, where: str) -> None:
+        if isinstance(old, dict) and isinstance(cur, dict):
+            for key in old.keys() & cur.keys():
+                walk(old[key], cur[key], f"{where}.{key}")
+        elif old != cur:
+            changes.append(f"{where}: {old} -> {cur}")
+
+    for name in getattr(model, "architecture", ()):
+        if name in saved:
+            walk(saved[name], fresh.get(name), name)
+    return changes
 
 
 def config_schemas() -> dict[str, dict[str, Any]]:

@@ -20,7 +20,7 @@ from unit_collect import conventions as cv
 from unit_collect.loader import LoaderError, LoaderSide, TactileDataset
 from unit_collect.splits import NoSavedSplit, SavedSplit, load_split, make_split
 from unit_collect.splits import SplitConfig as StoreSplitConfig
-from unit_collect.store import EpisodeMeta, EpisodeStore
+from unit_collect.store import EpisodeMeta, EpisodeStore, StoreError
 
 log = logging.getLogger(__name__)
 
@@ -30,23 +30,26 @@ class DataError(ValueError):
 
 
 def store_keys(dataset: Path) -> list[str]:
-    """The data keys of the store at ``dataset``."""
-    store = EpisodeStore.open(dataset, mode="r")
+    """The data keys of the store at ``dataset`` (:class:`DataError` when it is not a readable store)."""
+    try:
+        store = EpisodeStore.open(dataset, mode="r")
+    except StoreError as exc:
+        raise DataError(f"cannot open the dataset: {exc}") from None
     try:
         return list(store.keys)
     finally:
         store.close()
 
 
-def require_keys(dataset: Path, keys: Sequence[str], *, job: str) -> list[str]:
-    """Raise :class:`DataError` naming the missing keys and the keys present; returns the keys present."""
+def require_keys(dataset: Path, keys: Sequence[str], *, job: str, field: str = "data.image_key") -> list[str]:
+    """Raise :class:`DataError` naming the missing keys, the keys present and the config ``field`` that
+    picks another key (as a ``--set`` override); returns the keys present."""
     present = store_keys(dataset)
     missing = [k for k in keys if k not in present]
     if missing:
         raise DataError(
             f"{dataset}: the {job} job needs key(s) {', '.join(missing)}, but the store has only "
-            f"{', '.join(present) or 'no keys'}; choose the key with --set data.image_key=... (or pose_key / "
-            "label_key)"
+            f"{', '.join(present) or 'no keys'}; choose another key with --set {field}=KEY"
         )
     return present
 

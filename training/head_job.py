@@ -24,12 +24,12 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
-from training.config import VQGANModelConfig, _HeadJobConfig
+from training.config import ConfigError, VQGANModelConfig, _HeadJobConfig
 from training.data import ResolvedSplit, open_side, resolve_split
 from training.pose_head import HeadModel, PoseHead, count_trainable
 from training.rundir import RunDir
 from training.trainer import Loop, Runtime, cosine_with_warmup, run_job, setup_runtime
-from training.vqgan import FrozenEncoder, load_encoder, load_state_strict, read_checkpoint, resolve_checkpoint
+from training.vqgan import FrozenEncoder, load_encoder, load_state_strict
 
 log = logging.getLogger(__name__)
 
@@ -84,13 +84,17 @@ def _identity_collate(batch: Any) -> Any:
     return batch
 
 
-def build_backbone(cfg: _HeadJobConfig) -> tuple[nn.Module, dict[str, Any]]:
+def build_backbone(cfg: _HeadJobConfig, pretrained: FrozenEncoder | None) -> tuple[nn.Module, dict[str, Any]]:
     """The backbone of ``cfg`` and its description: (module mapping images to latents or features, info).
 
-    info holds ``latent_shape`` (conv head) or ``feature_dim`` (MLP head), ``image_size`` and ``frozen``.
+    ``pretrained`` is the encoder of ``cfg.representation`` (loaded by :func:`run_head_job` before the
+    run directory is made); ``cnn-scratch`` takes only its architecture. info holds ``latent_shape``
+    (conv head) or ``feature_dim`` (MLP head), ``image_size`` and ``frozen``.
     """
     if cfg.backbone == "unit":
-        enc = load_encoder(cfg.representation)
+        enc = pretrained
+        if enc is None:
+            raise ConfigError("backbone 'unit' needs representation (a pretraining run dir or checkpoint)")
         if cfg.finetune:
             enc.unfreeze()
         return enc, {
@@ -99,11 +103,7 @@ def build_backbone(cfg: _HeadJobConfig) -> tuple[nn.Module, dict[str, Any]]:
             "frozen": not cfg.finetune,
         }
     if cfg.backbone == "cnn-scratch":
-        arch = VQGANModelConfig()
-        if cfg.representation is not None:
-            arch = VQGANModelConfig.model_validate(
-                read_checkpoint(resolve_checkpoint(cfg.representation))["config"]["model"]
-            )
+        arch = pretrained.cfg if pretrained is not None else VQGANModelConfig()
         enc = FrozenEncoder(arch).unfreeze()
         return enc, {"latent_shape": enc.latent_shape, "image_size": enc.image_size, "frozen": False}
     from training.policy.obs_encoder import ResNetGN  # the one ResNet of the code base (GroupNorm)
@@ -143,17 +143,22 @@ def _targets(cfg: _HeadJobConfig, task: HeadTask, split: ResolvedSplit, side: st
 
 def run_head_job(cfg: _HeadJobConfig, out: Path, task: HeadTask, *, resume: bool = False) -> dict[str, Any]:
     """Train and evaluate ``task`` per ``cfg`` into run directory ``out``; returns the summary."""
+    # The representation is loaded before the run directory is made, so a bad one leaves nothing behind
+    # (its random init before setup_runtime's seeding is then overwritten: runs stay deterministic).
+    pretrained = load_encoder(cfg.representation) if cfg.representation is not None else None
     run = RunDir(out)
     run.prepare(resume=resume)
     run.write_config(cfg)
-    return run_job(run, lambda: _train(cfg, run, task, resume))
+    return run_job(run, lambda: _train(cfg, run, task, resume, pretrained))
 
 
-def _train(cfg: _HeadJobConfig, run: RunDir, task: HeadTask, resume: bool) -> dict[str, Any]:
+def _train(
+    cfg: _HeadJobConfig, run: RunDir, task: HeadTask, resume: bool, pretrained: FrozenEncoder | None
+) -> dict[str, Any]:
     rt = setup_runtime(cfg.trainer)
     image_key = cfg.data.image_key
     split: ResolvedSplit = resolve_split(cfg.data.dataset, val_ratio=cfg.split.val_ratio, seed=cfg.split.seed)
-    backbone, info = build_backbone(cfg)
+    backbone, info = build_backbone(cfg, pretrained)
     keys = [image_key, *[k for k in task.keys if k != image_key]]
     sides = {
         side: open_side(

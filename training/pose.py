@@ -67,7 +67,7 @@ def pose_task(cfg: PoseConfig) -> HeadTask:
     if key not in present and cfg.pose_key is None and cfg.task == "3d" and cv.POSE6D_KEY in present:
         log.info("%s has no %s: using the rotation part of %s", cfg.data.dataset, key, cv.POSE6D_KEY)
         key = cv.POSE6D_KEY
-    require_keys(cfg.data.dataset, [key], job=f"pose ({cfg.task})")
+    require_keys(cfg.data.dataset, [key], job=f"pose ({cfg.task})", field="pose_key")
     dim = cv.POSE3D_DIM if cfg.task == "3d" else cv.POSE6D_DIM
 
     def target_fn(batch: dict[str, torch.Tensor]) -> torch.Tensor:

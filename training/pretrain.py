@@ -51,9 +51,13 @@ def run_pretrain(cfg: PretrainConfig, out: Path, *, resume: bool = False) -> dic
     With ``resume`` the run continues from ``out/checkpoints/latest.pt`` (``cfg`` should be the saved
     config, possibly with a longer schedule). Raises :class:`training.trainer.JobCancelled` on SIGTERM.
     """
+    # Inputs first: a bad store must not leave a run directory behind.
+    cfg.data.image_key = resolve_image_key(cfg.data)
+    require_keys(cfg.data.dataset, [cfg.data.image_key], job="pretrain")
+    if cfg.other_dataset is not None:
+        require_keys(cfg.other_dataset, [cfg.data.image_key], job="pretrain (--other)")
     run = RunDir(out)
     run.prepare(resume=resume)
-    cfg.data.image_key = resolve_image_key(cfg.data)
     if setup_is_main():
         run.write_config(cfg)
     return run_job(run, lambda: _train(cfg, run, resume))
@@ -85,7 +89,6 @@ class _Probes:
         is_main = np.asarray(objects) == main
         self.train = read_images(ds, key, evenly_spaced(indices[is_main], n))
         if cfg.other_dataset is not None:
-            require_keys(cfg.other_dataset, [key], job="pretrain (--other)")
             other = open_side(cfg.other_dataset, [key], side="all", split=None, image_hw=cfg.model.image_size)
             self.other = read_images(other, key, evenly_spaced(np.arange(len(other)), n))
             self.other_label = f"frames of {cfg.other_dataset}"
@@ -100,7 +103,6 @@ class _Probes:
 def _train(cfg: PretrainConfig, run: RunDir, resume: bool) -> dict[str, Any]:
     rt = setup_runtime(cfg.trainer)
     key = cfg.data.image_key
-    require_keys(cfg.data.dataset, [key], job="pretrain")
     dataset = open_side(cfg.data.dataset, [key], side="all", split=None, image_hw=cfg.model.image_size)
     indices = np.arange(
         len(dataset) if cfg.data.max_frames is None else min(len(dataset), cfg.data.max_frames)

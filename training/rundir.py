@@ -50,6 +50,9 @@ class Progress(BaseModel):
     pid: int | None = Field(None, description="Process id of the job (to cancel it with SIGTERM).")
 
 
+REPLACED_MESSAGE = "%s held a run that never saved a checkpoint: its files were replaced by this new run"
+
+
 class RunDirError(RuntimeError):
     """A run directory that cannot be used as asked (e.g. exists without --resume)."""
 
@@ -73,8 +76,9 @@ class RunDir:
 
     def __init__(self, path: Path | str) -> None:
         self.path = Path(path)
-        #: State of the earlier run whose files :meth:`prepare` replaced (None: nothing was replaced).
-        self.reused_from: str | None = None
+        #: True when :meth:`prepare` replaced the files of an earlier run that never saved a checkpoint
+        #: (the job's train.log, opened later, repeats :data:`REPLACED_MESSAGE`).
+        self.replaced_earlier = False
 
     # --- paths ---
     @property
@@ -148,14 +152,12 @@ class RunDir:
 
     def _clear(self) -> None:
         """Remove the files of a run that never saved a checkpoint (anything else in the folder stays)."""
-        state = self.read_progress() if self.progress_path.is_file() else None
         for f in (self.config_path, self.metrics_path, self.progress_path, self.summary_path, self.log_path):
             f.unlink(missing_ok=True)
         for d in (self.checkpoints_dir, self.images_dir):
             shutil.rmtree(d, ignore_errors=True)
-        # Logged before the job's train.log handler exists: the job repeats it there (see note_reuse).
-        self.reused_from = state.state if state is not None else "unknown"
-        log.warning("%s held a run that never saved a checkpoint (%s): starting afresh", self.path, self.reused_from)
+        self.replaced_earlier = True
+        log.warning(REPLACED_MESSAGE, self.path)
 
     # --- config ---
     def write_config(self, config: BaseModel) -> None:

@@ -35,13 +35,25 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from training.config import TrainerConfig
-from training.rundir import Progress, RunDir
+from training.config import ConfigError, TrainerConfig
+from training.data import DataError
+from training.losses import LPIPSWeightsError
+from training.rundir import REPLACED_MESSAGE, Progress, RunDir, RunDirError
 from training.vqgan import CheckpointError
 
 log = logging.getLogger(__name__)
 
 StepFn = Callable[[Any, int], dict[str, float]]
+
+#: Errors caused by what the user asked for (bad store, config, checkpoint, weights path, run dir): they are
+#: reported in one line, without a traceback, which is kept for real internal failures.
+USER_ERRORS: tuple[type[Exception], ...] = (
+    DataError,
+    ConfigError,
+    CheckpointError,
+    LPIPSWeightsError,
+    RunDirError,
+)
 
 
 class JobCancelled(RuntimeError):
@@ -396,7 +408,12 @@ class Loop:
         path = self.run_dir.latest_checkpoint
         if not path.is_file():
             raise CheckpointError(f"cannot resume: {path} does not exist (the run never saved a checkpoint)")
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as exc:  # truncated or overwritten file: the user's to fix, not a crash
+            raise CheckpointError(f"cannot read checkpoint {path}: {exc}") from None
+        if not isinstance(state, dict) or "step" not in state or "rng" not in state:
+            raise CheckpointError(f"{path} is not a checkpoint of this trainer (no step / rng state)")
         saved_job = state.get("config", {}).get("job")
         if saved_job != self.job_config.get("job"):
             raise CheckpointError(f"{path} is a {saved_job!r} checkpoint, not {self.job_config.get('job')!r}")
@@ -575,6 +592,8 @@ def run_job(run: RunDir, body: Callable[[], dict[str, Any]]) -> dict[str, Any]:
     root.addHandler(handler)
     if root.level > logging.INFO or root.level == logging.NOTSET:
         root.setLevel(logging.INFO)
+    if run.replaced_earlier:
+        log.warning(REPLACED_MESSAGE, run.path)
     try:
         # Handlers from the start: a SIGTERM during setup (e.g. caching latents) stops after the first step.
         with StopSignal() as stop:
@@ -594,7 +613,10 @@ def run_job(run: RunDir, body: Callable[[], dict[str, Any]]) -> dict[str, Any]:
         progress.updated_at = time.time()
         if int(os.environ.get("RANK", "0")) == 0:
             run.write_progress(progress)
-        log.error("job failed: %s\n%s", exc, traceback.format_exc())
+        if isinstance(exc, USER_ERRORS):
+            log.error("job failed: %s", exc)
+        else:
+            log.error("job failed: %s\n%s", exc, traceback.format_exc())
         raise
     finally:
         root.removeHandler(handler)

@@ -470,9 +470,8 @@ class JobQueue:
             return False
         if dep.state in (JobState.FAILED, JobState.CANCELLED):
             state = JobState.CANCELLED if dep.state == JobState.CANCELLED else JobState.FAILED
-            error = f"waited for job {dep.id}, which {dep.state.value}" + (
-                f": {dep.error}" if dep.error else ""
-            )
+            what = "was cancelled" if state == JobState.CANCELLED else "failed"
+            error = f"waited for job {dep.id}, which {what}" + (f": {dep.error}" if dep.error else "")
             self._update(job.id, state=state.value, finished_at=time.time(), error=error)
             logger.info("job %s %s: %s", job.id, state.value, error)
         return False

@@ -436,7 +436,7 @@ class Recorder:
             raise ValueError(
                 f"duration_s must last at least one tick (1/{self.config.rate_hz:g} s), got {duration_s}"
             )
-        self.check_store_keys()
+        check_store_keys(self.store, self.frame_keys())
         self.connect()
         with self._lock:
             if self._start_req is not None or self._episode is not None:
@@ -917,38 +917,8 @@ class Recorder:
         check_rate(self.config, self.sensor.info)
 
     def frame_keys(self) -> frozenset[str]:
-        """The per-frame keys this rig writes: the image and its time, the poses with a mocap source,
-        ``shear`` from a sensor with markers, ``true_6Dpose`` from the simulator."""
-        info = self.sensor.info
-        keys = {TACTILE_KEY, TIMESTAMP_KEY}
-        if self.mocap is not None:
-            keys |= {POSE6D_KEY, POSE3D_KEY, POSE_VALID_KEY}
-        if info.markers:
-            keys.add(SHEAR_KEY)
-        if info.kind == "sim":
-            keys.add(TRUE_POSE6D_KEY)
-        return frozenset(keys)
-
-    def check_store_keys(self) -> None:
-        """Raise ``FrameError`` when the store already has frames with other keys than this rig writes.
-
-        The store takes one key set, so such an episode could never be committed; saying so before the
-        countdown beats recording for minutes and failing on every frame.
-        """
-        if self.store.n_frames == 0:
-            return
-        have, mine = set(self.store.keys), self.frame_keys()
-        missing, extra = sorted(have - mine), sorted(mine - have)
-        if not (missing or extra):
-            return
-        parts = [f"this rig would not write {missing}"] if missing else []
-        parts += [f"would write {extra}, which the dataset does not have"] if extra else []
-        hint = "record into another dataset"
-        if set(missing) & {POSE6D_KEY, POSE3D_KEY, POSE_VALID_KEY}:
-            hint = "record with mocap (--mocap sim or --mocap natnet://HOST[:PORT]) or into another dataset"
-        elif set(extra) & {POSE6D_KEY, POSE3D_KEY, POSE_VALID_KEY}:
-            hint = "record with --mocap none or into another dataset"
-        raise FrameError(f"{self.store.path} was recorded with other keys: {'; '.join(parts)}; {hint}")
+        """The per-frame keys this recorder writes (see :func:`frame_keys`)."""
+        return frame_keys(self.sensor.info, with_mocap=self.mocap is not None)
 
     def _check_bodies(self) -> None:
         names = list(self.mocap.rigid_bodies)
@@ -990,6 +960,45 @@ class Recorder:
             return shutil.disk_usage(self.store.path).free / 1e9
         except OSError:
             return None
+
+
+_POSE_KEYS = frozenset({POSE6D_KEY, POSE3D_KEY, POSE_VALID_KEY})
+
+
+def frame_keys(info: SensorInfo, *, with_mocap: bool) -> frozenset[str]:
+    """The per-frame keys a rig writes: the image and its time, the poses with a mocap source,
+    ``shear`` from a sensor with markers, ``true_6Dpose`` from the simulator."""
+    keys = {TACTILE_KEY, TIMESTAMP_KEY}
+    if with_mocap:
+        keys |= _POSE_KEYS
+    if info.markers:
+        keys.add(SHEAR_KEY)
+    if info.kind == "sim":
+        keys.add(TRUE_POSE6D_KEY)
+    return frozenset(keys)
+
+
+def check_store_keys(store: EpisodeStore, keys: frozenset[str]) -> None:
+    """Raise ``FrameError`` when ``store`` already holds frames with other keys than ``keys``.
+
+    A store takes one key set, so such an episode could never be committed: saying so before the
+    countdown beats recording for minutes and failing on every frame.
+    """
+    if store.n_frames == 0:
+        return
+    have = set(store.keys)
+    missing, extra = sorted(have - keys), sorted(keys - have)
+    if not (missing or extra):
+        return
+    parts = [f"this rig would not write {missing}"] if missing else []
+    parts += [f"it would write {extra}, which the dataset does not have"] if extra else []
+    if _POSE_KEYS & set(missing):
+        hint = "record with mocap (--mocap sim or --mocap natnet://HOST[:PORT]) or into another dataset"
+    elif _POSE_KEYS & set(extra):
+        hint = "record with --mocap none or into another dataset"
+    else:
+        hint = "record with the sensor set-up this dataset was made with, or into another dataset"
+    raise FrameError(f"{store.path} was recorded with other keys: {'; '.join(parts)}; {hint}")
 
 
 def check_rate(config: RecorderConfig, info: SensorInfo) -> None:

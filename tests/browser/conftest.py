@@ -9,6 +9,7 @@ import pytest
 
 from unit_collect.service.bench import launch_chromium
 from unit_collect.service.launch import ServerProcess, start_server
+from unit_collect.store import EpisodeStore
 
 # Small renders keep the simulated Mini at 10 Hz on a busy machine (frames are still 240x320).
 SERVER_ARGS = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80"]
@@ -17,6 +18,8 @@ SERVER_ARGS = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80"
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
     data = tmp_path_factory.mktemp("dashboard-data")
+    # A store outside data/datasets/: the browser test checks the page says where it must go.
+    EpisodeStore.create(data / "misplaced").close()
     with start_server(data, args=SERVER_ARGS) as proc:
         yield proc
 

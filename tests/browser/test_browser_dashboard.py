@@ -6,6 +6,7 @@ screenshots used in docs/dashboard.md."""
 from __future__ import annotations
 
 import json
+import re
 import time
 import urllib.request
 from pathlib import Path
@@ -48,9 +49,14 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
         dialog.accept("e2e" if dialog.type == "prompt" else None)
 
     page.on("dialog", on_dialog)
+    started = time.time()
 
     # --- Collect: a new dataset, the live view, one episode with Record/Stop, one with a duration ---
     open_page(page, server, "collect")
+    # A store left directly in the data directory is not listed, and the page says where it must go.
+    hint = page.wait_for_selector("#hints:not([hidden]) li", timeout=10_000).inner_text()
+    assert "/misplaced looks like a dataset but is not listed" in hint and "/datasets/NAME/" in hint
+    page.click("#hints-close")
     page.wait_for_function("window.unitLive.frames >= 2", timeout=30_000)
     page.click("text=New…")
     page.wait_for_function("document.querySelector('select[name=dataset]').value === 'e2e'")
@@ -97,6 +103,16 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     page.fill("input[name=name]", "tiny e2e run")
     page.click("#launch")
     page.wait_for_selector("#job-detail:not([hidden])")
+    # A pose head chained behind the pretraining still running: it waits, and can be cancelled.
+    page.select_option("select[name=kind]", "pose")
+    page.select_option("select[name=representation]", index=1)
+    assert "starts after it" in page.locator("select[name=representation] option").nth(1).inner_text()
+    page.fill("input[name=name]", "chained head")
+    page.click("#launch")
+    chained = "#job-table tr:has-text('chained head')"
+    page.wait_for_selector(f"{chained} .dependency.waiting:has-text('waiting for tiny e2e run')")
+    page.click(f"{chained} button.cancel")
+    page.wait_for_selector(f"{chained} .badge.cancelled")
 
     # --- Episodes: open, label with hostile text, trim with the keyboard ---
     open_page(page, server, "episodes")
@@ -150,6 +166,16 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     assert "$ " in page.inner_text("#job-log")  # the streamed log starts with the command line
     page.evaluate("document.querySelector('#page-jobs details').open = false; window.scrollTo(0, 0)")
     page.screenshot(path=str(SCREENSHOTS / "dashboard-jobs.png"), full_page=True)
-    (job,) = api(server, "/api/jobs")
+    head, job = api(server, "/api/jobs")  # newest first
     assert job["state"] == "succeeded" and job["summary"]["steps"] == 3
+    assert head["state"] == "cancelled" and head["depends_on"] == job["id"] and head["attempts"] == 0
+    assert page.locator(f"{chained} .dependency").inner_text() == "after tiny e2e run"
     assert dialogs == ["prompt"]
+    # Every screenshot docs/dashboard.md shows was taken just now, by this test.
+    docs = (SCREENSHOTS.parent / "dashboard.md").read_text()
+    shown = re.findall(r"\]\((img/[^)]+\.png)\)", docs)
+    assert len(shown) == 4
+    for rel in shown:
+        assert (SCREENSHOTS.parent / rel).stat().st_mtime >= started, (
+            f"docs/{rel} was not written by this test"
+        )

@@ -87,4 +87,4 @@ def test_cli_sim_dataset(tmp_path) -> None:
     bad = runner.invoke(app, ["sim-dataset", str(tmp_path / "x"), "--objects", "teapot"])
     assert bad.exit_code == 2 and "known objects" in bad.output
     again = runner.invoke(app, ["sim-dataset", str(out), "--objects", "screw", "--frames", "2"])
-    assert again.exit_code == 2 and "already exists" in again.output
+    assert again.exit_code == 2 and "pass --append" in again.output

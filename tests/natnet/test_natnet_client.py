@@ -262,7 +262,7 @@ def test_open_mocap_specs() -> None:
 def test_an_unknown_host_name_is_said_to_be_unresolvable() -> None:
     client = open_mocap("natnet://nohost.invalid", connect_timeout_s=5.0)
     t0 = time.monotonic()
-    with pytest.raises(DeviceNotFound, match="cannot resolve the host name 'nohost.invalid'"):
+    with pytest.raises(DeviceNotFound, match=r"cannot resolve the host name 'nohost\.invalid'"):
         client.connect()
     assert time.monotonic() - t0 < 4.0  # said at once, not after the answer time-out
     assert not client.is_connected

@@ -125,11 +125,7 @@ def test_devices_refuses_a_bad_port_in_one_line(port: str, why: str) -> None:
     result = _invoke("devices", "--natnet", f"127.0.0.1:{port}", "--timeout", "0.2")
     assert result.exit_code == 2, result.output
     assert f"error: --natnet: mocap spec '127.0.0.1:{port}': port" in result.output and why in result.output
-    assert (
-        "Traceback" not in result.output
-        and result.exception is None
-        or isinstance(result.exception, SystemExit)
-    )
+    assert "Traceback" not in result.output and isinstance(result.exception, SystemExit)
 
 
 def test_devices_says_an_unknown_host_does_not_resolve() -> None:
@@ -201,17 +197,32 @@ def test_sim_dataset_on_an_existing_dataset_points_to_append(tmp_path: Path) -> 
 
 def test_record_without_mocap_into_a_dataset_with_poses_is_refused_up_front(tmp_path: Path) -> None:
     """A dataset recorded with mocap has pose keys that a --mocap none rig cannot write: refuse at once."""
+    import numpy as np
+
+    from unit_collect import conventions as cv
+    from unit_collect.store import EpisodeStore
+
     dataset = tmp_path / "d"
-    assert _invoke("sim-dataset", str(dataset), "--episodes", "1", "--frames", "2").exit_code == 0
-    t0 = time.monotonic()
+    n = 2
+    with EpisodeStore.create(dataset) as store:  # the keys `record --sensor sim --mocap sim` writes
+        pose = np.tile(np.array([0, 0, 0, 0, 0, 0, 1], np.float32), (n, 1))
+        store.add_episode(
+            {
+                cv.TACTILE_KEY: np.zeros((n, *cv.TACTILE_SHAPE), np.uint8),
+                cv.TIMESTAMP_KEY: np.arange(n, dtype=np.float64),
+                cv.POSE6D_KEY: pose,
+                cv.POSE3D_KEY: pose[:, 3:],
+                cv.POSE_VALID_KEY: np.ones(n, bool),
+                cv.SHEAR_KEY: np.zeros((n, *cv.MARKER_GRID, 2), np.float32),
+                cv.TRUE_POSE6D_KEY: pose,
+            },
+            {"object": "ball"},
+        )
     result = _invoke(
-        "record", str(dataset), "--object", "ball", "--duration", "30", "--sensor", "sim",
-        "--mocap", "none", "--sim-render-size", "60x80",
+        "record", str(dataset), "--object", "ball", "--duration", "30", "--sensor", "sim", "--mocap", "none"
     )  # fmt: skip
     assert result.exit_code == 2, result.output
     assert "would not write ['3Dpose', '6Dpose', 'pose_valid']" in result.output
     assert "--mocap sim" in result.output and "recording" not in result.output
-    assert time.monotonic() - t0 < 25  # refused before the 30 s episode, not after it
-    from unit_collect.store import EpisodeStore
-
-    assert EpisodeStore.open(dataset).n_episodes == 1  # the dataset is untouched
+    with EpisodeStore.open(dataset) as store:
+        assert store.n_episodes == 1 and store.n_frames == n  # the dataset is untouched

@@ -210,6 +210,11 @@ def test_a_rig_whose_keys_do_not_fit_the_store_is_refused_before_recording(
         _record(rec, 0.3)  # the same rig appends: its keys are the store's
     assert store.n_episodes == 2
     assert Recorder(store, FakeSensor(scenario), FakeMocap(scenario)).frame_keys() == set(store.keys)
+    assert Recorder(store, FakeSensor(scenario), None).frame_keys() == set(store.keys) - {
+        "6Dpose",
+        "3Dpose",
+        "pose_valid",
+    }
     with Recorder(store, FakeSensor(scenario), None) as rec:  # the same store, without mocap
         with pytest.raises(
             FrameError, match=r"would not write \['3Dpose', '6Dpose', 'pose_valid'\].*--mocap"
@@ -239,8 +244,12 @@ def test_bad_config_is_refused(store: EpisodeStore, scenario) -> None:
 def test_status_is_a_pydantic_health_line(store: EpisodeStore, scenario) -> None:
     with Recorder(store, FakeSensor(scenario), FakeMocap(scenario), RecorderConfig()) as rec:
         rec.start_episode(EpisodeMeta(object="usb_plug"))
-        time.sleep(1.0)
-        status = rec.status()
+        deadline = (
+            time.monotonic() + 5.0
+        )  # frames are written ~align_wait after their tick: poll, don't sleep
+        while (status := rec.status()).episode_frames + status.dropped_frames < 8:
+            assert time.monotonic() < deadline, status
+            time.sleep(0.05)
         rec.stop()
     again = RecorderStatus.model_validate_json(status.model_dump_json())
     assert again == status

@@ -147,3 +147,22 @@ def test_service_never_imports_torch() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_stores_outside_datasets_dir_get_a_warning_and_a_health_hint(tmp_path, caplog) -> None:
+    from service_helpers import make_dataset
+
+    from unit_collect.service.app import create_app
+    from unit_collect.service.datasets import layout_hints
+    from unit_collect.service.settings import ServiceSettings
+
+    make_dataset(tmp_path / "stray", ["ball"])  # a new user's mistake: DIR/NAME instead of DIR/datasets/NAME
+    make_dataset(tmp_path / "datasets" / "placed", ["ball"])
+    settings = ServiceSettings(data_dir=tmp_path, sensor="none", mocap="none", viewer=False)
+    with caplog.at_level("WARNING"), TestClient(create_app(settings), base_url="http://127.0.0.1") as client:
+        assert [d["name"] for d in client.get("/api/datasets").json()] == ["placed"]
+        (hint,) = client.get("/api/health").json()["hints"]
+    assert str(tmp_path / "stray") in hint and str(tmp_path / "datasets" / "NAME") in hint
+    assert hint in caplog.text  # the same words are logged at start
+    # --data pointing at a dataset itself.
+    assert "is itself a dataset" in layout_hints(tmp_path / "stray", tmp_path / "stray" / "datasets")[0]

@@ -186,3 +186,103 @@ def test_job_stream_over_websocket_until_it_ends(data_dir: Path) -> None:
         ):
             ws.receive_json()
         assert gone.value.code == 4404
+
+
+def _head_config(tmp_path: Path, representation: Path):
+    return build_job_config("pose", dataset=tmp_path / "ds", representation=representation)
+
+
+def test_chained_job_waits_for_its_representation_across_a_restart(tmp_path: Path) -> None:
+    db, runs = tmp_path / "jobs.sqlite", tmp_path / "runs"
+    q = JobQueue(db, runs, command=STAND_IN, slots=[None, None], poll_s=0.05)  # not started yet
+    rep = q.submit("pretrain", _config(tmp_path), dataset=tmp_path / "ds")
+    head = q.submit(
+        "pose", _head_config(tmp_path, Path(rep.run_dir)), dataset=tmp_path / "ds", depends_on=rep.id
+    )
+    assert head.state == JobState.QUEUED and head.waiting_for == head.depends_on == rep.id
+    q.close()
+    q = JobQueue(db, runs, command=STAND_IN, slots=[None, None], poll_s=0.05)  # the server restarted
+    assert q.get(head.id).waiting_for == rep.id
+    q.start()
+    try:
+        head_done = q.wait(head.id, 30)
+        rep_done = q.get(rep.id)
+    finally:
+        q.close()
+    assert rep_done.state == head_done.state == JobState.SUCCEEDED
+    assert head_done.started_at >= rep_done.finished_at  # a second slot was free: it still waited
+    assert head_done.waiting_for is None and head_done.depends_on == rep.id
+
+
+def test_chained_job_ends_when_its_representation_fails_or_is_cancelled(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setenv("STAND_IN_FAIL_AT", "2")
+    q = JobQueue(tmp_path / "jobs.sqlite", tmp_path / "runs", command=STAND_IN, poll_s=0.05)
+    failing = q.submit("pretrain", _config(tmp_path), dataset=tmp_path / "ds")
+    dropped = q.submit("pretrain", _config(tmp_path), dataset=tmp_path / "ds")
+    after_failing = q.submit(
+        "pose", _head_config(tmp_path, Path(failing.run_dir)), dataset=tmp_path / "ds", depends_on=failing.id
+    )
+    after_dropped = q.submit(
+        "pose", _head_config(tmp_path, Path(dropped.run_dir)), dataset=tmp_path / "ds", depends_on=dropped.id
+    )
+    q.cancel(dropped.id)
+    with pytest.raises(KeyError, match="no job"):
+        q.submit("pretrain", _config(tmp_path), dataset=tmp_path / "ds", depends_on="no-such-job")
+    q.start()
+    try:
+        failed = q.wait(after_failing.id, 30)
+        cancelled = q.wait(after_dropped.id, 30)
+        assert "--resume" not in q.argv(q.resume(after_failing.id))  # it never ran: nothing to resume from
+    finally:
+        q.close()
+    assert failed.state == JobState.FAILED and failed.attempts == 0  # never launched
+    assert failed.error == f"waited for job {failing.id}, which failed: loss is NaN"
+    assert cancelled.state == JobState.CANCELLED and cancelled.attempts == 0
+    assert cancelled.error == f"waited for job {dropped.id}, which was cancelled"
+
+
+def test_api_queues_a_head_behind_a_running_pretraining(data_dir: Path, monkeypatch) -> None:
+    from fastapi.testclient import TestClient
+
+    from unit_collect.service.app import create_app
+    from unit_collect.service.settings import ServiceSettings
+
+    monkeypatch.setenv("STAND_IN_STEPS", "400")  # long enough to still run while the head is queued
+    settings = ServiceSettings(data_dir=data_dir, sensor="none", mocap="none", viewer=False, job_slots=2)
+    with TestClient(create_app(settings), base_url="http://127.0.0.1") as client:
+        client.app.state.ctx.jobs.command = STAND_IN
+        rep = client.post("/api/jobs", json={"kind": "pretrain", "dataset": "ds"}).json()
+        body = {"kind": "pose", "dataset": "ds", "representation": rep["id"]}
+        head = client.post("/api/jobs", json=body)
+        assert head.status_code == 201, head.text
+        assert head.json()["state"] == "queued" and head.json()["waiting_for"] == rep["id"]
+        client.post(f"/api/jobs/{rep['id']}/cancel")
+        ended = client.app.state.ctx.jobs.wait(head.json()["id"], 30)
+        assert ended.state == JobState.CANCELLED and rep["id"] in ended.error
+        refused = client.post("/api/jobs", json=body)  # a cancelled representation: resume it first
+        assert refused.status_code == 409 and "resume it first" in refused.json()["detail"]
+
+
+def test_queue_of_an_older_release_gains_the_dependency_column(tmp_path: Path) -> None:
+    import sqlite3
+
+    from unit_collect import jobs
+
+    old_schema = jobs._SCHEMA.replace(",\n    depends_on TEXT", "")
+    assert "depends_on" not in old_schema
+    db = sqlite3.connect(tmp_path / "jobs.sqlite")
+    db.execute(old_schema)
+    db.execute(
+        "INSERT INTO jobs (id, seq, kind, name, dataset, state, run_dir, created_at) "
+        "VALUES ('old-job', 1, 'pretrain', 'old', '/ds', 'succeeded', '/runs/old-job', 0)"
+    )
+    db.commit()
+    db.close()
+    q = JobQueue(tmp_path / "jobs.sqlite", tmp_path / "runs", command=STAND_IN)
+    old = q.get("old-job")
+    assert old.state == JobState.SUCCEEDED and old.depends_on is None and old.waiting_for is None
+    head = q.submit(
+        "pose", _head_config(tmp_path, Path(old.run_dir)), dataset=tmp_path / "ds", depends_on=old.id
+    )
+    assert head.depends_on == old.id and head.waiting_for is None  # its representation already succeeded
+    q.close()

@@ -88,7 +88,7 @@ def test_bad_store_error_lists_the_keys_present(tmp_path: Path) -> None:
     assert "6Dpose" in r.output and "tactile_image, timestamp" in r.output
     r = train_tiny("pretrain", nopose, tmp_path / "run2", "--set", "data.image_key=gel")
     assert r.exit_code == 2 and "gel" in r.output and "tactile_image" in r.output
-    assert RunDir(tmp_path / "run2").read_progress().state == "failed"
+    assert not RunDir(tmp_path / "run2").path.exists()  # inputs are checked before the run dir is made
 
 
 def test_lpips_asked_for_and_missing_names_the_path(tmp_path: Path, pose_store: Path) -> None:

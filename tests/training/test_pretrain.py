@@ -112,7 +112,7 @@ def test_existing_run_needs_resume_and_architecture_changes_are_refused(
         "model.ch=32",
     )
     assert r.exit_code == 2
-    assert "does not match the architecture" in r.output and "shape" in r.output
+    assert "trained with another architecture" in r.output and "model.ch: 16 -> 32" in r.output
 
 
 def test_sigterm_leaves_a_resumable_checkpoint(pose_store: Path, tmp_path: Path) -> None:

@@ -34,8 +34,8 @@ def register(train_app: typer.Typer) -> None:
             ..., "--representation", help="Pretraining run dir or checkpoint."
         ),
         out: Path = common.OUT_OPTION,
-        preset: PolicyPreset = typer.Option(
-            PolicyPreset.paper, "--preset", help="paper, or tiny (CPU tests)."
+        preset: PolicyPreset | None = typer.Option(
+            None, "--preset", help="paper (default), or tiny (CPU tests); on --resume: the saved one."
         ),
         tiny: bool = typer.Option(False, "--tiny", help="Shorthand for --preset tiny."),
         eval_every: int | None = typer.Option(
@@ -52,7 +52,7 @@ def register(train_app: typer.Typer) -> None:
         flags: dict[str, Any] = {"data": {"dataset": str(dataset)}, "representation": str(representation)}
         if eval_every is not None:
             flags["eval_every"] = eval_every
-        preset_name = "tiny" if tiny else preset.value
+        preset_name = "tiny" if tiny else (None if preset is None else preset.value)
         common.run_job(
             train_policy,
             PolicyConfig,

@@ -10,7 +10,7 @@ epsilon), EMA, AdamW 1e-4. Resolution order (preset < file < flags < ``--set``) 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -149,6 +149,9 @@ class PolicyModelConfig(_Section):
 
 class PolicyConfig(_Section):
     """`unit-collect train policy`: diffusion policy on tactile (frozen UniT), camera and low-dim keys."""
+
+    #: Top-level fields a resumed run must keep (see training.config.architecture_changes).
+    architecture: ClassVar[tuple[str, ...]] = ("preset", "model", "ddim")
 
     job: Literal["policy"] = Field("policy", description="Job kind (fixed).")
     preset: Literal["paper", "tiny"] = Field("paper", description="Preset the config started from.")

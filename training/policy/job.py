@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from training.data import resolve_split
+from training.data import resolve_split, store_keys
 from training.policy.config import PolicyConfig
 from training.policy.data import (
     PolicyDataError,
@@ -287,6 +287,19 @@ def _parameter_count(module: nn.Module | None) -> int:
     return 0 if module is None else sum(p.numel() for p in module.parameters())
 
 
+def _check_inputs(cfg: PolicyConfig) -> None:
+    """Fail on a store without the policy's keys or an unloadable representation before the run dir
+    exists (:class:`PolicyDataError` / :class:`CheckpointError`; the job itself loads both again)."""
+    store_keys(cfg.data.dataset)  # a DataError naming the path when it is not a store
+    store = EpisodeStore.open(Path(cfg.data.dataset), mode="r")
+    try:
+        keys = discover_keys(_store_keys(store), cfg.data)
+    finally:
+        store.close()
+    if keys.tactile:
+        load_encoder(cfg.representation)
+
+
 def train_policy(cfg: PolicyConfig, out: Path | str, *, resume: bool = False) -> dict[str, Any]:
     """Run the policy job into run directory ``out`` and return its summary (also ``summary.json``).
 
@@ -295,6 +308,7 @@ def train_policy(cfg: PolicyConfig, out: Path | str, *, resume: bool = False) ->
     after SIGTERM (a resumable checkpoint is written first), :class:`PolicyDataError` for a store that
     cannot feed the policy.
     """
+    _check_inputs(cfg)
     run = RunDir(out)
     run.prepare(resume=resume)
     if int(os.environ.get("RANK", "0")) == 0:

@@ -103,8 +103,15 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         from hardware.errors import HardwareError
         from unit_collect.cli.errors import fail, validation_message
-        from unit_collect.recorder import Recorder, RecorderConfig, check_rate, open_rig
-        from unit_collect.store import EpisodeMeta, EpisodeStore, StoreError
+        from unit_collect.recorder import (
+            Recorder,
+            RecorderConfig,
+            check_rate,
+            check_store_keys,
+            frame_keys,
+            open_rig,
+        )
+        from unit_collect.store import EpisodeMeta, EpisodeStore, NotAStoreError, StoreError
 
         try:
             config = RecorderConfig(
@@ -131,7 +138,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 sensor_options={"render_size": _size(sim_render_size)} if sim_render_size else None,
             )
             check_rate(config, rig.sensor.info)
-        except (ValueError, KeyError, HardwareError) as e:
+            # An existing dataset must take this rig's keys: say so now, not after the episode.
+            with contextlib.suppress(NotAStoreError), EpisodeStore.open(dataset, mode="r") as existing:
+                check_store_keys(existing, frame_keys(rig.sensor.info, with_mocap=rig.mocap is not None))
+        except (ValueError, KeyError, HardwareError, StoreError) as e:
             raise fail(str(e)) from None
         interrupt = _Interrupt()
         with interrupt.installed(), contextlib.ExitStack() as devices:
@@ -152,9 +162,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 raise fail(str(e)) from None
             with store:
                 try:
-                    recorder = Recorder(store, rig.sensor, rig.mocap, config)
-                    recorder.check_store_keys()  # before any countdown: a misfit would commit nothing
-                    recorder.connect()
+                    recorder = Recorder(store, rig.sensor, rig.mocap, config).connect()
                 except (ValueError, HardwareError) as e:
                     raise fail(str(e)) from None
                 with recorder:

@@ -8,7 +8,9 @@ re-launches the same command under torchrun (DDP, one process per GPU).
 Public pieces for other job commands (``training.policy.cli`` uses them): :func:`job_command` adds the
 shared trainer options (gathered in :class:`JobOptions`), :func:`relaunch_under_torchrun` handles
 ``--nproc-per-node``, :func:`run_job` resolves the config and runs the job with these exit codes, and
-``OUT_OPTION`` / ``PRESET_OPTION`` / ``CONFIG_OPTION`` / ``SET_OPTION`` are the shared typer options.
+``OUT_OPTION`` / ``PRESET_OPTION`` / ``CONFIG_OPTION`` / ``SET_OPTION`` are the shared typer options
+(``PRESET_OPTION`` defaults to None, "not given": paper for a new run, the saved preset on --resume, and
+a different one is refused there, as is any changed architecture field).
 """
 
 from __future__ import annotations
@@ -56,11 +58,17 @@ class BackboneName(str, Enum):
     cnn = "cnn-scratch"
 
 
+# No default value: on --resume a preset that was not given keeps the saved run's (paper for a new run).
 PRESET_OPTION = typer.Option(
-    PresetName.paper, "--preset", help="Architecture/schedule preset (tiny: CPU tests)."
+    None, "--preset", help="Architecture/schedule preset: paper (default), small, tiny (CPU tests)."
 )
 CONFIG_OPTION = typer.Option(None, "--config", help="JSON or YAML file shaped like config.json.")
-SET_OPTION = typer.Option(None, "--set", help="Override a field: section.field=value (repeatable).")
+SET_OPTION = typer.Option(
+    None,
+    "--set",
+    help="Override a config field by its path in config.json: field=value or section.field=value, "
+    "e.g. pose_key=6Dpose, data.image_key=gel, trainer.log_every=5 (repeatable).",
+)
 OUT_OPTION = typer.Option(..., "--out", help="Run directory to write.")
 
 
@@ -165,6 +173,11 @@ def job_command(fn: Callable[..., None]) -> Callable[..., None]:
     return _with_options(fn, "job", JobOptions, _JOB_PARAMETERS)
 
 
+def _name(preset: Enum | None) -> str | None:
+    """The value of an optional enum option (None: not given)."""
+    return None if preset is None else preset.value
+
+
 def _fail(message: str, code: int = EXIT_USAGE) -> typer.Exit:
     typer.echo(f"error: {message}", err=True)
     return typer.Exit(code)
@@ -202,9 +215,11 @@ def relaunch_under_torchrun(job: JobOptions) -> None:
 
 
 def _resolve(
-    model: type, *, preset: str, presets: dict, out: Path, job: JobOptions, flags: dict[str, Any]
+    model: type, *, preset: str | None, presets: dict, out: Path, job: JobOptions, flags: dict[str, Any]
 ) -> Any:
-    from training.config import ConfigError, build_config
+    """The job's config; on --resume the saved one, refusing a preset or architecture field the command
+    line changes (the checkpoint holds weights of the saved architecture)."""
+    from training.config import ConfigError, architecture_changes, build_config
     from training.rundir import RunDir
 
     base = None
@@ -213,10 +228,13 @@ def _resolve(
         if not run.exists():
             raise _fail(f"cannot resume: {out} holds no run (no config.json)")
         base = run.read_config()
+        saved_preset = base.get("preset")
+        if preset is not None and saved_preset is not None and preset != saved_preset:
+            raise _fail(f"run {out} was trained with preset {saved_preset}; drop --preset or start a new run")
     try:
-        return build_config(
+        cfg = build_config(
             model,
-            preset=preset,
+            preset=preset or PresetName.paper.value,
             presets=presets,
             file=job.config,
             flags=flags,
@@ -225,13 +243,20 @@ def _resolve(
         )
     except ConfigError as exc:
         raise _fail(str(exc)) from None
+    changes = architecture_changes(model, base, cfg) if base is not None else []
+    if changes:
+        raise _fail(
+            f"run {out} was trained with another architecture than the command line asks for "
+            f"({'; '.join(changes)}); drop those options or start a new run"
+        )
+    return cfg
 
 
 def run_job(
     fn: Callable[..., dict[str, Any]],
     model: type,
     *,
-    preset: str,
+    preset: str | None,
     presets: dict,
     out: Path,
     job: JobOptions,
@@ -239,12 +264,9 @@ def run_job(
 ) -> None:
     """Resolve a job's config (``presets[preset]`` < --config < ``flags`` + the trainer flags < --set, or
     the saved config on --resume), run ``fn(cfg, out, resume=...)``, map its outcome to the exit code and
-    print the summary's headline (rank 0 only). ``flags`` holds the command's own config fields."""
-    from training.data import DataError
-    from training.losses import LPIPSWeightsError
-    from training.rundir import RunDirError
-    from training.trainer import JobCancelled
-    from training.vqgan import CheckpointError
+    print the summary's headline (rank 0 only). ``flags`` holds the command's own config fields;
+    ``preset`` None = not given (paper for a new run, the saved one on --resume)."""
+    from training.trainer import USER_ERRORS, JobCancelled
 
     trainer = job.trainer_flags()
     if trainer:
@@ -254,7 +276,7 @@ def run_job(
         summary = fn(cfg, out, resume=job.resume)
     except JobCancelled as exc:
         raise _fail(f"{exc} (run dir {out})", EXIT_CANCELLED) from None
-    except (DataError, CheckpointError, LPIPSWeightsError, RunDirError, FileNotFoundError) as exc:
+    except (*USER_ERRORS, FileNotFoundError) as exc:
         raise _fail(str(exc)) from None
     except Exception as exc:
         raise _fail(f"{type(exc).__name__}: {exc} (see {out}/train.log)", EXIT_FAILED) from None
@@ -268,7 +290,7 @@ def run_job(
 def _pretrain(
     dataset: Path = typer.Argument(..., help="Episode store to pretrain on (every frame)."),
     out: Path = OUT_OPTION,
-    preset: PresetName = PRESET_OPTION,
+    preset: PresetName | None = PRESET_OPTION,
     no_vq: bool = typer.Option(False, "--no-vq", help="Ablation: no quantizer (encoder -> decoder)."),
     no_disc: bool = typer.Option(False, "--no-disc", help="Ablation: no discriminator."),
     other: Path | None = typer.Option(None, "--other", help="Store of other objects for the Fig. 3 grids."),
@@ -292,7 +314,9 @@ def _pretrain(
         flags["other_dataset"] = str(other)
     if lpips is not None:
         flags["loss"] = {"lpips_path": str(lpips)}
-    run_job(run_pretrain, PretrainConfig, preset=preset.value, presets=PRESETS, out=out, job=job, flags=flags)
+    run_job(
+        run_pretrain, PretrainConfig, preset=_name(preset), presets=PRESETS, out=out, job=job, flags=flags
+    )
 
 
 @dataclass(frozen=True)
@@ -353,7 +377,7 @@ def _run_head(
     dataset: Path,
     *,
     out: Path,
-    preset: PresetName,
+    preset: PresetName | None,
     head: HeadOptions,
     job: JobOptions,
     **fields: Any,
@@ -362,7 +386,7 @@ def _run_head(
     from training.config import HEAD_PRESETS
 
     flags: dict[str, Any] = {"data": {"dataset": str(dataset)}, **head.flags(), **fields}
-    run_job(fn, model, preset=preset.value, presets=HEAD_PRESETS, out=out, job=job, flags=flags)
+    run_job(fn, model, preset=_name(preset), presets=HEAD_PRESETS, out=out, job=job, flags=flags)
 
 
 @job_command
@@ -373,7 +397,7 @@ def _pose(
         None, "--task", help="3d (rotation, default) or 6d (position + rotation)."
     ),
     out: Path = OUT_OPTION,
-    preset: PresetName = PRESET_OPTION,
+    preset: PresetName | None = PRESET_OPTION,
     *,
     head: HeadOptions,
     job: JobOptions,
@@ -392,7 +416,7 @@ def _pose(
 def _classify(
     dataset: Path = typer.Argument(..., help="Episode store with tactile images and labels."),
     out: Path = OUT_OPTION,
-    preset: PresetName = PRESET_OPTION,
+    preset: PresetName | None = PRESET_OPTION,
     *,
     head: HeadOptions,
     job: JobOptions,
@@ -406,7 +430,7 @@ def _classify(
 
 
 def _describe(
-    preset: PresetName = PRESET_OPTION,
+    preset: PresetName | None = PRESET_OPTION,
     no_vq: bool = typer.Option(False, "--no-vq", help="Describe the w/o-VQ ablation."),
     config: Path | None = CONFIG_OPTION,
     set_: list[str] | None = SET_OPTION,
@@ -424,7 +448,12 @@ def _describe(
         flags["model"] = {"use_vq": False}
     try:
         cfg = build_config(
-            PretrainConfig, preset=preset.value, presets=PRESETS, file=config, flags=flags, overrides=set_
+            PretrainConfig,
+            preset=_name(preset) or PresetName.paper.value,
+            presets=PRESETS,
+            file=config,
+            flags=flags,
+            overrides=set_,
         )
     except ConfigError as exc:
         raise _fail(str(exc)) from None

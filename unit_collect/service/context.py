@@ -6,7 +6,7 @@ import logging
 from dataclasses import dataclass
 
 from unit_collect.jobs import JobQueue
-from unit_collect.service.datasets import DatasetRegistry
+from unit_collect.service.datasets import DatasetRegistry, layout_hints
 from unit_collect.service.hub import LiveHub
 from unit_collect.service.rig import Rig
 from unit_collect.service.scene import LiveScene
@@ -32,6 +32,8 @@ class ServiceContext:
         for path in (settings.data_dir, settings.datasets_dir, settings.runs_dir):
             path.mkdir(parents=True, exist_ok=True)
         datasets = DatasetRegistry(settings.datasets_dir)
+        for hint in layout_hints(settings.data_dir, settings.datasets_dir):
+            logger.warning("%s", hint)
         jobs = JobQueue(
             settings.jobs_db, settings.runs_dir, slots=settings.slots, cancel_grace_s=settings.cancel_grace_s
         )

@@ -187,6 +187,32 @@ class DatasetRegistry:
         )
 
 
+def layout_hints(data_dir: Path, datasets_dir: Path) -> list[str]:
+    """Warnings about stores the service will not list: ``DIR/replay_buffer.zarr`` or
+    ``DIR/NAME/replay_buffer.zarr`` outside ``datasets_dir`` (a new user's most likely mistake).
+
+    Only the documented layout ``DIR/datasets/NAME`` is served, so a ``runs/`` or any other folder that
+    happens to hold a store never turns into a dataset by accident; these hints say where to move it.
+    """
+    hints = []
+    if (data_dir / ZARR_NAME).is_dir():
+        hints.append(
+            f"{data_dir} is itself a dataset, but --data is the data directory: datasets must live in "
+            f"{datasets_dir}/NAME/{ZARR_NAME} (serve a directory whose datasets/ holds this one)"
+        )
+    try:
+        children = sorted(p for p in data_dir.iterdir() if p.is_dir() and not p.name.startswith("."))
+    except OSError:
+        children = []
+    for child in children:
+        if (child / ZARR_NAME).is_dir() and child.resolve() != datasets_dir.resolve():
+            hints.append(
+                f"{child} looks like a dataset but is not listed: datasets must live in "
+                f"{datasets_dir}/NAME/{ZARR_NAME} (move it: mv {child} {datasets_dir / child.name})"
+            )
+    return hints
+
+
 def _kept_frames(meta: EpisodeMeta) -> int:
     if meta.trim is not None:
         return meta.trim[1] - meta.trim[0]

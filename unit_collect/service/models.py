@@ -40,6 +40,10 @@ class HealthResponse(BaseModel):
     jobs_running: int
     jobs_queued: int
     auth_required: bool
+    hints: list[str] = Field(
+        default_factory=list,
+        description="Setup problems to show the user, e.g. datasets outside DATA_DIR/datasets/ (not listed).",
+    )
 
 
 # --- datasets and episodes ------------------------------------------------------------------------------

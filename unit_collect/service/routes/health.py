@@ -7,6 +7,7 @@ import shutil
 from fastapi import APIRouter
 
 from unit_collect.jobs import JobState
+from unit_collect.service.datasets import layout_hints
 from unit_collect.service.deps import ContextDep
 from unit_collect.service.models import DeviceHealth, HealthResponse
 
@@ -15,7 +16,7 @@ router = APIRouter(tags=["health"])
 
 @router.get("/api/health", response_model=HealthResponse)
 def health(ctx: ContextDep) -> HealthResponse:
-    """Devices, recording state, viewer port, job counts and free disk space."""
+    """Devices, recording state, viewer port, job counts, free disk space and setup hints."""
     settings, rig = ctx.settings, ctx.rig
     sensor_info = getattr(rig.sensor, "info", None)
     sensor = DeviceHealth(
@@ -50,4 +51,5 @@ def health(ctx: ContextDep) -> HealthResponse:
         jobs_running=sum(j.state == JobState.RUNNING for j in jobs),
         jobs_queued=sum(j.state == JobState.QUEUED for j in jobs),
         auth_required=settings.auth_required,
+        hints=layout_hints(settings.data_dir, settings.datasets_dir),
     )

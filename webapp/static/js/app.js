@@ -1,6 +1,6 @@
 // The page shell: hash routing between the four pages, global keyboard shortcuts, the health line.
 
-import { api, attempt, isTyping } from "./api.js";
+import { api, attempt, clear, el, isTyping } from "./api.js";
 import * as collect from "./collect.js";
 import * as episodes from "./episodes.js";
 import * as jobs from "./jobs.js";
@@ -30,13 +30,25 @@ async function route() {
   document.body.dataset.ready = page; // tests and screenshots wait for this
 }
 
+let hints = [];
+
+/** Setup problems the server found (e.g. datasets outside DATA_DIR/datasets/), above every page.
+ * Dismiss hides them for this tab until they change (sessionStorage keeps that across reloads). */
+function showHints(latest) {
+  hints = latest;
+  const box = document.getElementById("hints");
+  box.hidden = !hints.length || sessionStorage.getItem("hints.dismissed") === JSON.stringify(hints);
+  clear(box.querySelector("ul"), hints.map((h) => el("li", {}, h)));
+}
+
 async function health() {
-  if (active === "collect") return; // the Collect page keeps the line live over its WebSocket
   try {
     const h = await api("GET", "/api/health");
+    showHints(h.hints || []);
+    if (active === "collect") return; // the Collect page keeps the line live over its WebSocket
     document.getElementById("health").textContent = h.recording ? h.recording.line : `sensor: ${h.sensor.detail || "none"}`;
   } catch (err) {
-    document.getElementById("health").textContent = `server unreachable: ${err.message}`;
+    if (active !== "collect") document.getElementById("health").textContent = `server unreachable: ${err.message}`;
   }
 }
 
@@ -53,6 +65,10 @@ document.addEventListener("keydown", (event) => {
 });
 
 document.getElementById("help-button").addEventListener("click", () => document.getElementById("help").showModal());
+document.getElementById("hints-close").addEventListener("click", () => {
+  sessionStorage.setItem("hints.dismissed", JSON.stringify(hints));
+  document.getElementById("hints").hidden = true;
+});
 window.addEventListener("hashchange", route);
 route();
 health();

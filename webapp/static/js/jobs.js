@@ -12,6 +12,7 @@ let form = null;
 let stream = null;
 let detail = null; // {id, metrics: [], log: ""}
 let pollTimer = null;
+let jobNames = {}; // id -> name, for "waiting for ..." lines
 const compare = new Set();
 
 // Set by the job's own fields (dataset, representation), not in the form.
@@ -19,6 +20,15 @@ const SKIP = ["job", "preset", "representation", "other_dataset", "data.dataset"
 
 function badge(state) {
   return el("span", { class: `badge ${state}` }, state);
+}
+
+/** "waiting for NAME" while a job is queued behind another, "after NAME" once that one succeeded. */
+function dependency(job) {
+  if (!job.depends_on) return null;
+  const name = jobNames[job.depends_on] || job.depends_on;
+  return job.waiting_for
+    ? el("span", { class: "dependency waiting", title: job.depends_on }, `waiting for ${name}`)
+    : el("span", { class: "dependency", title: job.depends_on }, `after ${name}`);
 }
 
 function progressBar(fraction) {
@@ -43,10 +53,14 @@ function renderForm() {
   clear(ui.form, form.node);
 }
 
+// Finished pretraining runs, and queued or running ones: a job launched on those waits until they succeed.
 async function loadRepresentations() {
   const jobs = await api("GET", "/api/jobs");
-  const done = jobs.filter((j) => j.kind === "pretrain" && j.state === "succeeded");
-  clear(ui.representation, el("option", { value: "" }, done.length ? "choose a pretraining run" : "no finished pretraining run"), done.map((j) => el("option", { value: j.id }, `${j.name} (${j.id})`)));
+  const usable = jobs.filter((j) => j.kind === "pretrain" && ["succeeded", "running", "queued"].includes(j.state));
+  const chosen = ui.representation.value;
+  clear(ui.representation, el("option", { value: "" }, usable.length ? "choose a pretraining run" : "no pretraining run"),
+    usable.map((j) => el("option", { value: j.id }, `${j.name} (${j.state === "succeeded" ? j.id : `${j.state}: starts after it`})`)));
+  if (usable.some((j) => j.id === chosen)) ui.representation.value = chosen;
 }
 
 async function launch() {
@@ -54,8 +68,9 @@ async function launch() {
     const body = { kind: ui.kind.value, dataset: ui.dataset.value, preset: ui.preset.value, name: ui.name.value.trim(), config: form.read() };
     if (!ui.representationRow.hidden && ui.representation.value) body.representation = ui.representation.value;
     const job = await api("POST", "/api/jobs", body);
-    toast(`Queued ${job.id}`);
+    toast(job.waiting_for ? `Queued ${job.id}: starts when ${job.waiting_for} has succeeded` : `Queued ${job.id}`);
     await loadQueue();
+    await loadRepresentations();
     openJob(job.id);
   });
 }
@@ -67,7 +82,7 @@ function jobRow(job) {
     el("td", {}, box),
     el("td", {}, el("a", { href: `#jobs/${job.id}`, onclick: (e) => { e.preventDefault(); openJob(job.id); } }, job.name)),
     el("td", {}, job.kind),
-    el("td", { class: "state" }, badge(job.state)),
+    el("td", { class: "state" }, badge(job.state), " ", dependency(job)),
     el("td", {}, progressBar(job.state === "succeeded" ? 1 : p.fraction), el("span", { class: "muted" }, p.eta_s && job.state === "running" ? `ETA ${duration(p.eta_s)}` : "")),
     el("td", {},
       ["queued", "running"].includes(job.state) ? el("button", { class: "cancel", onclick: () => act(job.id, "cancel") }, "Cancel") : null,
@@ -81,6 +96,7 @@ async function act(id, action) {
 
 async function loadQueue() {
   const jobs = await api("GET", "/api/jobs");
+  jobNames = Object.fromEntries(jobs.map((j) => [j.id, j.name]));
   clear(ui.queue, jobs.length
     ? el("table", { class: "data", id: "job-table" }, el("thead", {}, el("tr", {}, ["", "name", "kind", "state", "progress", "", ""].map((h) => el("th", {}, h)))), el("tbody", {}, jobs.map(jobRow)))
     : el("p", { class: "muted" }, "No jobs yet."));
@@ -99,7 +115,7 @@ function flatten(summary) {
 
 function renderDetail(job) {
   const p = job.progress || {};
-  clear(ui.detailHead, el("h3", {}, job.name, " ", badge(job.state)),
+  clear(ui.detailHead, el("h3", {}, job.name, " ", badge(job.state), " ", dependency(job)),
     el("div", { class: "row", style: "align-items:center" }, progressBar(job.state === "succeeded" ? 1 : p.fraction),
       el("span", { class: "mono", id: "job-progress" }, `${fmt(100 * (job.state === "succeeded" ? 1 : p.fraction || 0), 0)} %  step ${p.step ?? 0}/${p.total_steps ?? "?"}  ${p.eta_s && job.state === "running" ? `ETA ${duration(p.eta_s)}` : ""}  ${p.message || ""}`)),
     job.error ? el("p", { class: "badge failed" }, job.error) : null);
