@@ -177,8 +177,7 @@ def test_store_without_actions_lists_the_keys_present(tmp_path: Path, representa
     cfg = _config(tmp_path / "bad", representation)
     with pytest.raises(PolicyDataError, match=r"no action key 'action'.*qpos.*tactile_left_image"):
         train_policy(cfg, tmp_path / "run")
-    progress = RunDir(tmp_path / "run").read_progress()
-    assert progress.state == "failed" and "qpos" in progress.last_error
+    assert not (tmp_path / "run").exists()  # checked before the run directory is made
 
 
 def test_key_discovery_rules() -> None:

@@ -206,23 +206,22 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         timeout: float = typer.Option(2.0, min=0.1, help="Seconds to wait for the NatNet server."),
     ) -> None:
         """List the tactile sensors found here and (with --natnet) test a Motive server."""
+        from hardware.errors import HardwareError
+        from hardware.mocap import MocapSpecError, parse_natnet_spec
+        from hardware.natnet.client import NatNetClient, probe_natnet
         from hardware.sensor import find_sensors
+        from unit_collect.cli.errors import fail
 
+        if natnet is not None:  # a bad address is a usage error: say so before anything else
+            try:
+                host, port, _ = parse_natnet_spec(natnet.strip().removeprefix("natnet://"))
+            except MocapSpecError as e:
+                raise fail(f"--natnet: {e}") from None
         for info in find_sensors():
             where = f" at {info.device}" if info.device else ""
             typer.echo(f"sensor  {info.spec:24s} {info.name}{where}")
         if natnet is None:
             return
-        from hardware.errors import HardwareError
-        from hardware.mocap import MocapSpecError, parse_natnet_spec
-        from hardware.natnet.client import NatNetClient, probe_natnet
-        from unit_collect.cli.errors import fail
-
-        address = natnet.strip().removeprefix("natnet://")
-        try:
-            host, port, _ = parse_natnet_spec(address)
-        except MocapSpecError as e:
-            raise fail(f"--natnet: {e}") from None
         address = f"{host}:{port}"
         try:
             info = probe_natnet(host, port, timeout_s=timeout)
