@@ -25,7 +25,7 @@ from pydantic import BaseModel
 from training.config import PRESETS, HeadConfig, PretrainConfig, build_config
 from training.losses import adaptive_weight, generator_loss, hinge_d_loss
 from training.pose_head import PoseHead
-from training.trainer import Runtime
+from training.trainer import Runtime, resolve_device
 from training.vqgan import VQGAN, FrozenEncoder, PatchDiscriminator
 
 log = logging.getLogger(__name__)
@@ -130,9 +130,7 @@ def bench_train(
     loader: bool = True,
 ) -> TrainBench:
     """Images/s of pretraining and pose-head steps for ``presets`` (see the module docstring)."""
-    dev = torch.device(
-        "cuda" if device == "cuda" or (device == "auto" and torch.cuda.is_available()) else "cpu"
-    )
+    dev = resolve_device(device)
     batch = batch_size or (32 if dev.type == "cuda" else 2)
     rows: list[BenchRow] = []
     for preset in presets:

@@ -27,7 +27,10 @@ def test_motive_restart_mid_episode(store: EpisodeStore, scenario) -> None:
     motive = SimMotive(config, scenario=scenario).start()
     client = NatNetClient("127.0.0.1", config.command_port, bodies=["sensor", "usb_plug"])
     try:
-        with Recorder(store, FakeSensor(scenario), client, RecorderConfig(mocap_silent_s=0.3)) as rec:
+        # This test is about the restart, not the gap bound (tested in test_sync): the in-process
+        # simulated Motive can stall for more than 50 ms on a loaded 2-core machine, so allow 0.2 s.
+        cfg = RecorderConfig(mocap_silent_s=0.3, max_gap_s=0.2)
+        with Recorder(store, FakeSensor(scenario), client, cfg) as rec:
             rec.start_episode(EpisodeMeta(object="usb_plug"), duration_s=4.0)
             time.sleep(1.0)
             motive.stop()  # Motive closed mid-episode

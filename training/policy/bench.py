@@ -26,6 +26,7 @@ from training.policy.ddim import DDIMScheduler
 from training.policy.ema import EMA
 from training.policy.model import PolicyNet, RangeNormalizer
 from training.policy.obs_encoder import ObsEncoder
+from training.trainer import resolve_device
 
 logger = logging.getLogger(__name__)
 
@@ -62,9 +63,7 @@ def bench_policy(
     torch's CPU threads (every row records the count used)."""
     if threads is not None:
         torch.set_num_threads(threads)
-    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else device)
-    if device == "auto" and dev.type != "cuda":
-        dev = torch.device("cpu")
+    dev = resolve_device(device)
     rows: list[PolicyBenchRow] = []
     for preset in presets:
         rows += _bench_preset(preset, dev, steps=steps, batch_size=batch_size, n_cameras=n_cameras)
