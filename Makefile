@@ -26,8 +26,14 @@ test: install
 lint: install
 	$(BIN)/ruff check .
 
+# The figures of record in docs/benchmarks.md (about 10 minutes on 2 cores).
 bench: install
-	$(BIN)/unit-collect bench all
+	$(BIN)/unit-collect bench store --codecs
+	$(BIN)/unit-collect bench sim-render --live 20
+	$(BIN)/unit-collect bench capture --minutes 5
+	$(BIN)/unit-collect bench train --threads 1 --steps 3
+	$(BIN)/unit-collect bench policy --preset tiny --preset paper --threads 1 --steps 10
+	$(BIN)/unit-collect bench dashboard --duration 10
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

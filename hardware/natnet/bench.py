@@ -1,4 +1,4 @@
-"""Benchmark: NatNet frames parsed per second (``unit-collect bench capture``, docs/benchmarks-natnet.md)."""
+"""Benchmark: NatNet frames parsed per second (``unit-collect bench capture``, docs/benchmarks.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Compressors and chunk sizes for each kind of array, chosen by measurement (docs/benchmarks-store.md).
+"""Compressors and chunk sizes for each kind of array, chosen by measurement (docs/benchmarks.md).
 
 Measured on real GelSight Mini frames (taxim's calibration pack, 240x320 after INTER_AREA), one core:
 
