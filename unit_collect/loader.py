@@ -324,9 +324,14 @@ def make_dataloader(
     pin_memory: bool | None = None,
     prefetch_factor: int | None = None,
     persistent_workers: bool | None = None,
+    multiprocessing_context: str | None = None,
 ) -> DataLoader:
     """A deterministic DataLoader: the same ``seed`` gives the same batches in the same order, for any
-    ``num_workers`` (each worker opens its own store handle). ``pin_memory`` defaults to CUDA present."""
+    ``num_workers`` (each worker opens its own store handle). ``pin_memory`` defaults to CUDA present.
+
+    ``multiprocessing_context`` (``"fork"``, ``"forkserver"``, ``"spawn"``; default: the platform's)
+    matters when the process already runs threads of another library, e.g. jax from the simulated
+    sensor: forking such a process can deadlock, so pass ``"forkserver"`` there."""
     generator = torch.Generator()
     generator.manual_seed(seed)
     return DataLoader(
@@ -341,6 +346,7 @@ def make_dataloader(
         pin_memory=torch.cuda.is_available() if pin_memory is None else pin_memory,
         prefetch_factor=prefetch_factor if num_workers > 0 else None,
         persistent_workers=(num_workers > 0) if persistent_workers is None else persistent_workers,
+        multiprocessing_context=multiprocessing_context if num_workers > 0 else None,
     )
 
 

@@ -8,14 +8,26 @@ import torch
 
 from unit_collect.loader import TactileDataset, bench_loader, make_dataloader
 
+# Other tests in this process import jax (the simulated sensor), whose threads make fork unsafe.
+_CTX = {"multiprocessing_context": "forkserver"}
+
 
 def _order(loader) -> list[list[int]]:
     return [batch["label"].tolist() for batch in loader]
 
 
+class Noisy(TactileDataset):
+    """A dataset whose samples are worker RNG draws (module level: workers unpickle it)."""
+
+    def __getitem__(self, i: int):
+        return {"r": torch.tensor(__import__("numpy").random.random())}
+
+    __getitems__ = None  # the fetcher falls back to __getitem__
+
+
 def test_same_seed_same_batches_for_any_number_of_workers(store_path: Path) -> None:
     ds = TactileDataset(store_path, side="all", keys=["label", "cam_wrist"])
-    with_workers = _order(make_dataloader(ds, batch_size=8, num_workers=2, seed=3))
+    with_workers = _order(make_dataloader(ds, batch_size=8, num_workers=2, seed=3, **_CTX))
     assert ds._store is None  # only the workers opened the store, each its own handle
     in_process = _order(make_dataloader(ds, batch_size=8, num_workers=0, seed=3))
     assert in_process == with_workers
@@ -26,15 +38,10 @@ def test_same_seed_same_batches_for_any_number_of_workers(store_path: Path) -> N
 
 
 def test_worker_seeds_are_reproducible(store_path: Path) -> None:
-    class Noisy(TactileDataset):
-        def __getitem__(self, i: int):
-            return {"r": torch.tensor(__import__("numpy").random.random())}
-
-        __getitems__ = None  # the fetcher falls back to __getitem__
-
     ds = Noisy(store_path, side="all", keys=["label"])
-    runs = [
-        [b["r"].tolist() for b in make_dataloader(ds, batch_size=16, num_workers=2, seed=1)] for _ in range(2)
+    runs = [  # two fresh loaders with the same seed
+        [b["r"].tolist() for b in make_dataloader(ds, batch_size=16, num_workers=2, seed=1, **_CTX)]
+        for _ in range(2)
     ]
     assert runs[0] == runs[1]
 
