@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml constraints.txt
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -c constraints.txt -e ".[all,dev]"
-	@bash .ci/ensure-chromium
+	@bash .ci/ensure-browsers
 	@touch $(STAMP)
 
 demo: install

@@ -31,7 +31,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from hardware.errors import DeviceDisconnected, FrozenStream, HardwareError, ReadTimeout
-from unit_collect.conventions import MARKER_GRID, TACTILE_SHAPE
+from unit_collect.conventions import TACTILE_SHAPE
 
 log = logging.getLogger(__name__)
 
@@ -310,18 +310,6 @@ class FrozenDetector:
     def reset(self) -> None:
         """Forget the last image (after a reconnect)."""
         self._signature = None
-
-
-def check_frame_shape(image: np.ndarray, where: str) -> None:
-    """Raise ``ValueError`` unless ``image`` is ``(240, 320, 3)`` uint8."""
-    if image.shape != TACTILE_SHAPE or image.dtype != np.uint8:
-        raise ValueError(f"{where}: frame is {image.shape} {image.dtype}, expected {TACTILE_SHAPE} uint8")
-
-
-def check_shear_shape(shear: np.ndarray, where: str) -> None:
-    """Raise ``ValueError`` unless ``shear`` is ``(7, 9, 2)``."""
-    if shear.shape != (*MARKER_GRID, 2):
-        raise ValueError(f"{where}: shear is {shear.shape}, expected {(*MARKER_GRID, 2)}")
 
 
 def open_sensor(spec: str, **options: Any) -> TactileSensor:

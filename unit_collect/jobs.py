@@ -22,6 +22,7 @@ The service never trains in-process (it must not import torch). A job is a valid
 
 from __future__ import annotations
 
+import codecs
 import contextlib
 import json
 import logging
@@ -399,10 +400,18 @@ class JobQueue:
         records = []
         for line in complete.decode(errors="replace").splitlines():
             with contextlib.suppress(json.JSONDecodeError):
-                item = json.loads(line)
+                item = loads_finite(line)
                 if isinstance(item, dict):
                     records.append(item)
         return records, max(0, offset) + len(complete)
+
+    def read_summary(self, job_id: str) -> dict[str, Any] | None:
+        """The run's ``summary.json`` (non-finite numbers as None), or None before it is complete."""
+        try:
+            summary = loads_finite(RunDir(self.run_dir(job_id)).summary_path.read_text())
+        except (OSError, ValueError):  # not there yet, or being written: the next poll has it
+            return None
+        return summary if isinstance(summary, dict) else None
 
     def read_progress(self, job_id: str) -> Progress | None:
         """The run's ``progress.json`` (state, fraction, eta_s, last_error), or None before it exists."""
@@ -589,6 +598,12 @@ class JobQueue:
         return JobRecord.model_validate(data)
 
 
+def loads_finite(text: str) -> Any:
+    """``json.loads`` with NaN and +-Infinity (which ``metrics.jsonl`` of a diverged run can hold) read as
+    None: strict JSON, as the API and the browser need, cannot carry them."""
+    return json.loads(text, parse_constant=lambda _name: None)
+
+
 def _read_bytes(path: Path, offset: int) -> bytes:
     """Up to MAX_READ_BYTES of ``path`` from ``offset`` (empty when it does not exist yet)."""
     try:
@@ -600,8 +615,13 @@ def _read_bytes(path: Path, offset: int) -> bytes:
 
 
 def _read_from(path: Path, offset: int) -> tuple[str, int]:
+    """Text from ``offset``; a UTF-8 character cut by the read limit or a write in progress is left for
+    the next call instead of being replaced by U+FFFD."""
     data = _read_bytes(path, offset)
-    return data.decode(errors="replace"), max(0, offset) + len(data)
+    decoder = codecs.getincrementaldecoder("utf-8")(errors="replace")
+    text = decoder.decode(data, final=False)
+    pending, _ = decoder.getstate()
+    return text, max(0, offset) + len(data) - len(pending)
 
 
 def _read_tail(path: Path, n_bytes: int) -> tuple[str, int]:

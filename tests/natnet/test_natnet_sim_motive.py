@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from hardware.errors import DeviceNotFound
 from hardware.mocap import MocapFrame
 from hardware.natnet import protocol as nn
 from hardware.natnet.bench import bench_parse
@@ -96,7 +97,7 @@ def test_run_sim_motive_blocks_until_stopped() -> None:
         while info is None and time.monotonic() < deadline:
             try:
                 info = probe_natnet("127.0.0.1", port, timeout_s=0.3)
-            except Exception:
+            except DeviceNotFound:  # not listening yet; any other error is a failure
                 time.sleep(0.05)
         assert info is not None and info.version == (4, 1)
         assert thread.is_alive()

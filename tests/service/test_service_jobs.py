@@ -3,6 +3,7 @@ streaming reads, and recovery of jobs orphaned by a server that died."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -53,6 +54,30 @@ def test_job_runs_with_validated_config_file_and_argv(queue: JobQueue, tmp_path:
     text, _ = queue.read_log(job.id)
     assert "stand-in pretrain" in text
     assert queue.read_progress(job.id).state == "done"
+
+
+def test_streaming_reads_hold_back_a_line_or_character_still_being_written(
+    queue: JobQueue, tmp_path: Path
+) -> None:
+    job = queue.submit("pretrain", _config(tmp_path), dataset=tmp_path / "ds", name="partial")
+    run = Path(queue.wait(job.id, timeout_s=30).run_dir)
+    _, m_at = queue.read_metrics(job.id)
+    _, l_at = queue.read_log(job.id)
+    with open(run / "metrics.jsonl", "ab") as f:
+        f.write(b'{"step": 99, "loss": 0.')  # a writer mid-line
+    assert queue.read_metrics(job.id, m_at) == ([], m_at)
+    with open(run / "metrics.jsonl", "ab") as f:
+        f.write(b"5}\n")
+    records, end = queue.read_metrics(job.id, m_at)
+    assert records == [{"step": 99, "loss": 0.5}] and end == (run / "metrics.jsonl").stat().st_size
+    degree = "\u00b0".encode()
+    with open(run / "job.log", "ab") as f:
+        f.write(b"yaw 90" + degree[:1])  # half of a two-byte character
+    text, held = queue.read_log(job.id, l_at)
+    assert text == "yaw 90" and held == (run / "job.log").stat().st_size - 1
+    with open(run / "job.log", "ab") as f:
+        f.write(degree[1:] + b"\n")
+    assert queue.read_log(job.id, held) == ("\u00b0\n", (run / "job.log").stat().st_size)
 
 
 def test_one_job_per_slot_in_submission_order(queue: JobQueue, tmp_path: Path, monkeypatch) -> None:
@@ -186,6 +211,43 @@ def test_job_stream_over_websocket_until_it_ends(data_dir: Path) -> None:
         ):
             ws.receive_json()
         assert gone.value.code == 4404
+
+
+def test_a_diverged_run_with_nan_metrics_streams_strict_json(data_dir: Path) -> None:
+    from fastapi.testclient import TestClient
+    from starlette.websockets import WebSocketDisconnect
+
+    from unit_collect.service.app import create_app
+    from unit_collect.service.settings import ServiceSettings
+
+    def strict(text: str) -> dict:  # what the browser's JSON.parse accepts: no NaN / Infinity
+        return json.loads(text, parse_constant=lambda name: pytest.fail(f"non-JSON constant {name}"))
+
+    settings = ServiceSettings(data_dir=data_dir, sensor="none", mocap="none", viewer=False)
+    with TestClient(
+        create_app(settings), base_url="http://127.0.0.1", raise_server_exceptions=False
+    ) as client:
+        client.app.state.ctx.jobs.command = STAND_IN
+        job = client.post("/api/jobs", json={"kind": "pretrain", "dataset": "ds", "name": "diverged"}).json()
+        run = Path(client.app.state.ctx.jobs.wait(job["id"], timeout_s=30).run_dir)
+        # What json.dumps writes for a loss that went to NaN / inf (Python's JSON extension).
+        with open(run / "metrics.jsonl", "a") as f:
+            f.write(json.dumps({"step": 6, "loss": float("nan"), "lr": float("inf")}) + "\n")
+        (run / "summary.json").write_text(json.dumps({"final": float("-inf"), "steps": 6}))
+        metrics = []
+        with (
+            client.websocket_connect(f"/ws/jobs/{job['id']}", headers={"Host": "127.0.0.1"}) as ws,
+            contextlib.suppress(WebSocketDisconnect),  # the stream closes after the finished job
+        ):
+            while True:
+                message = strict(ws.receive_text())
+                metrics += message["metrics"]
+        assert metrics[-1] == {"step": 6, "loss": None, "lr": None}
+        assert message["job"]["summary"] == {"final": None, "steps": 6}
+        for path in (f"/api/jobs/{job['id']}/metrics", f"/api/jobs/{job['id']}", "/api/jobs"):
+            r = client.get(path)
+            assert r.status_code == 200, f"{path}: {r.text}"
+            strict(r.text)
 
 
 def _head_config(tmp_path: Path, representation: Path):

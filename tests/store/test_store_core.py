@@ -82,6 +82,26 @@ def test_read_frames_matches_zarr_in_any_order(filled) -> None:
         store.read_frames(cv.TACTILE_KEY, [10])
 
 
+def test_read_frames_decodes_each_chunk_once(filled, monkeypatch) -> None:
+    store = filled(4, 6)
+    handle = store._array(cv.TACTILE_KEY)
+    assert handle.chunks[0] == 1  # one frame per chunk: the per-frame decode path
+    decoded: list[int] = []
+    real = type(handle)._decode_frame_into
+
+    def counting(self, time_chunk: int, dest: np.ndarray) -> None:
+        decoded.append(time_chunk)
+        real(self, time_chunk, dest)
+
+    monkeypatch.setattr(type(handle), "_decode_frame_into", counting)
+    idx = [3, 3, 4, 3, 0, 4]  # overlapping windows and padded edges repeat frames
+    got = store.read_frames(cv.TACTILE_KEY, idx)
+    assert sorted(decoded) == [0, 3, 4]
+    root = zarr.open_group(str(store.zarr_path), mode="r")
+    expected = root[f"data/{cv.TACTILE_KEY}"].get_orthogonal_selection((np.array(idx),))
+    np.testing.assert_array_equal(got, expected)
+
+
 def test_episode_and_ids(filled) -> None:
     store = filled(3, 4)
     ep = store.episode(1, keys=[cv.POSE6D_KEY])

@@ -141,8 +141,14 @@ class ChunkArray:
             out = np.empty((len(indices), *self.frame_shape), dtype=self.dtype)
         step = self.chunks[0]
         if step == 1:
-            for j, i in enumerate(indices):
-                self._decode_frame_into(int(i), out[j])
+            # Horizon windows repeat frames (overlaps, padded edges): copy a row already decoded.
+            first: dict[int, int] = {}
+            for j, i in enumerate(indices.tolist()):
+                k = first.setdefault(i, j)
+                if k == j:
+                    self._decode_frame_into(i, out[j])
+                else:
+                    out[j] = out[k]
             return out
         # Group the requested rows by chunk (sort once: O(n log n) even for whole-array reads).
         chunk_ids = indices // step

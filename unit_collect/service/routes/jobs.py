@@ -33,15 +33,12 @@ def job_out(jobs: JobQueue, job_id: str) -> JobOut:
     record = jobs.get(job_id)
     run = RunDir(record.run_dir)
     progress = jobs.read_progress(job_id)
-    try:
-        summary = run.read_summary()
-    except (OSError, ValueError):
-        summary = None  # being written: the next poll has it
+    summary = jobs.read_summary(job_id)
     images = sorted(p.name for p in run.images_dir.glob("*.png")) if run.images_dir.is_dir() else []
     return JobOut(
         **record.model_dump(),
         progress=progress.model_dump(mode="json") if progress else None,
-        summary=summary if isinstance(summary, dict) else None,
+        summary=summary,
         images=images,
     )
 
@@ -141,9 +138,10 @@ async def stream_job(websocket: WebSocket, job_id: str, jobs: JobsDep) -> None:
     log_at = metrics_at = 0
     try:
         while True:
-            job = await asyncio.to_thread(job_out, jobs, job_id)
-            text, log_at = await asyncio.to_thread(jobs.read_log, job_id, log_at)
-            records, metrics_at = await asyncio.to_thread(jobs.read_metrics, job_id, metrics_at)
+            # One worker-thread hop per tick for the record, the log and the metrics.
+            job, (text, log_at), (records, metrics_at) = await asyncio.to_thread(
+                _stream_tick, jobs, job_id, log_at, metrics_at
+            )
             await websocket.send_json({"job": job.model_dump(mode="json"), "log": text, "metrics": records})
             if job.state in TERMINAL and not text and not records:
                 await websocket.close(code=1000)
@@ -151,6 +149,12 @@ async def stream_job(websocket: WebSocket, job_id: str, jobs: JobsDep) -> None:
             await asyncio.sleep(STREAM_PERIOD_S)
     except WebSocketDisconnect:
         return
+
+
+def _stream_tick(
+    jobs: JobQueue, job_id: str, log_at: int, metrics_at: int
+) -> tuple[JobOut, tuple[str, int], tuple[list[dict[str, Any]], int]]:
+    return job_out(jobs, job_id), jobs.read_log(job_id, log_at), jobs.read_metrics(job_id, metrics_at)
 
 
 def _preset_defaults(kind: JobKind, preset: str) -> dict[str, Any]:
