@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from training.config import PoseConfig
-from training.data import require_keys, resolve_image_key
+from training.data import default_pose_key, require_keys, resolve_image_key
 from training.head_job import HeadTask, run_head_job
 from unit_collect import conventions as cv
 from unit_collect.geometry import quat_angle, quat_normalize
@@ -62,7 +62,7 @@ def constant_baseline(train: torch.Tensor, test: torch.Tensor) -> dict[str, floa
 def pose_task(cfg: PoseConfig) -> HeadTask:
     """The :class:`HeadTask` of a pose config (checks the store has the target key)."""
     cfg.data.image_key = resolve_image_key(cfg.data)
-    key = cfg.pose_key or (cv.POSE3D_KEY if cfg.task == "3d" else cv.POSE6D_KEY)
+    key = cfg.pose_key or default_pose_key(cfg.task)
     present = require_keys(cfg.data.dataset, [cfg.data.image_key], job="pose")
     if key not in present and cfg.pose_key is None and cfg.task == "3d" and cv.POSE6D_KEY in present:
         log.info("%s has no %s: using the rotation part of %s", cfg.data.dataset, key, cv.POSE6D_KEY)

@@ -276,12 +276,9 @@ class TactileDataset(PerProcessStore, Dataset):
         store = self._handle()
         frames = np.stack([self.frame_indices(int(i)) for i in indices])  # (B, T)
         flat = frames.reshape(-1)
-        order = np.argsort(flat, kind="stable")  # sorted reads decode each low-dim chunk once
         samples: list[dict[str, torch.Tensor]] = [{} for _ in indices]
         for key in self.keys:
-            read = store.read_frames(key, flat[order])
-            values = np.empty_like(read)
-            values[order] = read
+            values = store.read_frames(key, flat)  # any order: each needed chunk is decoded once
             if key in self.image_keys:
                 values = images_to_chw(values, self.image_hw)
             batch = torch.from_numpy(values.reshape(*frames.shape, *values.shape[1:]))  # (B, T, ...)

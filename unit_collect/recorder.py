@@ -361,7 +361,7 @@ class Recorder:
         self._mocap_last_frame: int | None = None
         self._mocap_restarts = 0
         self._tracked: dict[str, bool] = dict.fromkeys(self._bodies, False)
-        self._check_rate()
+        check_rate(self.config, self.sensor.info)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -912,9 +912,6 @@ class Recorder:
             if self._episode is not None:
                 self._episode.mark(TAG_CLOCK_JUMP, note)
         return new_base
-
-    def _check_rate(self) -> None:
-        check_rate(self.config, self.sensor.info)
 
     def frame_keys(self) -> frozenset[str]:
         """The per-frame keys this recorder writes (see :func:`frame_keys`)."""

@@ -135,7 +135,8 @@ def test_mocap_silent_then_restarted(store: EpisodeStore, scenario) -> None:
     valid, t = ep[POSE_VALID_KEY], ep[TIMESTAMP_KEY]
     assert valid[t < t_silent - 0.05].all() and valid[t > t_back + 0.1].all()
     assert valid[t > t_back + 0.1].any() and valid[t < t_silent - 0.05].any()
-    assert not valid[(t > t_silent + 0.05) & (t < t_back - 0.05)].any()  # no sample after them
+    silent = (t > t_silent + 0.05) & (t < t_back - 0.05)
+    assert silent.any() and not valid[silent].any()  # frames were recorded, with no sample after them
     assert TAG_MOCAP_SILENT in meta.tags and TAG_MOCAP_RESTARTED in meta.tags
     assert meta.extra["recording"]["mocap_restarts"] == 1
 
@@ -259,3 +260,32 @@ def test_status_is_a_pydantic_health_line(store: EpisodeStore, scenario) -> None
     assert status.mocap_latency_ms is not None and 1.9 < status.mocap_latency_ms < 1000  # >= the fake 2 ms
     assert status.disk_free_gb is not None and status.disk_free_gb > 0
     assert status.pose_valid_fraction == 1.0
+
+
+class _StallingSensor(FakeSensor):
+    """A sensor whose next ``read_latest`` blocks the tick thread once (a host stall, a slow USB call)."""
+
+    def __init__(self, scenario, stall_s: float) -> None:
+        super().__init__(scenario)
+        self.stall_s = stall_s
+        self.stall = threading.Event()
+
+    def read_latest(self, *args, **kwargs):
+        if self.stall.is_set():
+            self.stall.clear()
+            time.sleep(self.stall_s)
+        return super().read_latest(*args, **kwargs)
+
+
+def test_a_stalled_tick_counts_late_and_dropped_ticks(store: EpisodeStore, scenario) -> None:
+    sensor = _StallingSensor(scenario, stall_s=0.45)
+    with Recorder(store, sensor, None, RecorderConfig()) as rec:
+        rec.start_episode(EpisodeMeta(object="ball"), duration_s=1.5)
+        time.sleep(0.5)
+        sensor.stall.set()
+        assert rec.wait(6.5)
+    stats = store.episode_meta(0).extra["recording"]
+    # The ticks the stall covered are skipped and counted, not caught up with a burst of reads.
+    assert stats["late_ticks"] >= 1 and stats["dropped_frames"] >= 3
+    assert stats["frames"] + stats["dropped_frames"] == 15
+    assert len(store.episode(0)) == stats["frames"]

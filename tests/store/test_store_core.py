@@ -100,6 +100,22 @@ def test_read_frames_decodes_each_chunk_once(filled, monkeypatch) -> None:
     root = zarr.open_group(str(store.zarr_path), mode="r")
     expected = root[f"data/{cv.TACTILE_KEY}"].get_orthogonal_selection((np.array(idx),))
     np.testing.assert_array_equal(got, expected)
+    # Low-dim keys hold many frames per chunk: unsorted indices still decode each chunk once.
+    pose = store._array(cv.POSE6D_KEY)
+    chunks: list[int] = []
+    real_chunk = type(pose).decode_chunk
+
+    def counting_chunk(self, time_chunk: int) -> np.ndarray:
+        chunks.append(time_chunk)
+        return real_chunk(self, time_chunk)
+
+    monkeypatch.setattr(type(pose), "decode_chunk", counting_chunk)
+    idx = [9, 0, 4, 4, 7, 0]
+    got = store.read_frames(cv.POSE6D_KEY, idx)
+    assert pose.chunks[0] > 1 and sorted(chunks) == sorted(set(chunks)) and len(chunks) >= 1
+    np.testing.assert_array_equal(
+        got, root[f"data/{cv.POSE6D_KEY}"].get_orthogonal_selection((np.array(idx),))
+    )
 
 
 def test_episode_and_ids(filled) -> None:

@@ -96,10 +96,6 @@ class ServiceSettings(BaseSettings):
         return self.data_dir / "datasets"
 
     @property
-    def splits_dir(self) -> Path:
-        return self.data_dir / "splits"
-
-    @property
     def runs_dir(self) -> Path:
         return self.data_dir / "runs"
 
