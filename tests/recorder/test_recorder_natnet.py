@@ -33,8 +33,8 @@ def test_motive_restart_mid_episode(store: EpisodeStore, scenario) -> None:
         with Recorder(store, FakeSensor(scenario), client, cfg) as rec:
             rec.start_episode(EpisodeMeta(object="usb_plug"), duration_s=4.0)
             time.sleep(1.0)
+            t_stop = time.time()  # before stop(): under load stop() itself can take a while
             motive.stop()  # Motive closed mid-episode
-            t_stop = time.time()
             time.sleep(1.0)
             assert rec.status().mocap == "silent"
             motive.start()  # ... and opened again on the same ports
