@@ -20,19 +20,12 @@ from typing import Any
 
 import typer
 
+from unit_collect.cli.options import parse_size
+
 
 def _body(name: str) -> str | None:
     """``--sensor-body none`` selects single-rigid-body mode (the object's world pose)."""
     return None if name.strip().lower() in ("", "none") else name
-
-
-def _size(text: str) -> tuple[int, int]:
-    """``"120x160"`` -> ``(120, 160)`` (height x width)."""
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise typer.BadParameter(f"expected HEIGHTxWIDTH such as 120x160, got {text!r}") from None
-    return h, w
 
 
 class _Interrupt:
@@ -135,7 +128,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 seed=seed,
                 motion=motion,
                 mocap_rate_hz=mocap_rate,
-                sensor_options={"render_size": _size(sim_render_size)} if sim_render_size else None,
+                sensor_options={"render_size": parse_size(sim_render_size)} if sim_render_size else None,
             )
             check_rate(config, rig.sensor.info)
             # An existing dataset must take this rig's keys: say so now, not after the episode.
@@ -340,7 +333,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                     mocap_rate_hz=mocap_rate,
                     seed=seed,
                     motion=motion,
-                    render_size=_size(sim_render_size) if sim_render_size else None,
+                    render_size=parse_size(sim_render_size),
                 )
             except RuntimeError as e:
                 typer.echo(f"recording benchmark failed: {e}", err=True)

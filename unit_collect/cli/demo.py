@@ -47,7 +47,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         sim_render_size: str | None = typer.Option(None, help="Simulated Mini render size HxW (faster)."),
     ) -> None:
         """Start the dashboard with the simulated GelSight Mini and simulated Motive on ./data."""
-        from unit_collect.cli.serve import parse_size, run_server
+        from unit_collect.cli.options import parse_size
+        from unit_collect.cli.serve import run_server
 
         size = parse_size(sim_render_size)
         data.mkdir(parents=True, exist_ok=True)

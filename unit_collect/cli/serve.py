@@ -8,6 +8,8 @@ from typing import Any
 
 import typer
 
+from unit_collect.cli.options import parse_size
+
 
 def run_server(*, host: str, token: str | None, **fields: Any) -> None:
     """Validate the settings, print the URL (and the token), and serve until Ctrl-C.
@@ -53,16 +55,6 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
     config = uvicorn.Config(create_app(settings), log_level="warning", lifespan="on")
     server = uvicorn.Server(config)
     server.run(sockets=[sock])
-
-
-def parse_size(text: str | None) -> tuple[int, int] | None:
-    """``"120x160"`` -> ``(120, 160)`` (height x width)."""
-    if text is None:
-        return None
-    h, sep, w = text.lower().partition("x")
-    if not sep or not h.isdigit() or not w.isdigit() or int(h) < 8 or int(w) < 8:
-        raise typer.BadParameter(f"{text!r}: give HEIGHTxWIDTH in pixels, e.g. 120x160")
-    return int(h), int(w)
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
