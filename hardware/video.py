@@ -101,7 +101,7 @@ class VideoSensor(TactileSensor):
             self._open_video()
         self._pos = 0
         self.finished = False
-        self._next_time = time.time()
+        self._next_time = max(self._next_time, time.time())  # a loop's restart keeps the frame grid
         if self._tracker is not None:
             self._tracker.reset()
 

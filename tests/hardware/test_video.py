@@ -28,7 +28,8 @@ def jpeg_folder(tmp_path: Path) -> Path:
 
 def test_folder_replay_goes_through_the_mini_decode_path(jpeg_folder: Path) -> None:
     expected = [decode_frame(mini_jpeg(i)) for i in range(3)]
-    sensor = open_sensor(f"video:{jpeg_folder}", rate_hz=40.0, loop=False)
+    sensor = open_sensor(f"video:{jpeg_folder}", rate_hz=10.0, loop=False)
+    started = time.time()
     with sensor:
         frames = [sensor.read(timeout_ms=3000) for _ in range(3)]
         time.sleep(0.2)
@@ -36,8 +37,10 @@ def test_folder_replay_goes_through_the_mini_decode_path(jpeg_folder: Path) -> N
         assert sensor.info.raw_size == (3280, 2464) and sensor.info.settings["frames"] == 3
     for frame, want in zip(frames, expected, strict=True):
         assert np.array_equal(frame.image, want)
-    gaps = np.diff([f.timestamp for f in frames])
-    assert np.all(gaps > 0.015)  # paced at 40 Hz, not as fast as it decodes
+    # Paced on a 10 Hz grid from connect (frame k no earlier than k/10 s), not as fast as it decodes
+    # (~20 ms a frame); a late frame may be followed by an early one, so gaps alone prove nothing.
+    offsets = np.array([f.timestamp - started for f in frames])
+    assert np.all(offsets >= np.arange(3) / 10.0), offsets
 
 
 def test_folder_replay_loops(jpeg_folder: Path) -> None:
