@@ -36,6 +36,14 @@ def wait_until(condition, timeout_s: float) -> None:
         time.sleep(0.2)
 
 
+def viser_connected(page, iframe: str) -> None:
+    """The 3D view drew its canvas and its WebSocket (relayed at /viewer) delivered the scene: the panel
+    label is sent by the server, so it only shows once the connection through the proxy works."""
+    frame = page.frame_locator(iframe)
+    frame.locator("canvas").first.wait_for(timeout=30_000)
+    frame.get_by_text("UniT Collect", exact=True).first.wait_for(timeout=30_000)
+
+
 def open_page(page, server, name: str) -> None:
     page.goto(f"{server.base}/#{name}")
     page.wait_for_selector(f"body[data-ready={name}]", timeout=20_000)
@@ -69,7 +77,8 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     page.wait_for_function(
         "document.querySelector('.rec-dot').textContent.match(/REC ([3-9]|\\d\\d)/)", timeout=20_000
     )
-    page.frame_locator("#viewer-live").locator("canvas").first.wait_for(timeout=30_000)  # viser is up
+    assert page.get_attribute("#viewer-live", "src") == "/viewer/"  # same origin, relayed by the service
+    viser_connected(page, "#viewer-live")
     shot(page, "collect")
     # Software WebGL (no GPU here) costs the test machine's CPU: hide the 3D view until the next shot.
     page.click("#viewer-toggle-live")
@@ -137,7 +146,7 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     end = min(1 + 10, stored - 1) - 1
     page.wait_for_selector(f"text=kept 1–{end}")
     page.click("#viewer-toggle-episode")  # show the episode's poses in 3D for the screenshot
-    page.frame_locator("#viewer-episode").locator("canvas").first.wait_for(timeout=30_000)
+    viser_connected(page, "#viewer-episode")
     shot(page, "episodes")
     labelled = api(server, "/api/datasets/e2e/episodes/0")
     assert labelled["object"] == HOSTILE_LABEL and labelled["tags"] == ["e2e", "pressed"]

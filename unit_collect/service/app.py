@@ -14,7 +14,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
-from unit_collect.service import errors
+from unit_collect.service import errors, viewer_proxy
 from unit_collect.service.context import ServiceContext
 from unit_collect.service.routes import datasets, episodes, health, jobs, live, recording, splits, viewer
 from unit_collect.service.security import AccessControl
@@ -26,8 +26,8 @@ logger = logging.getLogger(__name__)
 API_DESCRIPTION = """REST API of the UniT Collect dashboard (see docs/dashboard.md).
 
 Live data: `WS /ws/live` (binary JPEG frames with a JSON header, JSON pose/health messages) and
-`WS /ws/jobs/{job_id}` (log, metrics and progress of a training job). With a token, send
-`Authorization: Bearer TOKEN` (or `?token=TOKEN`)."""
+`WS /ws/jobs/{job_id}` (log, metrics and progress of a training job). The 3D viewer (viser) is relayed
+at `/viewer/`. With a token, send `Authorization: Bearer TOKEN` (or `?token=TOKEN`)."""
 
 
 def create_app(settings: ServiceSettings | None = None) -> FastAPI:
@@ -56,7 +56,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     app.state.settings = settings
     app.add_middleware(AccessControl, settings=settings)
     errors.install(app)
-    for module in (health, datasets, episodes, recording, splits, jobs, viewer, live):
+    for module in (health, datasets, episodes, recording, splits, jobs, viewer, live, viewer_proxy):
         app.include_router(module.router)
 
     app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")

@@ -36,7 +36,9 @@ class HealthResponse(BaseModel):
     sensor: DeviceHealth
     mocap: DeviceHealth
     recording: RecordingStatus | None
-    viewer_port: int | None = Field(None, description="Port of the viser 3D viewer on this host.")
+    viewer_port: int | None = Field(
+        None, description="viser's port on 127.0.0.1 (browsers open it at /viewer/); null with --no-viewer."
+    )
     jobs_running: int
     jobs_queued: int
     auth_required: bool

@@ -1,5 +1,9 @@
 """The 3D view: a viser server started by the service, embedded in the page with an iframe.
 
+viser has no authentication, so it listens on ``127.0.0.1`` only, whatever ``--host`` says; browsers
+reach it through the service at ``/viewer/`` (:mod:`unit_collect.service.viewer_proxy`), behind the
+same token as the API.
+
 Two views share one scene (viser has a single scene for all its clients):
 
 - **live**: the sensor and object rigid bodies at their mocap world poses (Z up, metres), as frames with
@@ -33,6 +37,7 @@ logger = logging.getLogger(__name__)
 SENSOR_BOX_M = (0.032, 0.028, 0.024)  # GelSight Mini body, roughly
 OBJECT_SIZE_M = 0.012
 MAX_RATE_HZ = 20.0
+VIEWER_HOST = "127.0.0.1"  # never another interface: viser has no access control of its own
 
 
 def _mesh(kind: str, color: tuple[int, int, int]) -> Any:
@@ -83,22 +88,24 @@ class LiveScene:
 
     @classmethod
     def start(cls, settings: ServiceSettings, rig: Rig) -> LiveScene:
-        """Start viser on ``settings.viewer_port`` (default: the API port + 1; 0 or taken: a free one)."""
+        """Start viser on ``127.0.0.1``, port ``settings.viewer_port`` (default: the API port + 1; 0: a
+        free one; taken: the next free one)."""
         import viser
 
         if settings.viewer_port is not None:
             port = settings.viewer_port
         else:
             port = settings.port + 1 if settings.port else 0
-        server = viser.ViserServer(host=settings.host, port=port, label="UniT Collect", verbose=False)
+        server = viser.ViserServer(host=VIEWER_HOST, port=port, label="UniT Collect", verbose=False)
         server.gui.configure_theme(
             control_layout="collapsible", control_width="small", show_logo=False, show_share_button=False
         )
-        logger.info("3D viewer on port %d", server.get_port())
+        logger.info("3D viewer on %s:%d (served at /viewer/)", VIEWER_HOST, server.get_port())
         return cls(server, rig)
 
     @property
     def port(self) -> int:
+        """viser's port on ``127.0.0.1``."""
         return int(self.server.get_port())
 
     def stop(self) -> None:

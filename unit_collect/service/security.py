@@ -1,13 +1,15 @@
-"""Access control for the API and the WebSocket, as one ASGI middleware so no route can forget it.
+"""Access control for the API, the WebSockets and the 3D viewer, as one ASGI middleware so no route can
+forget it.
 
-- With a token (required when bound to anything but loopback) every ``/api`` and ``/ws`` request must
-  carry it: ``Authorization: Bearer TOKEN``, ``?token=TOKEN`` or the ``unit_collect_token`` cookie. A
-  valid ``?token=`` sets that cookie (HttpOnly, SameSite=Strict), so the page opened from the printed URL
-  keeps working, images and WebSocket included, without putting the token in every link.
+- With a token (required when bound to anything but loopback) every ``/api``, ``/ws`` and ``/viewer``
+  request (the last is viser, relayed by :mod:`unit_collect.service.viewer_proxy`) must carry it:
+  ``Authorization: Bearer TOKEN``, ``?token=TOKEN`` or the ``unit_collect_token`` cookie. A valid
+  ``?token=`` sets that cookie (HttpOnly, SameSite=Strict), so the page opened from the printed URL keeps
+  working, images, WebSockets and the 3D view's iframe included, without the token in every link.
 - Without a token (loopback only) the ``Host`` header must name this machine, which stops DNS-rebinding
   pages from reaching the rig through the browser.
 - Always: a request that says it comes from another origin (``Origin`` header) may not change state or
-  open the WebSocket (no cross-site form posts, no cross-site WebSocket hijacking).
+  open a WebSocket (no cross-site form posts, no cross-site WebSocket hijacking).
 
 Static files (the page itself holds no data) are served without a token.
 """
@@ -27,7 +29,7 @@ from unit_collect.service.settings import ServiceSettings, is_loopback
 logger = logging.getLogger(__name__)
 
 COOKIE_NAME = "unit_collect_token"
-PROTECTED_PREFIXES = ("/api", "/ws")
+PROTECTED_PREFIXES = ("/api", "/ws", "/viewer")
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 
 Scope = MutableMapping[str, Any]
@@ -91,7 +93,7 @@ class AccessControl:
         if denial is not None:
             status, detail = denial
             logger.info("refused %s %s: %s", scope["type"], scope.get("path"), detail)
-            await self._refuse(scope, send, status, detail)
+            await send_refusal(scope, send, status, detail)
             return
         if self.token and scope["type"] == "http" and self._valid_query_token(scope):
             await self.app(scope, receive, _with_cookie(send, self.token))
@@ -127,25 +129,27 @@ class AccessControl:
             return 401, "missing or wrong access token (Authorization: Bearer TOKEN or ?token=TOKEN)"
         return None
 
-    @staticmethod
-    async def _refuse(scope: Scope, send: Send, status: int, detail: str) -> None:
-        body = json.dumps({"detail": detail}).encode()
-        if scope["type"] == "websocket":
-            # Answer the handshake with an HTTP error (the websocket.http.response extension), else close.
-            if "websocket.http.response" in scope.get("extensions", {}):
-                await send(
-                    {
-                        "type": "websocket.http.response.start",
-                        "status": status,
-                        "headers": [(b"content-type", b"application/json")],
-                    }
-                )
-                await send({"type": "websocket.http.response.body", "body": body})
-            else:
-                await send({"type": "websocket.close", "code": 1008, "reason": detail[:120]})
-            return
-        headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
-        if status == 401:
-            headers.append((b"www-authenticate", b"Bearer"))
-        await send({"type": "http.response.start", "status": status, "headers": headers})
-        await send({"type": "http.response.body", "body": body})
+
+async def send_refusal(scope: Scope, send: Send, status: int, detail: str) -> None:
+    """Answer an HTTP request or a WebSocket handshake with ``status`` and ``{"detail": detail}``."""
+    body = json.dumps({"detail": detail}).encode()
+    if scope["type"] == "websocket":
+        # Answer the handshake with an HTTP error (the websocket.http.response extension), else close.
+        if "websocket.http.response" in scope.get("extensions", {}):
+            await send(
+                {
+                    "type": "websocket.http.response.start",
+                    "status": status,
+                    "headers": [(b"content-type", b"application/json")],
+                }
+            )
+            await send({"type": "websocket.http.response.body", "body": body})
+        else:
+            code = 1008 if status < 500 else 1011  # policy violation, or the server cannot serve it
+            await send({"type": "websocket.close", "code": code, "reason": detail[:120]})
+        return
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    if status == 401:
+        headers.append((b"www-authenticate", b"Bearer"))
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})

@@ -48,10 +48,15 @@ class ServiceSettings(BaseSettings):
     mocap: str = Field("sim", description="Mocap spec for open_mocap: none, sim, natnet://HOST[:PORT].")
     host: str = Field("127.0.0.1", description="Interface to bind; anything but loopback needs a token.")
     port: int = Field(8000, ge=0, le=65535, description="API port (0 picks a free one).")
-    token: str | None = Field(None, min_length=16, description="Access token for the API and the WebSocket.")
+    token: str | None = Field(
+        None, min_length=16, description="Access token for the API, the WebSockets and the 3D viewer."
+    )
     viewer: bool = Field(True, description="Start the viser 3D viewer.")
     viewer_port: int | None = Field(
-        None, ge=0, le=65535, description="viser port; default: the one after the API port (0: any free one)."
+        None,
+        ge=0,
+        le=65535,
+        description="viser's port on 127.0.0.1 (browsers use /viewer/); default: API port + 1 (0: any free).",
     )
     job_slots: int = Field(1, ge=1, le=64, description="Training jobs that may run at once (one per GPU).")
     gpus: list[str] = Field(

@@ -1,4 +1,4 @@
-"""The 3D view (viser): where it listens, and which view it shows (live, or an episode's poses)."""
+"""The 3D view (viser): where the page finds it, and which view it shows (live, or an episode's poses)."""
 
 from __future__ import annotations
 
@@ -11,12 +11,16 @@ from unit_collect.conventions import POSE6D_KEY, TRUE_POSE6D_KEY
 from unit_collect.service.deps import DatasetsDep, SceneDep
 from unit_collect.service.errors import NotFound
 from unit_collect.service.paths import SafeName
+from unit_collect.service.viewer_proxy import VIEWER_PATH
 
 router = APIRouter(tags=["viewer"])
 
 
 class ViewerInfo(BaseModel):
-    port: int = Field(description="viser port on the server's host; the page embeds http://HOST:PORT.")
+    port: int = Field(description="viser's own port, on 127.0.0.1 only (browsers cannot reach it: use path).")
+    path: str = Field(
+        VIEWER_PATH, description="Where the page embeds the viewer: same origin, guarded like /api (token)."
+    )
     mode: Literal["live", "episode"]
 
 

@@ -1,4 +1,5 @@
-// The viser 3D view, embedded with an iframe (viser runs its own server on the port next to the API's).
+// The viser 3D view, embedded with an iframe. viser listens on the server's loopback only; the service
+// relays it at a same-origin path (info.path, "/viewer/"), behind the same access token as the API.
 // It can be hidden (remembered across pages): without a GPU the browser renders WebGL in software,
 // which costs a laptop's CPU.
 
@@ -15,7 +16,7 @@ export async function viewerFrame(mode) {
   } catch (err) {
     return el("p", { class: "muted" }, `3D view unavailable: ${err.message}`);
   }
-  const src = `${location.protocol}//${location.hostname}:${info.port}/`;
+  const src = info.path;
   const box = el("div", { class: "viewer-box" });
   const toggle = el("button", { class: "viewer-toggle", id: `viewer-toggle-${mode}` });
   const render = () => {
