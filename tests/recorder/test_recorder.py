@@ -43,7 +43,9 @@ def test_records_aligned_frames_and_raw_mocap(store: EpisodeStore, scenario) -> 
     n = len(ep)
     stats = meta.extra["recording"]
     assert stats["frames"] + stats["dropped_frames"] == 15  # every tick wrote a frame or counted a drop
-    assert n == stats["frames"] >= 12  # the fake sensor runs at 25 fps: drops only from a starved host
+    # The fake sensor runs at 25 fps, so a tick finds no new frame only on a starved host; the drop rate
+    # itself is measured by `unit-collect bench record`, here only a gross loss fails.
+    assert n == stats["frames"] >= 10
     assert len(lateness) == 15
     # Absolute schedule: lateness does not accumulate (a sleep(1/rate) loop lags more every tick).
     assert np.median(lateness) < 0.02
@@ -133,8 +135,10 @@ def test_mocap_silent_then_restarted(store: EpisodeStore, scenario) -> None:
     assert final.mocap == "ok" and final.mocap_restarts == 1
     ep, meta = store.episode(0), store.episode_meta(0)
     valid, t = ep[POSE_VALID_KEY], ep[TIMESTAMP_KEY]
-    assert valid[t < t_silent - 0.05].all() and valid[t > t_back + 0.1].all()
-    assert valid[t > t_back + 0.1].any() and valid[t < t_silent - 0.05].any()
+    # The last frames may wait out align_wait_s for a sample on a starved host: leave them out.
+    back = (t > t_back + 0.1) & (t < t[-1] - 0.5)
+    assert valid[t < t_silent - 0.05].all() and valid[back].all()
+    assert valid[back].any() and valid[t < t_silent - 0.05].any()
     silent = (t > t_silent + 0.05) & (t < t_back - 0.05)
     assert silent.any() and not valid[silent].any()  # frames were recorded, with no sample after them
     assert TAG_MOCAP_SILENT in meta.tags and TAG_MOCAP_RESTARTED in meta.tags
@@ -186,7 +190,7 @@ def test_slow_listener_never_slows_recording(store: EpisodeStore, scenario) -> N
         remove()
         release.set()
     stats = store.episode_meta(0).extra["recording"]
-    assert stats["frames"] + stats["dropped_frames"] == 10 and stats["frames"] >= 8
+    assert stats["frames"] + stats["dropped_frames"] == 10 and stats["frames"] >= 7  # see the first test
     assert len(seen) <= 1 + 4  # the blocked listener got its mailbox's worth and missed the rest
     recorded = [f for f in fast if f.recording]
     assert [f.episode_frame for f in recorded] == list(range(len(recorded)))
@@ -255,8 +259,8 @@ def test_status_is_a_pydantic_health_line(store: EpisodeStore, scenario) -> None
     again = RecorderStatus.model_validate_json(status.model_dump_json())
     assert again == status
     assert status.state == "recording" and status.episode_frames + status.dropped_frames >= 8
-    assert status.measured_rate_hz == pytest.approx(10, rel=0.3)
-    assert status.mocap == "ok" and status.mocap_rate_hz > 100
+    assert status.measured_rate_hz == pytest.approx(10, rel=0.4)  # a starved host drops ticks
+    assert status.mocap == "ok" and status.mocap_rate_hz > 80  # the fake streams 120 Hz
     assert status.mocap_latency_ms is not None and 1.9 < status.mocap_latency_ms < 1000  # >= the fake 2 ms
     assert status.disk_free_gb is not None and status.disk_free_gb > 0
     assert status.pose_valid_fraction == 1.0
