@@ -28,6 +28,7 @@ import json
 import logging
 import os
 import secrets
+import shlex
 import signal
 import sqlite3
 import subprocess
@@ -495,7 +496,8 @@ class JobQueue:
         log_path = Path(job.run_dir) / LOG_NAME
         try:
             with open(log_path, "ab") as log:
-                log.write(f"\n$ {' '.join(argv)}\n".encode())
+                # What a user would type to run it by hand (the launcher may be `python -c ...`).
+                log.write(f"\n$ unit-collect {shlex.join(argv[len(self.command) :])}\n".encode())
                 log.flush()
                 proc = subprocess.Popen(
                     argv,

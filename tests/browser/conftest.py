@@ -5,11 +5,13 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 
+import numpy as np
 import pytest
 
+from unit_collect.conventions import TACTILE_KEY, TIMESTAMP_KEY
 from unit_collect.service.bench import launch_chromium
 from unit_collect.service.launch import ServerProcess, start_server
-from unit_collect.store import EpisodeStore
+from unit_collect.store import EpisodeMeta, EpisodeStore
 
 # Small renders keep the simulated Mini at 10 Hz on a busy machine (frames are still 240x320).
 SERVER_ARGS = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80"]
@@ -20,6 +22,12 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
     data = tmp_path_factory.mktemp("dashboard-data")
     # A store outside data/datasets/: the browser test checks the page says where it must go.
     EpisodeStore.create(data / "misplaced").close()
+    # A dataset with other frame keys (no poses): the Collect page says this rig cannot record into it.
+    with EpisodeStore.create(data / "datasets" / "images_only") as store:
+        frames = np.zeros((3, 240, 320, 3), dtype=np.uint8)
+        store.add_episode(
+            {TACTILE_KEY: frames, TIMESTAMP_KEY: np.arange(3) / 10.0}, EpisodeMeta(object="ball")
+        )
     with start_server(data, args=SERVER_ARGS) as proc:
         yield proc
 

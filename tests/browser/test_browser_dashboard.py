@@ -66,6 +66,14 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     assert "/misplaced looks like a dataset but is not listed" in hint and "/datasets/NAME/" in hint
     page.click("#hints-close")
     page.wait_for_function("window.unitLive.frames >= 2", timeout=30_000)
+    page.keyboard.press("?")  # the help dialog: Esc closes it (it is not Stop while it is open)
+    page.wait_for_selector("#help[open]")
+    page.keyboard.press("Escape")
+    page.wait_for_function("!document.getElementById('help').open")
+    # A dataset this rig cannot record into: said on the page before Record is pressed.
+    page.select_option("#page-collect select[name=dataset]", "images_only")
+    page.wait_for_selector("#dataset-problem:not([hidden]):has-text('other keys')")
+    assert page.is_disabled("#record")
     page.click("text=New…")
     page.wait_for_function("document.querySelector('select[name=dataset]').value === 'e2e'")
     page.fill("input[name=object]", "ball")
@@ -90,11 +98,16 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     page.fill("input[name=countdown]", "0")
     page.fill("input[name=duration]", "1.5")
     page.evaluate("document.activeElement.blur()")  # shortcuts are off while typing in a field
-    page.keyboard.press("r")  # record again; stops by itself after 1.5 s
-    wait_until(lambda: len(api(server, "/api/datasets/e2e/episodes")) == 2, timeout_s=30)
+    page.keyboard.press("r")  # record again; stops by itself after 1.5 s, and says so
+    page.wait_for_selector("text=Saved episode 1", timeout=30_000)
     episodes = api(server, "/api/datasets/e2e/episodes")
     assert [e["object"] for e in episodes] == ["ball", "ball"]
     assert all(e["stored_frames"] >= 3 for e in episodes)
+    assert page.is_hidden("#dataset-problem")
+    page.keyboard.press("x")  # Discard last: a soft delete, undone from its toast
+    page.click(".toast:has-text('Discarded episode 1') button:has-text('Undo')")
+    page.wait_for_selector("text=Episode 1 restored")
+    assert [e["deleted"] for e in api(server, "/api/datasets/e2e/episodes")] == [False, False]
 
     # --- Jobs: launch a tiny pretraining run from the form (it trains while we label) ---
     open_page(page, server, "jobs")
@@ -163,6 +176,9 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     page.click("#audit-split")
     page.wait_for_selector("#audit-result")
     shot(page, "splits")
+    page.fill("input[name=seed]", "7")  # a different split replaces the frozen one only when confirmed
+    page.click("#freeze-split")
+    page.wait_for_selector("text=it replaced the split with digest")
 
     # --- Jobs: back on the page, watch the run finish ---
     open_page(page, server, "jobs")
@@ -179,7 +195,7 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     assert job["state"] == "succeeded" and job["summary"]["steps"] == 3
     assert head["state"] == "cancelled" and head["depends_on"] == job["id"] and head["attempts"] == 0
     assert page.locator(f"{chained} .dependency").inner_text() == "after tiny e2e run"
-    assert dialogs == ["prompt"]
+    assert dialogs == ["prompt", "confirm"]
     # Every screenshot docs/dashboard.md shows was taken just now, by this test.
     docs = (SCREENSHOTS.parent / "dashboard.md").read_text()
     shown = re.findall(r"\]\((img/[^)]+\.png)\)", docs)

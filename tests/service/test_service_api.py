@@ -98,7 +98,7 @@ def test_labels_trim_delete_undo_persist(client: TestClient, data_dir) -> None:
         ("get", "/api/jobs/no-such-job", None, 404, "no job"),
         ("post", "/api/recording/start", {}, 503, "no sensor"),
         ("get", "/api/viewer", None, 503, "viewer is off"),
-        ("get", "/api/datasets/ds/split", None, 404, "no saved split"),
+        ("get", "/api/datasets/ds/split", None, 404, "no frozen split yet"),
     ],
 )
 def test_bad_input_is_a_clear_json_4xx(client, method, path, body, status, words) -> None:
@@ -107,6 +107,7 @@ def test_bad_input_is_a_clear_json_4xx(client, method, path, body, status, words
     assert response.status_code == status, response.text
     assert response.headers["content-type"].startswith("application/json")
     assert words in response.json()["detail"]
+    assert isinstance(response.json()["errors"], list)  # the documented shape, for every 4xx
 
 
 def test_split_preview_freeze_view_audit(client: TestClient) -> None:
@@ -133,7 +134,8 @@ def test_job_kinds_carry_schema_and_preset_defaults(client: TestClient) -> None:
     assert set(kinds) == {"pretrain", "pose", "classify", "policy"}
     pretrain = kinds["pretrain"]
     steps = pretrain["schema"]["$defs"]["TrainerConfig"]["properties"]["steps"]
-    assert {"type": "integer", "minimum": 1} in steps["anyOf"]
+    (integer,) = [s for s in steps["anyOf"] if s.get("type") == "integer"]
+    assert integer["minimum"] == 1 and integer["maximum"] >= 1  # the form checks both bounds
     assert pretrain["defaults"]["tiny"]["trainer"]["steps"] == 200
     assert kinds["pose"]["needs_representation"] and not pretrain["needs_representation"]
 
@@ -166,3 +168,123 @@ def test_stores_outside_datasets_dir_get_a_warning_and_a_health_hint(tmp_path, c
     assert hint in caplog.text  # the same words are logged at start
     # --data pointing at a dataset itself.
     assert "is itself a dataset" in layout_hints(tmp_path / "stray", tmp_path / "stray" / "datasets")[0]
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "content", "status", "loc", "msg"),
+    [
+        # EpisodeLabels allowed null here and the store then refused it with pydantic's raw dump.
+        ("patch", f"{EP}/0", '{"notes": null}', 422, "body.notes", "valid string"),
+        ("patch", f"{EP}/0", '{"tags": null}', 422, "body.tags", "valid list"),
+        ("patch", f"{EP}/0", '{"invalid_spans": null}', 422, "body.invalid_spans", "valid list"),
+        ("patch", f"{EP}/0", '{"notes": x}', 422, "body", "malformed JSON at position 10"),
+        ("patch", f"{EP}/0", "[" * 50_000 + "]" * 50_000, 400, "body", "nested too deep"),
+        (
+            "post",
+            "/api/jobs",
+            '{"kind": "pretrain", "dataset": "ds", "config": {"trainer": {"steps": 0}}}',
+            422,
+            "body.config.trainer.steps",
+            "greater than or equal to 1",
+        ),
+    ],
+)
+def test_error_bodies_list_the_fields_not_a_raw_dump(client, method, path, content, status, loc, msg) -> None:
+    response = client.request(
+        method.upper(), path, content=content, headers={"Content-Type": "application/json"}
+    )
+    assert response.status_code == status, response.text
+    body = response.json()
+    assert any(e["loc"] == loc and msg in e["msg"] for e in body["errors"]), body
+    assert "errors.pydantic.dev" not in body["detail"] and "validation error for" not in body["detail"]
+    assert "body.1" not in response.text  # a character offset is not a field
+
+
+def test_label_rules_object_tags_class_and_merged_spans(client: TestClient) -> None:
+    def patch(**fields: object) -> object:
+        return client.patch(f"{EP}/3", json=fields)
+
+    assert patch(object="").status_code == 422  # the same rule as Record: at least one character
+    assert patch(tags=["x" * 101]).status_code == 422
+    assert patch(class_label=2**63).status_code == 422  # does not fit int64
+    assert patch(class_label=2**63 - 1).json()["class_label"] == 2**63 - 1
+    assert patch(class_label=-(2**63)).json()["class_label"] == -(2**63)
+    # Overlapping and touching spans, in any order, are stored merged and sorted.
+    merged = patch(invalid_spans=[[6, 9], [2, 5], [4, 6], [10, 11], [11, 12]]).json()
+    assert merged["invalid_spans"] == [[2, 9], [10, 12]]
+    assert patch(invalid_spans=[[3, 3]]).status_code == 422  # empty span
+    assert patch(invalid_spans=[]).json()["invalid_spans"] == []
+    assert patch(object=None).json()["object"] is None  # object may be cleared; notes/tags may not
+
+
+def test_freeze_never_replaces_a_frozen_split_silently(client: TestClient, data_dir) -> None:
+    from service_helpers import make_dataset
+
+    make_dataset(data_dir / "datasets" / "frz", ["ball", "nut", "ball", "nut"], seed=3)
+    url = "/api/datasets/frz/split"
+    assert client.get("/api/datasets/frz").json()["frozen_split"] is None
+    first = client.put(url, json={"val_ratio": 0.25, "seed": 1})  # the old spelling: a first freeze
+    assert first.status_code == 200 and first.json()["replaced"] is None
+    digest = first.json()["split"]["digest"]
+    assert client.get("/api/datasets/frz").json()["frozen_split"] == digest
+    again = client.put(url, json={"val_ratio": 0.25, "seed": 1})  # the same split: nothing to confirm
+    assert again.status_code == 200 and again.json()["split"]["digest"] == digest
+    other = {"val_ratio": 0.5, "seed": 7}
+    refused = client.put(url, json=other)
+    assert refused.status_code == 409 and digest[:12] in refused.json()["detail"]
+    assert client.get(url).json()["split"]["digest"] == digest  # untouched
+    replaced = client.put(url, json={**other, "replace": True}).json()
+    assert replaced["replaced"] == digest and replaced["split"]["digest"] != digest
+    assert client.get("/api/datasets/frz").json()["frozen_split"] == replaced["split"]["digest"]
+
+
+def test_messages_speak_the_dashboard_not_the_python_api(client: TestClient) -> None:
+    client.post("/api/datasets", json={"name": "taken"})
+    taken = client.post("/api/datasets", json={"name": "taken"}).json()["detail"]
+    assert "already exists" in taken and "EpisodeStore" not in taken and "exist_ok" not in taken
+    grouped = client.post("/api/datasets/ds/split/preview", json={"group_by": "no_such_field"})
+    assert grouped.status_code == 422
+    assert "Group by no_such_field" in grouped.json()["detail"] and "--group-by" not in grouped.text
+    missing = client.get("/api/datasets/taken/split").json()["detail"]
+    assert "Splits page" in missing and "unit-collect" not in missing and "SplitConfig" not in missing
+
+
+def test_trimmed_episodes_show_the_kept_duration(client: TestClient) -> None:
+    before = client.get(f"{EP}/4").json()
+    minutes = client.get("/api/datasets/ds").json()["minutes"]
+    trimmed = client.post(f"{EP}/4/trim", json={"start": 0, "stop": 6}).json()
+    # 12 frames at 10 Hz span 1.1 s; the first 6 span 0.5 s.
+    assert trimmed["duration_s"] == pytest.approx(0.5) and trimmed["n_frames"] == 6
+    assert trimmed["stored_duration_s"] == pytest.approx(before["duration_s"]) == pytest.approx(1.1)
+    after = client.get("/api/datasets/ds").json()["minutes"]
+    assert after == pytest.approx(minutes - 0.6 / 60)
+    client.post(f"{EP}/4/trim", json={"start": 0, "stop": N_FRAMES})
+
+
+def test_review_only_server_says_so(client: TestClient) -> None:
+    health = client.get("/api/health").json()  # started with --sensor none
+    assert health["status"] == "review-only"
+
+
+def test_a_datasets_folder_as_data_dir_is_refused_before_anything_is_created(tmp_path) -> None:
+    from service_helpers import make_dataset
+
+    from unit_collect.service.app import create_app
+    from unit_collect.service.datasets import DataDirError
+    from unit_collect.service.settings import ServiceSettings
+
+    folder = tmp_path / "datasets"
+    make_dataset(folder / "ball_ds", ["ball"])
+    before = sorted(p.name for p in folder.iterdir())
+    settings = ServiceSettings(data_dir=folder, sensor="none", mocap="none", viewer=False)
+    with pytest.raises(DataDirError, match=f"use --data {tmp_path}$"), TestClient(create_app(settings)):
+        pass
+    cli = subprocess.run(
+        [sys.executable, "-c", "from unit_collect.cli import main; main()", "serve", "--data", str(folder)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert cli.returncode == 2 and f"use --data {tmp_path}" in cli.stderr
+    assert "mv" not in cli.stderr
+    assert sorted(p.name for p in folder.iterdir()) == before  # no datasets/, runs/ or jobs.sqlite in it

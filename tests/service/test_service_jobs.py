@@ -53,6 +53,8 @@ def test_job_runs_with_validated_config_file_and_argv(queue: JobQueue, tmp_path:
     assert queue.read_metrics(job.id, offset) == ([], offset)  # streaming: nothing new after the end
     text, _ = queue.read_log(job.id)
     assert "stand-in pretrain" in text
+    # The log opens with the command a user can paste, whatever launcher the queue uses.
+    assert f"\n$ unit-collect train pretrain {tmp_path / 'ds'} --out {run} --config" in text
     assert queue.read_progress(job.id).state == "done"
 
 

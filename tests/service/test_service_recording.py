@@ -1,6 +1,7 @@
 """Recording owned by the server, against a real `unit-collect serve` with the simulated Mini and the
 simulated Motive: one recording across all clients, live frames over the WebSocket, a viewer that
-disconnects changes nothing, the episode is committed to the store."""
+disconnects changes nothing, the episode is committed to the store; Discard last touches only the
+episode recorded here (soft delete, undoable); a dataset the rig cannot record into is said so."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import cv2
 import numpy as np
 import pytest
 import websockets
+from service_helpers import make_dataset
 
 from unit_collect.service.hub import unpack_frame
 from unit_collect.service.launch import ServerProcess, start_server
@@ -26,6 +28,11 @@ ARGS = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80", "--no
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[ServerProcess, Path]]:
     data = tmp_path_factory.mktemp("rig")
+    # An empty dataset (takes any keys), then one written by another tool with other frame keys than
+    # this rig's (no true_6Dpose), modified last.
+    EpisodeStore.create(data / "datasets" / "empty").close()
+    time.sleep(0.05)
+    make_dataset(data / "datasets" / "other", ["ball", "nut"])
     with start_server(data, args=ARGS) as proc:
         yield proc, data
 
@@ -43,6 +50,40 @@ async def _frames(url: str, n: int, timeout_s: float = 20.0) -> list[tuple[dict,
     finally:
         ws.transport.abort()  # like a browser tab that is killed
     return out
+
+
+def _refused(call, *args) -> tuple[int, str]:
+    with pytest.raises(urllib.error.HTTPError) as refused:
+        call(*args)
+    return refused.value.code, json.loads(refused.value.read())["detail"]
+
+
+def test_discard_never_touches_an_episode_this_rig_did_not_record(server) -> None:
+    proc, _ = server
+    status = proc.get_json("/api/recording")
+    # At start the rig picks a dataset it can record into, not the most recent one it cannot.
+    assert status["dataset"] == "empty" and status["problem"] is None
+    assert status["discardable"] is None
+    code, detail = _refused(proc.post_json, "/api/recording/discard-last")
+    assert code == 409 and "nothing was recorded" in detail
+    # Selecting the other tool's dataset is allowed, but the page and the health hints say why Record
+    # will be refused, before it is pressed; and Discard last still leaves its episodes alone.
+    selected = proc.post_json("/api/recording/select", {"dataset": "other", "object": "ball"})
+    assert "cannot record into 'other'" in selected["problem"] and "other keys" in selected["problem"]
+    assert any("cannot record into 'other'" in h for h in proc.get_json("/api/health")["hints"])
+    assert _refused(proc.post_json, "/api/recording/start", {"countdown_s": 0})[0] == 409
+    assert _refused(proc.post_json, "/api/recording/discard-last")[0] == 409
+    episodes = proc.get_json("/api/datasets/other/episodes")
+    assert len(episodes) == 2 and not any(e["deleted"] for e in episodes)
+
+
+def _wait_idle(proc: ServerProcess, timeout_s: float = 30.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        status = proc.get_json("/api/recording")
+        if status["health"]["state"] == "idle" or time.monotonic() > deadline:
+            return status
+        time.sleep(0.2)
 
 
 def test_one_recording_across_clients_survives_a_viewer_dropping(server) -> None:
@@ -75,10 +116,32 @@ def test_one_recording_across_clients_survives_a_viewer_dropping(server) -> None
     assert len(episodes) == 1 and episodes[0]["object"] == "ball"
     assert episodes[0]["stored_frames"] == result["frames"]
 
+    assert stopped["discardable"] == 0 and stopped["health"]["minutes_recorded"] > 0
+
+    # A timed episode that ends by itself is reported like a stopped one (the page toasts it).
+    proc.post_json("/api/recording/start", {"countdown_s": 0, "duration_s": 0.5})
+    timed = _wait_idle(proc)["last_result"]
+    assert timed["index"] == 1 and timed["frames"] > 0 and timed["uuid"]
+
+    # Discard last soft-deletes that episode: listed as deleted, not counted, and undoable.
+    minutes = proc.get_json("/api/recording")["health"]["minutes_recorded"]
     discarded = proc.post_json("/api/recording/discard-last")
-    assert discarded["health"]["state"] == "idle"
-    assert proc.get_json("/api/datasets/rec/episodes") == []
-    assert EpisodeStore.open(data / "datasets" / "rec", mode="r").n_episodes == 0
+    assert discarded["discarded"]["index"] == 1 and discarded["discarded"]["deleted"] is True
+    assert discarded["discarded"]["uuid"] == timed["uuid"] and discarded["discardable"] is None
+    assert discarded["health"]["minutes_recorded"] == pytest.approx(
+        minutes - timed["duration_s"] / 60, abs=1e-6
+    )
+    assert [e["deleted"] for e in proc.get_json("/api/datasets/rec/episodes")] == [False, True]
+    code, detail = _refused(proc.post_json, "/api/recording/discard-last")  # not episode 0 next
+    assert code == 409 and "discarded already" in detail
+    restored = proc.post_json("/api/datasets/rec/episodes/1/undelete")
+    assert restored["deleted"] is False
+    status = proc.get_json("/api/recording")
+    assert status["discardable"] == 1
+    assert status["health"]["minutes_recorded"] == pytest.approx(minutes, abs=1e-6)
+    proc.post_json("/api/recording/discard-last")
+    store = EpisodeStore.open(data / "datasets" / "rec", mode="r")
+    assert store.n_episodes == 2 and store.episode_meta(1).deleted and not store.episode_meta(0).deleted
 
 
 def test_graceful_shutdown_commits_the_episode_in_progress(server) -> None:
@@ -89,4 +152,4 @@ def test_graceful_shutdown_commits_the_episode_in_progress(server) -> None:
         time.sleep(0.2)
     assert proc.stop() in (0, 130)  # uvicorn re-raises the SIGINT after its graceful shutdown
     store = EpisodeStore.open(data / "datasets" / "rec", mode="r")
-    assert store.n_episodes == 1 and store.episode_meta(0).n_frames >= 2
+    assert store.n_episodes == 3 and store.episode_meta(2).n_frames >= 2

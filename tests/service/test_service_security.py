@@ -45,6 +45,7 @@ def test_api_refuses_without_or_with_a_wrong_token(token_client: TestClient) -> 
     for headers in ({}, {"Authorization": "Bearer wrong-token-wrong-token"}):
         response = token_client.get("/api/datasets", headers=headers)
         assert response.status_code == 401 and "access token" in response.json()["detail"]
+        assert response.json()["errors"] == []  # the API's one error shape
     assert token_client.get("/api/datasets", headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 200
 
 
@@ -138,6 +139,10 @@ def test_serve_on_all_interfaces_generates_and_requires_a_token(tmp_path: Path) 
     args = ["--host", "0.0.0.0", "--sensor", "none", "--mocap", "none", "--no-viewer"]
     with start_server(tmp_path, args=args, wait_for_frames=False) as server:
         assert server.token and len(server.token) >= 16  # printed in the URL at start
+        # The URL printed is one a colleague can open (not loopback), then the local one.
+        host = server.base.split("//")[1].rsplit(":", 1)[0]
+        assert host not in ("127.0.0.1", "0.0.0.0", "localhost")
+        assert any(line.startswith("on this machine: http://127.0.0.1:") for line in server.output)
         with pytest.raises(urllib.error.HTTPError) as refused:
             urllib.request.urlopen(server.base + "/api/health", timeout=10)
         assert refused.value.code == 401

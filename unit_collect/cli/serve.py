@@ -24,6 +24,7 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
     import uvicorn
 
     from unit_collect.service.app import create_app
+    from unit_collect.service.datasets import DataDirError, check_data_dir
     from unit_collect.service.settings import ServiceSettings, UnsafeSettings, is_loopback
 
     if token is None and not is_loopback(host):
@@ -32,6 +33,11 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
     try:
         settings = ServiceSettings(host=host, token=token, **fields)
     except (UnsafeSettings, ValueError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from exc
+    try:
+        check_data_dir(settings.data_dir, settings.datasets_dir)  # before anything is created in it
+    except DataDirError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
     port = settings.port
@@ -48,13 +54,35 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
     if settings.viewer_port is None and port == 0:
         settings = settings.model_copy(update={"viewer_port": 0})
     settings = settings.model_copy(update={"port": actual_port})
-    shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
-    url = f"http://{shown}:{actual_port}/" + (f"?token={settings.token}" if settings.token else "")
-    typer.echo(f"UniT Collect dashboard: {url}", color=False)
+    query = f"?token={settings.token}" if settings.token else ""
+    if host in ("0.0.0.0", "::"):  # every interface: print one a colleague can open, and the local one
+        typer.echo(f"UniT Collect dashboard: http://{network_address()}:{actual_port}/{query}", color=False)
+        typer.echo(f"on this machine: http://127.0.0.1:{actual_port}/{query}", color=False)
+    else:
+        shown = f"[{host}]" if ":" in host else host
+        typer.echo(f"UniT Collect dashboard: http://{shown}:{actual_port}/{query}", color=False)
     typer.echo(f"data directory: {settings.data_dir.resolve()}")
     config = uvicorn.Config(create_app(settings), log_level="warning", lifespan="on")
     server = uvicorn.Server(config)
     server.run(sockets=[sock])
+
+
+def network_address() -> str:
+    """An address of this machine that other machines can reach: the interface of the default route
+    (found without sending anything), else the host name."""
+    import socket
+
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.connect(("192.0.2.1", 9))  # TEST-NET-1: a UDP connect only picks the route, sends nothing
+        address = probe.getsockname()[0]
+    except OSError:
+        address = ""
+    finally:
+        probe.close()
+    if address and not address.startswith("127.") and address != "0.0.0.0":
+        return address
+    return socket.gethostname()
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:

@@ -6,7 +6,7 @@ import logging
 from dataclasses import dataclass
 
 from unit_collect.jobs import JobQueue
-from unit_collect.service.datasets import DatasetRegistry, layout_hints
+from unit_collect.service.datasets import DatasetRegistry, check_data_dir, layout_hints
 from unit_collect.service.hub import LiveHub
 from unit_collect.service.rig import Rig
 from unit_collect.service.scene import LiveScene
@@ -28,7 +28,12 @@ class ServiceContext:
 
     @classmethod
     def open(cls, settings: ServiceSettings) -> ServiceContext:
-        """Create the data directory layout, open the job queue, connect the devices, start the viewer."""
+        """Create the data directory layout, open the job queue, connect the devices, start the viewer.
+
+        Raises :class:`~unit_collect.service.datasets.DataDirError`, creating nothing, when the data
+        directory is a datasets folder or a dataset.
+        """
+        check_data_dir(settings.data_dir, settings.datasets_dir)
         for path in (settings.data_dir, settings.datasets_dir, settings.runs_dir):
             path.mkdir(parents=True, exist_ok=True)
         datasets = DatasetRegistry(settings.datasets_dir)

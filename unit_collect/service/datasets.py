@@ -15,12 +15,14 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from pydantic import ValidationError
 
 from unit_collect.conventions import POSE6D_KEY, POSE_VALID_KEY, TACTILE_KEY, TIMESTAMP_KEY, TRUE_POSE6D_KEY
-from unit_collect.service.errors import Conflict, Invalid, NotFound
+from unit_collect.service.errors import Conflict, Invalid, NotFound, invalid_fields
 from unit_collect.service.models import DatasetInfo, EpisodeInfo, EpisodeSeries, ObjectMinutes
 from unit_collect.service.paths import safe_child
-from unit_collect.store import EpisodeMeta, EpisodeStore
+from unit_collect.splits import SPLIT_ATTR
+from unit_collect.store import EpisodeMeta, EpisodeStore, StoreExistsError
 
 logger = logging.getLogger(__name__)
 
@@ -44,9 +46,9 @@ class DatasetRegistry:
             p.name for p in self.root.iterdir() if (p / ZARR_NAME).is_dir() and not p.name.startswith(".")
         )
 
-    def most_recent(self) -> str:
-        """The dataset modified last."""
-        return max(self.names(), key=lambda n: (self.root / n / ZARR_NAME / ".zattrs").stat().st_mtime)
+    def by_age(self) -> list[str]:
+        """Dataset names, the one modified last at the end."""
+        return sorted(self.names(), key=lambda n: (self.root / n / ZARR_NAME / ".zattrs").stat().st_mtime)
 
     def path(self, name: str) -> Path:
         """Directory of dataset ``name`` (refuses names that would leave the data directory)."""
@@ -71,7 +73,13 @@ class DatasetRegistry:
         """A new empty dataset (409 when it exists)."""
         path = self.path(name)
         with self._guard:
-            store = EpisodeStore.create(path)
+            try:
+                store = EpisodeStore.create(path)
+            except StoreExistsError as exc:  # the store's message speaks Python (mode="a", exist_ok)
+                raise Conflict(
+                    f"a dataset named {name!r} already exists: "
+                    "pick it in the Dataset list or choose another name"
+                ) from exc
             self._stores[name] = store
         logger.info("created dataset %s", path)
         return store
@@ -86,7 +94,8 @@ class DatasetRegistry:
         """The store with this dataset's edit lock held; refused while ``recording`` into it.
 
         Edits never race the recorder's commit that way. A ``ValueError`` from the store (trim past the
-        end, a bad label value) becomes a 422 :class:`Invalid`.
+        end, a bad label value) becomes a 422 :class:`Invalid` (with the per-field ``errors`` of a
+        pydantic error, never its raw dump).
         """
         if recording:
             raise Conflict(f"an episode is being recorded into {name!r}: stop it before editing")
@@ -96,6 +105,8 @@ class DatasetRegistry:
         with lock:
             try:
                 yield store
+            except ValidationError as exc:
+                raise invalid_fields(exc) from exc
             except ValueError as exc:
                 raise Invalid(str(exc)) from exc
 
@@ -119,7 +130,9 @@ class DatasetRegistry:
         for m in live:
             by_object.setdefault(m.object, []).append(m)
         objects = [
-            ObjectMinutes(object=obj, episodes=len(ms), minutes=sum(m.duration_s or 0.0 for m in ms) / 60.0)
+            ObjectMinutes(
+                object=obj, episodes=len(ms), minutes=sum(kept_duration(m) or 0.0 for m in ms) / 60.0
+            )
             for obj, ms in sorted(by_object.items(), key=lambda kv: str(kv[0]))
         ]
         return DatasetInfo(
@@ -131,6 +144,7 @@ class DatasetRegistry:
             objects=objects,
             target_minutes=target_minutes,
             recording=recording,
+            frozen_split=(store.get_attr(SPLIT_ATTR, None) or {}).get("digest"),
         )
 
     def episodes(self, name: str) -> list[EpisodeInfo]:
@@ -187,6 +201,35 @@ class DatasetRegistry:
         )
 
 
+class DataDirError(ValueError):
+    """``--data`` names a datasets folder (or a dataset) instead of the data directory."""
+
+
+def check_data_dir(data_dir: Path, datasets_dir: Path) -> None:
+    """Refuse a data directory that holds stores itself and has no ``datasets/`` yet, before anything
+    is created in it: serving it would make ``datasets/``, ``runs/`` and the job queue inside the user's
+    datasets folder (or inside a dataset), and list none of the datasets that are there."""
+    if datasets_dir.is_dir() or not data_dir.is_dir():
+        return
+    if (data_dir / ZARR_NAME).is_dir():
+        raise DataDirError(
+            f"{data_dir} is a dataset, not a data directory: use --data {data_dir.parent.parent} when it "
+            f"lies in {data_dir.parent.parent}/datasets/, or move it into DIR/datasets/{data_dir.name}"
+        )
+    stores = sorted(p.name for p in data_dir.iterdir() if (p / ZARR_NAME).is_dir())
+    if not stores:
+        return
+    shown = ", ".join(stores[:5]) + (", ..." if len(stores) > 5 else "")
+    if data_dir.name == datasets_dir.name:
+        fix = f"use --data {data_dir.parent}"
+    else:
+        fix = f"move them into {datasets_dir}/ (mkdir {datasets_dir} && mv {data_dir}/NAME {datasets_dir}/)"
+    raise DataDirError(
+        f"{data_dir} holds datasets directly ({shown}): --data is the directory that contains "
+        f"{datasets_dir.name}/, so {fix}"
+    )
+
+
 def layout_hints(data_dir: Path, datasets_dir: Path) -> list[str]:
     """Warnings about stores the service will not list: ``DIR/replay_buffer.zarr`` or
     ``DIR/NAME/replay_buffer.zarr`` outside ``datasets_dir`` (a new user's most likely mistake).
@@ -219,12 +262,21 @@ def _kept_frames(meta: EpisodeMeta) -> int:
     return meta.n_frames or 0
 
 
+def kept_duration(meta: EpisodeMeta) -> float | None:
+    """Seconds of the frames kept by the trim: the stored duration scaled by the kept frame intervals
+    (frames are evenly spaced at the recording rate, so this matches the timestamps to a tick)."""
+    if meta.duration_s is None or meta.trim is None or not meta.n_frames or meta.n_frames < 2:
+        return meta.duration_s
+    return meta.duration_s * (_kept_frames(meta) - 1) / (meta.n_frames - 1)
+
+
 def episode_info(index: int, meta: EpisodeMeta, has_pose: bool) -> EpisodeInfo:
     return EpisodeInfo(
         index=index,
         uuid=meta.uuid,
         object=meta.object,
-        duration_s=meta.duration_s,
+        duration_s=kept_duration(meta),
+        stored_duration_s=meta.duration_s,
         n_frames=_kept_frames(meta),
         stored_frames=meta.n_frames,
         status=meta.status,

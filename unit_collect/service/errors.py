@@ -13,7 +13,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from hardware.errors import DeviceNotFound, HardwareError
@@ -22,6 +22,9 @@ from unit_collect.jobs import JobError, UnknownJob
 from unit_collect.service.paths import UnsafePath
 
 logger = logging.getLogger(__name__)
+
+#: FastAPI's detail for a body it cannot parse (it raises HTTPException(400) with this text).
+BODY_PARSE_DETAIL = "There was an error parsing the body"
 
 
 class ErrorResponse(BaseModel):
@@ -32,9 +35,16 @@ class ErrorResponse(BaseModel):
 
 
 class ServiceError(RuntimeError):
-    """An operation the service refuses in its current state; ``status`` is the HTTP code."""
+    """An operation the service refuses in its current state; ``status`` is the HTTP code.
+
+    ``errors`` are per-field problems (``{"loc", "msg"}``) when the refusal is about named fields.
+    """
 
     status = 409
+
+    def __init__(self, detail: str, errors: list[dict[str, Any]] | None = None) -> None:
+        super().__init__(detail)
+        self.errors = list(errors or [])
 
 
 class NotFound(ServiceError, LookupError):
@@ -90,11 +100,52 @@ def _loc(loc: tuple[Any, ...] | list[Any]) -> str:
     return ".".join(str(p) for p in loc)
 
 
+def _problem(error: dict[str, Any], prefix: tuple[Any, ...] = ()) -> dict[str, str]:
+    """One ``{"loc", "msg"}`` of a pydantic error. Malformed JSON reports ``(body, offset)``: the offset
+    is a character position in the body, not a field, so it goes into the message."""
+    loc = tuple(error.get("loc", ()))
+    msg = str(error.get("msg", ""))
+    if error.get("type") == "json_invalid" and len(loc) == 2 and isinstance(loc[1], int):
+        reason = (error.get("ctx") or {}).get("error")
+        return {
+            "loc": _loc(loc[:1]),
+            "msg": f"malformed JSON at position {loc[1]}" + (f": {reason}" if reason else ""),
+        }
+    return {"loc": _loc(prefix + loc), "msg": msg}
+
+
+def _summary(problems: list[dict[str, str]]) -> str:
+    return "; ".join(f"{p['loc']}: {p['msg']}" for p in problems[:5]) or "invalid request"
+
+
 def validation_body(exc: RequestValidationError) -> dict[str, Any]:
     """A readable 422 body: one line per bad field, e.g. ``body.config.trainer.steps: ...``."""
-    problems = [{"loc": _loc(e.get("loc", ())), "msg": str(e.get("msg", ""))} for e in exc.errors()]
-    summary = "; ".join(f"{p['loc']}: {p['msg']}" for p in problems[:5]) or "invalid request"
-    return {"detail": f"invalid request: {summary}", "errors": problems}
+    problems = [_problem(e) for e in exc.errors()]
+    return {"detail": f"invalid request: {_summary(problems)}", "errors": problems}
+
+
+def invalid_fields(exc: ValidationError, prefix: tuple[Any, ...] = ("body",)) -> Invalid:
+    """A 422 :class:`Invalid` for a pydantic error raised past the request parsing (e.g. by the store's
+    metadata model): the same ``errors`` list as a request body error, never pydantic's raw dump."""
+    problems = [_problem(dict(e), prefix) for e in exc.errors()]
+    return Invalid(f"invalid request: {_summary(problems)}", errors=problems)
+
+
+def invalid_config(exc: ConfigError, prefix: str = "body.config") -> Invalid:
+    """A 422 :class:`Invalid` for a training config error. ``validate_config`` lists one bad field a line
+    (``  trainer.steps: Input should be ...``) under an ``invalid Model:`` header; other config errors
+    (unknown preset, a path override) are one message about the whole config."""
+    text = str(exc)
+    head, _, rest = text.partition("\n")
+    problems = []
+    if head.startswith("invalid ") and rest:
+        for line in rest.splitlines():
+            loc, sep, msg = line.strip().partition(": ")
+            if sep:
+                problems.append({"loc": f"{prefix}.{loc}" if loc != "<root>" else prefix, "msg": msg})
+    if not problems:
+        problems = [{"loc": prefix, "msg": text}]
+    return Invalid(f"invalid job config: {_summary(problems)}", errors=problems)
 
 
 def install(app: FastAPI) -> None:
@@ -107,15 +158,22 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        detail = str(exc.detail)
+        errors: list[dict[str, Any]] = []
+        if exc.status_code == 400 and detail == BODY_PARSE_DETAIL:
+            # FastAPI's answer to a body it could not decode at all (e.g. JSON nested too deep).
+            detail = "the request body could not be read as JSON (nested too deep, or not JSON)"
+            errors = [{"loc": "body", "msg": detail}]
         return JSONResponse(
-            status_code=exc.status_code, content={"detail": str(exc.detail)}, headers=exc.headers
+            status_code=exc.status_code, content={"detail": detail, "errors": errors}, headers=exc.headers
         )
 
     async def _mapped(request: Request, exc: Exception) -> JSONResponse:
         status = (
             exc.status if isinstance(exc, ServiceError) else next(c for k, c in table if isinstance(exc, k))
         )
-        return JSONResponse(status_code=status, content={"detail": str(exc)})
+        errors = exc.errors if isinstance(exc, ServiceError) else []
+        return JSONResponse(status_code=status, content={"detail": str(exc), "errors": errors})
 
     # One handler per class (not one for Exception): these are answered without a logged traceback.
     for cls in [ServiceError, *(k for k, _ in table)]:
@@ -124,4 +182,6 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def _any(request: Request, exc: Exception) -> JSONResponse:
         logger.exception("unhandled error on %s %s", request.method, request.url.path)
-        return JSONResponse(status_code=500, content={"detail": f"internal error ({type(exc).__name__})"})
+        return JSONResponse(
+            status_code=500, content={"detail": f"internal error ({type(exc).__name__})", "errors": []}
+        )

@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from unit_collect.jobs import JobRecord
 from unit_collect.recorder import RecorderStatus
 from unit_collect.service.paths import SafeName
 
 Text = str  # free text; the page always shows it escaped (textContent), never as HTML
+#: The pressed object's name: the same rule for Record, Select and an edit on the Episodes page.
+ObjectName = Annotated[Text, Field(min_length=1, max_length=200)]
+#: One tag (tags are short words: "slip", "edge", "session-a").
+Tag = Annotated[Text, Field(min_length=1, max_length=100)]
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+#: A class label: an integer that fits int64 (what training stores it as), or a name.
+ClassLabel = Annotated[int, Field(ge=INT64_MIN, le=INT64_MAX)] | Annotated[Text, Field(max_length=200)]
 
 
 class _Body(BaseModel):
@@ -29,7 +36,10 @@ class DeviceHealth(BaseModel):
 
 
 class HealthResponse(BaseModel):
-    status: Literal["ok", "degraded"]
+    status: Literal["ok", "degraded", "review-only"] = Field(
+        description="ok; degraded: a device asked for is not working; review-only: started with "
+        "--sensor none (episodes, splits and jobs work, recording does not)."
+    )
     version: str
     data_dir: str
     disk_free_gb: float | None
@@ -70,6 +80,9 @@ class DatasetInfo(BaseModel):
     objects: list[ObjectMinutes]
     target_minutes: float
     recording: bool = Field(description="The rig is recording into this dataset now.")
+    frozen_split: str | None = Field(
+        None, description="Digest of the dataset's frozen split; null when none is frozen yet."
+    )
 
 
 class EpisodeInfo(BaseModel):
@@ -78,7 +91,7 @@ class EpisodeInfo(BaseModel):
     index: int
     uuid: str
     object: str | None
-    duration_s: float | None
+    duration_s: float | None = Field(description="Seconds after trimming.")
     n_frames: int | None = Field(description="Frames after trimming.")
     status: str
     deleted: bool
@@ -90,21 +103,46 @@ class EpisodeInfo(BaseModel):
     created: str
     recovered: bool
     stored_frames: int | None = Field(None, description="Frames on disk (before trimming).")
+    stored_duration_s: float | None = Field(None, description="Seconds on disk (before trimming).")
     has_pose: bool = False
 
 
 class EpisodeLabels(_Body):
-    """Fields a user edits; each is optional, only those given change."""
+    """Fields a user edits; each is optional, only those given change.
 
-    object: Text | None = Field(None, max_length=200)
-    class_label: int | Text | None = Field(None, description="Class of the whole episode.")
-    tags: list[Text] | None = Field(None, max_length=50)
-    notes: Text | None = Field(None, max_length=10_000)
-    status: Literal["valid", "rejected"] | None = Field(None, description="accept (valid) / reject.")
-    invalid_spans: list[tuple[int, int]] | None = Field(
-        None, max_length=1000, description="(start, stop) stored-frame ranges whose pose is not trusted."
+    ``object``, ``class_label`` and ``split_group`` may be set to ``null`` (cleared); ``tags``, ``notes``,
+    ``status`` and ``invalid_spans`` may not (send ``[]`` or ``""`` to clear them). Invalid spans that
+    overlap or touch are merged, so the stored list is sorted and disjoint whatever order they came in.
+    """
+
+    object: ObjectName | None = None
+    class_label: ClassLabel | None = Field(None, description="Class of the whole episode (int64 or a name).")
+    tags: list[Tag] = Field(None, max_length=50, json_schema_extra={"default": None})  # type: ignore[assignment]
+    notes: Text = Field(None, max_length=10_000, json_schema_extra={"default": None})  # type: ignore[assignment]
+    status: Literal["valid", "rejected"] = Field(  # type: ignore[assignment]
+        None, description="accept (valid) / reject.", json_schema_extra={"default": None}
+    )
+    invalid_spans: list[tuple[int, int]] = Field(  # type: ignore[assignment]
+        None,
+        max_length=1000,
+        description="(start, stop) stored-frame ranges whose pose is not trusted; merged when they overlap.",
+        json_schema_extra={"default": None},
     )
     split_group: Text | None = Field(None, max_length=200)
+
+    @field_validator("invalid_spans")
+    @classmethod
+    def _merge_spans(cls, spans: list[tuple[int, int]]) -> list[tuple[int, int]]:
+        for start, stop in spans:
+            if not 0 <= start < stop:
+                raise ValueError(f"invalid span ({start}, {stop}): need 0 <= start < stop")
+        merged: list[tuple[int, int]] = []
+        for start, stop in sorted(spans):
+            if merged and start <= merged[-1][1]:  # overlapping or adjacent: one span
+                merged[-1] = (merged[-1][0], max(merged[-1][1], stop))
+            else:
+                merged.append((start, stop))
+        return merged
 
     @model_validator(mode="after")
     def _something(self) -> EpisodeLabels:
@@ -138,23 +176,22 @@ class EpisodeSeries(BaseModel):
 
 class RecordingSelect(_Body):
     dataset: SafeName
-    object: Text = Field(min_length=1, max_length=200, description="Object pressed in this session.")
+    object: ObjectName = Field(description="Object pressed in this session.")
 
 
 class RecordingStart(_Body):
     dataset: SafeName | None = Field(None, description="Defaults to the selected dataset.")
-    object: Text | None = Field(
-        None, min_length=1, max_length=200, description="Defaults to the selected one."
-    )
+    object: ObjectName | None = Field(None, description="Defaults to the selected one.")
     countdown_s: float = Field(3.0, ge=0, le=30)
     duration_s: float | None = Field(None, gt=0, le=3600, description="Stop by itself after this long.")
     operator: Text | None = Field(None, max_length=200)
     notes: Text = Field("", max_length=10_000)
-    tags: list[Text] = Field(default_factory=list, max_length=50)
+    tags: list[Tag] = Field(default_factory=list, max_length=50)
 
 
 class EpisodeEnd(BaseModel):
     index: int | None
+    uuid: str | None = Field(None, description="Of the committed episode; null when nothing was committed.")
     frames: int
     duration_s: float
     tags: list[str]
@@ -168,8 +205,19 @@ class RecordingStatus(BaseModel):
     object: str | None
     health: RecorderStatus | None = Field(None, description="The recorder's health line (None: no sensor).")
     line: str = Field("", description="The health line as text.")
-    last_result: EpisodeEnd | None = None
+    last_result: EpisodeEnd | None = Field(
+        None, description="How the last episode ended (Stop, its duration, ...); null before the first one."
+    )
     sensor_error: str | None = None
+    problem: str | None = Field(
+        None, description="Why the selected dataset cannot take this rig's episodes (Record is refused)."
+    )
+    discardable: int | None = Field(
+        None,
+        description="Index of the episode Discard last would delete: the last one recorded into the selected "
+        "dataset since it was selected, while it is still the dataset's last and not deleted.",
+    )
+    discarded: EpisodeInfo | None = Field(None, description="Only in the answer to discard-last.")
 
 
 # --- jobs --------------------------------------------------------------------------------------------------

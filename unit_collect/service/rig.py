@@ -4,6 +4,10 @@ Recording belongs to the server, not to a browser: every page sees (and may stop
 a reload shows its state, and a browser that goes away changes nothing. The recorder is bound to one
 dataset; selecting another dataset (while idle) replaces the recorder but keeps the devices connected.
 Frame and mocap listeners registered here survive that replacement.
+
+Discard last acts only on the episode this rig committed last into the selected dataset since that
+dataset was selected, and only while it is still the dataset's last episode: it soft-deletes it (the
+Episodes page shows it deleted, Undo restores it), so a press never removes data for good.
 """
 
 from __future__ import annotations
@@ -13,13 +17,19 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from unit_collect.recorder import EpisodeResult, LiveFrame, Recorder, RecorderConfig
+from unit_collect.recorder import (
+    LiveFrame,
+    Recorder,
+    RecorderConfig,
+    check_store_keys,
+    frame_keys,
+)
 from unit_collect.service import devices
-from unit_collect.service.datasets import DatasetRegistry
+from unit_collect.service.datasets import ZARR_NAME, DatasetRegistry
 from unit_collect.service.errors import Conflict, Unavailable
 from unit_collect.service.models import EpisodeEnd, RecordingStart, RecordingStatus
 from unit_collect.service.settings import ServiceSettings
-from unit_collect.store import EpisodeMeta, StoreError
+from unit_collect.store import EpisodeMeta, EpisodeStore, StoreError
 
 logger = logging.getLogger(__name__)
 
@@ -39,7 +49,7 @@ class Rig:
         self.recorder: Recorder | None = None
         self.dataset: str | None = None
         self.object_name: str | None = None
-        self.last_result: EpisodeResult | None = None
+        self.problem: str | None = None  # why the selected dataset cannot take this rig's episodes
         self._lock = threading.RLock()
         self._frame_listeners: list[Callable[[LiveFrame], None]] = []
         self._remove_frame_listener: Callable[[], None] | None = None
@@ -58,7 +68,7 @@ class Rig:
                 sim_render_size=self.settings.sim_render_size,
             )
         if self.sensor is not None:
-            name = self.datasets.most_recent() if self.datasets.names() else DEFAULT_DATASET
+            name = self._first_fitting_dataset()
             try:
                 self.select(name, self.object_name or devices.default_object(self.settings.sensor))
             except StoreError as exc:  # e.g. another process records into it: pick one on the page
@@ -75,6 +85,31 @@ class Rig:
                     except Exception:
                         logger.exception("disconnecting %r failed", device)
             self.sensor = self.mocap = None
+
+    def _first_fitting_dataset(self) -> str:
+        """The most recently modified dataset this rig can record into; else the most recent one (the
+        page then says why it cannot record into it: no dataset is created behind the user's back);
+        ``default`` when there is none."""
+        by_age = self.datasets.by_age()
+        for name in reversed(by_age):
+            if self._fit_problem(name) is None:
+                return name
+        return by_age[-1] if by_age else DEFAULT_DATASET
+
+    def _fit_problem(self, name: str, store: EpisodeStore | None = None) -> str | None:
+        """Why an episode of this rig could not go into dataset ``name`` (other frame keys), or None."""
+        if self.sensor is None:
+            return None
+        keys = frame_keys(self.sensor.info, with_mocap=self.mocap is not None)
+        try:
+            if store is None:
+                if not (self.datasets.path(name) / ZARR_NAME).is_dir():
+                    return None
+                store = EpisodeStore.open(self.datasets.path(name), mode="r")
+            check_store_keys(store, keys)
+        except StoreError as exc:  # other frame keys (FrameError), or a store that does not open
+            return f"cannot record into {name!r}: {exc}"
+        return None
 
     def recorder_config(self) -> RecorderConfig:
         """Recording settings; with both simulators the object's rigid body is named after the object."""
@@ -104,6 +139,9 @@ class Rig:
             self.recorder = recorder
             self.dataset = dataset
             self._remove_frame_listener = recorder.add_frame_listener(self._on_frame)
+            self.problem = self._fit_problem(dataset, store)
+            if self.problem:
+                logger.warning("%s", self.problem)
             logger.info("recording into dataset %r", dataset)
 
     def start(self, request: RecordingStart) -> RecordingStatus:
@@ -130,11 +168,12 @@ class Rig:
             )
             # The countdown is chosen per episode on the page; the recorder reads it when the episode starts.
             recorder.config = recorder.config.model_copy(update={"countdown_s": request.countdown_s})
+            if self.problem:
+                raise Conflict(f"{self.problem}; choose another dataset, or make a new one")
             try:
                 recorder.start_episode(meta, duration_s=request.duration_s)
             except RuntimeError as exc:
                 raise Conflict(str(exc)) from exc
-            self.last_result = None
         return self.status()
 
     def stop(self) -> RecordingStatus:
@@ -142,19 +181,59 @@ class Rig:
         with self._lock:
             recorder = self._require_recorder()
             if recorder.state != "idle":
-                self.last_result = recorder.stop(reason="stopped from the dashboard")
+                recorder.stop(reason="stopped from the dashboard")
         return self.status()
 
     def discard_last(self) -> RecordingStatus:
-        """Discard the last committed episode of the selected dataset (undoable by undelete)."""
+        """Soft-delete the episode this rig recorded last into the selected dataset (undo: undelete).
+
+        409 while recording, when nothing was recorded into the dataset since it was selected, and when
+        that episode is no longer the dataset's last one or is deleted already. The answer's
+        ``discarded`` names the episode, for the page's Undo.
+        """
         with self._lock:
             recorder = self._require_recorder()
-            try:
-                recorder.discard_last()
-            except RuntimeError as exc:
-                raise Conflict(str(exc)) from exc
-            self.last_result = None
-        return self.status()
+            if recorder.state != "idle":
+                raise Conflict("an episode is being recorded: press Stop before discarding")
+            target = self._discard_target(recorder)
+            if isinstance(target, str):
+                raise Conflict(target)
+            index, uuid = target
+            dataset = self.dataset or DEFAULT_DATASET
+            with self.datasets.edit(dataset, recording=False) as store:
+                store.delete(uuid)
+            recorder.refresh_minutes()
+            logger.info("discarded (soft-deleted) episode %d (%s) of %r", index, uuid, dataset)
+            status = self.status()
+            status.discarded = self.datasets.episode(dataset, index)
+        return status
+
+    def _discard_target(self, recorder: Recorder) -> tuple[int, str] | str:
+        """``(index, uuid)`` of the episode Discard last would delete, or why there is none."""
+        last = recorder.last_committed
+        if last is None or last.index is None or last.uuid is None:
+            return (
+                f"nothing was recorded into {self.dataset!r} since it was selected: only the episode "
+                "recorded here last can be discarded; delete others on the Episodes page"
+            )
+        store = recorder.store
+        n = store.n_episodes
+        latest = store.episode_meta(n - 1) if n else None
+        if latest is None or latest.uuid != last.uuid:
+            return (
+                f"episode {last.index} recorded here is no longer the last one of {self.dataset!r}: "
+                "delete episodes on the Episodes page"
+            )
+        if latest.deleted:
+            return f"episode {last.index} is discarded already: undo it on the Episodes page"
+        return last.index, last.uuid
+
+    def dataset_edited(self, dataset: str) -> None:
+        """Episodes of ``dataset`` were edited on the pages (deleted, restored, relabelled): recount the
+        minutes recorded toward the target when it is the selected dataset."""
+        recorder = self.recorder
+        if recorder is not None and dataset == self.dataset:
+            recorder.refresh_minutes()
 
     def is_recording(self, dataset: str | None = None) -> bool:
         """Whether an episode (or its countdown) is in progress, into ``dataset`` when given."""
@@ -166,7 +245,9 @@ class Rig:
         """Shared recording state (what every browser shows)."""
         recorder = self.recorder
         health = recorder.status() if recorder is not None else None
-        result = self.last_result
+        # The last episode that ended, however it ended (Stop, its duration, the sensor going away).
+        result = recorder.last_result if recorder is not None else None
+        target = self._discard_target(recorder) if recorder is not None else None
         return RecordingStatus(
             dataset=self.dataset,
             object=self.object_name,
@@ -174,6 +255,7 @@ class Rig:
             line=health.line() if health is not None else (self.sensor_error or ""),
             last_result=EpisodeEnd(
                 index=result.index,
+                uuid=result.uuid,
                 frames=result.frames,
                 duration_s=result.duration_s,
                 tags=list(result.tags),
@@ -182,6 +264,8 @@ class Rig:
             if result is not None
             else None,
             sensor_error=self.sensor_error,
+            problem=self.problem,
+            discardable=target[0] if isinstance(target, tuple) else None,
         )
 
     # --- listeners ----------------------------------------------------------------------------------------

@@ -131,8 +131,9 @@ class AccessControl:
 
 
 async def send_refusal(scope: Scope, send: Send, status: int, detail: str) -> None:
-    """Answer an HTTP request or a WebSocket handshake with ``status`` and ``{"detail": detail}``."""
-    body = json.dumps({"detail": detail}).encode()
+    """Answer an HTTP request or a WebSocket handshake with ``status`` and the API's error body
+    ``{"detail": detail, "errors": []}``."""
+    body = json.dumps({"detail": detail, "errors": []}).encode()
     if scope["type"] == "websocket":
         # Answer the handshake with an HTTP error (the websocket.http.response extension), else close.
         if "websocket.http.response" in scope.get("extensions", {}):

@@ -49,6 +49,7 @@ def label_episode(
             if not 0 <= start < stop <= n:
                 raise Invalid(f"invalid span ({start}, {stop}): need 0 <= start < stop <= {n}")
         store.relabel(index, **fields)
+    rig.dataset_edited(dataset)
     return datasets.episode(dataset, index)
 
 
@@ -67,6 +68,7 @@ def delete_episode(dataset: DatasetName, index: Index, datasets: DatasetsDep, ri
     """Soft-delete (undo with POST .../undelete)."""
     with datasets.edit(dataset, recording=rig.is_recording(dataset)) as store:
         store.delete(index)
+    rig.dataset_edited(dataset)
     return datasets.episode(dataset, index)
 
 
@@ -74,6 +76,7 @@ def delete_episode(dataset: DatasetName, index: Index, datasets: DatasetsDep, ri
 def undelete_episode(dataset: DatasetName, index: Index, datasets: DatasetsDep, rig: RigDep) -> EpisodeInfo:
     with datasets.edit(dataset, recording=rig.is_recording(dataset)) as store:
         store.undelete(index)
+    rig.dataset_edited(dataset)
     return datasets.episode(dataset, index)
 
 

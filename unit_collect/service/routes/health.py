@@ -39,8 +39,11 @@ def health(ctx: ContextDep) -> HealthResponse:
     except OSError:
         free = None
     ok = sensor.connected and (mocap.connected or settings.mocap == "none")
+    hints = layout_hints(settings.data_dir, settings.datasets_dir)
+    if rig.problem:
+        hints.append(f"{rig.problem}; choose another dataset on the Collect page")
     return HealthResponse(
-        status="ok" if ok else "degraded",
+        status="review-only" if settings.sensor == "none" else "ok" if ok else "degraded",
         version="0.1.0",
         data_dir=str(settings.data_dir.resolve()),
         disk_free_gb=free,
@@ -51,5 +54,5 @@ def health(ctx: ContextDep) -> HealthResponse:
         jobs_running=sum(j.state == JobState.RUNNING for j in jobs),
         jobs_queued=sum(j.state == JobState.QUEUED for j in jobs),
         auth_required=settings.auth_required,
-        hints=layout_hints(settings.data_dir, settings.datasets_dir),
+        hints=hints,
     )

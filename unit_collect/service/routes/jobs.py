@@ -11,10 +11,11 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse
 
+from training.config import ConfigError
 from training.rundir import RunDir
 from unit_collect.jobs import JOB_KINDS, TERMINAL, JobKind, JobQueue, JobState, build_job_config
 from unit_collect.service.deps import DatasetsDep, JobsDep
-from unit_collect.service.errors import Conflict, NotFound
+from unit_collect.service.errors import Conflict, NotFound, invalid_config
 from unit_collect.service.models import JobCreate, JobKindInfo, JobOut, LogChunk, MetricsChunk
 from unit_collect.service.paths import NAME_PATTERN, JobId, safe_child
 
@@ -71,13 +72,16 @@ def create_job(body: JobCreate, jobs: JobsDep, datasets: DatasetsDep) -> JobOut:
     representation = after = None
     if body.representation is not None:
         representation, after = _representation(jobs, body.representation)
-    config = build_job_config(
-        body.kind,
-        dataset=dataset.resolve(),
-        preset=body.preset,
-        overrides=body.config,
-        representation=representation,
-    )
+    try:
+        config = build_job_config(
+            body.kind,
+            dataset=dataset.resolve(),
+            preset=body.preset,
+            overrides=body.config,
+            representation=representation,
+        )
+    except ConfigError as exc:
+        raise invalid_config(exc) from exc
     record = jobs.submit(body.kind, config, dataset=dataset.resolve(), name=body.name, depends_on=after)
     return job_out(jobs, record.id)
 

@@ -37,5 +37,10 @@ def stop(rig: RigDep) -> RecordingStatus:
 
 @router.post("/api/recording/discard-last", response_model=RecordingStatus)
 def discard_last(rig: RigDep) -> RecordingStatus:
-    """Remove the last committed episode of the selected dataset, to record it again."""
+    """Soft-delete the episode this rig recorded last into the selected dataset, to record it again.
+
+    Undo with ``POST /api/datasets/{dataset}/episodes/{index}/undelete`` (``discarded`` names it). 409
+    while recording, when nothing was recorded into the dataset since it was selected, and when that
+    episode is no longer the dataset's last one (or is deleted already): never another episode.
+    """
     return rig.discard_last()

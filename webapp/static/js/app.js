@@ -54,6 +54,8 @@ async function health() {
 
 document.addEventListener("keydown", (event) => {
   if (isTyping(event) || event.ctrlKey || event.metaKey || event.altKey) return;
+  // A dialog (the ? help) owns the keyboard: Esc closes it, and no page shortcut fires behind it.
+  if (document.querySelector("dialog[open]")) return;
   const n = Number(event.key);
   if (n >= 1 && n <= ORDER.length) {
     location.hash = ORDER[n - 1];

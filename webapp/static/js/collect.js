@@ -8,6 +8,7 @@ import { viewerFrame } from "./viewer.js";
 
 let view = null;
 let state = null;
+let toasted = undefined; // uuid of the last episode whose end was toasted (undefined: nothing seen yet)
 const ui = {};
 
 function poseRows(header) {
@@ -26,9 +27,12 @@ function showStatus(status) {
   state = status;
   const health = status.health;
   const busy = health && health.state !== "idle";
-  ui.record.disabled = !health || busy;
+  ui.record.disabled = !health || busy || Boolean(status.problem);
   ui.stop.disabled = !busy;
-  ui.discard.disabled = !health || busy || health.last_episode === null;
+  // Only the episode recorded here last, while it is still the dataset's last one (the server decides).
+  ui.discard.disabled = !health || busy || status.discardable === null || status.discardable === undefined;
+  ui.problem.hidden = !status.problem;
+  ui.problem.textContent = status.problem ? `${status.problem}: choose another dataset, or make a new one` : "";
   ui.dataset.disabled = busy;
   ui.object.disabled = busy;
   ui.line.textContent = status.line || "";
@@ -48,6 +52,17 @@ function showStatus(status) {
     ui.dataset.value = status.dataset;
   }
   if (status.object && document.activeElement !== ui.object) ui.object.value = status.object;
+  savedToast(status.last_result, busy);
+}
+
+/** "Saved episode N" once per episode, however it ended (Stop, its duration, the sensor going away).
+ * The first status the page sees only sets the baseline: a reload does not toast an old episode. */
+function savedToast(result, busy) {
+  const uuid = result ? result.uuid : null;
+  if (toasted === undefined) { toasted = uuid; return; }
+  if (busy || !result || result.index === null || uuid === toasted) return;
+  toasted = uuid;
+  toast(`Saved episode ${result.index}: ${result.frames} frames, ${fmt(result.duration_s, 1)} s`);
 }
 
 async function select() {
@@ -69,19 +84,26 @@ export async function record() {
 export async function stop() {
   if (!ui.stop || ui.stop.disabled) return;
   await attempt(async () => {
-    const status = await api("POST", "/api/recording/stop");
-    showStatus(status);
-    const result = status.last_result;
-    if (result && result.index !== null) toast(`Saved episode ${result.index}: ${result.frames} frames, ${fmt(result.duration_s, 1)} s`);
+    showStatus(await api("POST", "/api/recording/stop"));
   });
 }
 
+/** Soft-deletes the episode recorded here last; the toast's Undo restores it (so no confirm first). */
 export async function discardLast() {
   if (!ui.discard || ui.discard.disabled) return;
-  if (!confirm("Discard the last recorded episode for good?")) return;
   await attempt(async () => {
-    showStatus(await api("POST", "/api/recording/discard-last"));
-    toast("Discarded the last episode");
+    const status = await api("POST", "/api/recording/discard-last");
+    showStatus(status);
+    const ep = status.discarded;
+    const dataset = status.dataset;
+    toast(`Discarded episode ${ep.index} (shown as deleted in Episodes)`, {
+      timeoutMs: 10000,
+      action: { label: "Undo", fn: () => attempt(async () => {
+        await api("POST", `/api/datasets/${encodeURIComponent(dataset)}/episodes/${ep.index}/undelete`);
+        toast(`Episode ${ep.index} restored`);
+        showStatus(await api("GET", "/api/recording"));
+      }) },
+    });
   });
 }
 
@@ -110,6 +132,7 @@ export async function show(page) {
   ui.recDot = el("div", { class: "rec-dot", hidden: true });
   ui.pose = el("table", { class: "pose", id: "pose" });
   ui.line = el("div", { class: "mono", id: "health-line" });
+  ui.problem = el("div", { class: "warning", id: "dataset-problem", role: "alert", hidden: true });
   ui.bar = el("div");
   ui.minutes = el("span", { class: "muted" });
   const objects = el("datalist", { id: "objects" }, ["ball", "allen_key", "usb_plug", "nut", "screw", "strawberry"].map((o) => el("option", { value: o })));
@@ -120,12 +143,13 @@ export async function show(page) {
       el("label", {}, "Object", ui.object), objects,
       el("label", {}, "Countdown (s)", ui.countdownS), el("label", {}, "Duration (s)", ui.durationS),
       ui.record, ui.stop, ui.discard),
-    el("div", { class: "panel", style: "margin-bottom: .8rem" }, ui.line,
+    el("div", { class: "panel", style: "margin-bottom: .8rem" }, ui.problem, ui.line,
       el("div", { class: "row", style: "align-items: center; margin-top: .4rem" }, el("div", { class: "progress grow", id: "minutes-bar" }, ui.bar), ui.minutes)),
     el("div", { class: "row" },
       el("div", { class: "panel" }, el("h3", {}, "Live tactile image"), el("div", { class: "live-image" }, ui.canvas, ui.countdown, ui.recDot), ui.pose),
       el("div", { class: "panel" }, el("h3", {}, "3D view"), await viewerFrame("live"))),
   );
+  toasted = undefined;
   view = new LiveView(ui.canvas, { onFrame: (h) => clear(ui.pose, poseRows(h)), onStatus: showStatus });
   showStatus(await api("GET", "/api/recording"));
 }

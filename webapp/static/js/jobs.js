@@ -150,7 +150,7 @@ async function drawCompare() {
   const key = ui.compareKey.value || keys[0];
   const canvas = el("canvas", { class: "plot", id: "compare-plot" });
   clear(ui.compare, el("h3", {}, "Compare runs "), el("label", {}, "metric", ui.compareKey), canvas);
-  plot(canvas, runs.map((r, i) => ({ name: r.id.slice(-6), color: color(i), x: r.records.filter((m) => key in m).map((m) => m.step), y: r.records.filter((m) => key in m).map((m) => m[key]) })), { title: key });
+  plot(canvas, runs.map((r, i) => ({ name: jobNames[r.id] || r.id, color: color(i), x: r.records.filter((m) => key in m).map((m) => m.step), y: r.records.filter((m) => key in m).map((m) => m[key]) })), { title: key });
 }
 
 function openJob(id) {
@@ -181,9 +181,13 @@ export async function show(page) {
   kinds = await api("GET", "/api/jobs/kinds");
   const datasets = (await api("GET", "/api/datasets")).map((d) => d.name);
   ui.kind = el("select", { name: "kind", onchange: renderForm }, kinds.map((k) => el("option", { value: k.kind }, `${k.kind}: ${k.title}`)));
-  ui.dataset = el("select", { name: "dataset" }, datasets.map((d) => el("option", { value: d }, d)));
-  const savedDataset = localStorage.getItem("episodes.dataset");
-  if (savedDataset && datasets.includes(savedDataset)) ui.dataset.value = savedDataset;
+  ui.dataset = el("select", { name: "dataset", onchange: () => localStorage.setItem("jobs.dataset", ui.dataset.value) },
+    datasets.map((d) => el("option", { value: d }, d)));
+  // Start on the dataset last trained on here, else the one the rig records into, else the one being reviewed.
+  const recording = await api("GET", "/api/recording").catch(() => null);
+  const candidates = [localStorage.getItem("jobs.dataset"), recording && recording.dataset, localStorage.getItem("episodes.dataset")];
+  const start = candidates.find((d) => d && datasets.includes(d));
+  if (start) ui.dataset.value = start;
   ui.preset = el("select", { name: "preset", onchange: renderForm }, ["tiny", "small", "paper"].map((p) => el("option", { value: p }, p)));
   ui.name = el("input", { name: "name", placeholder: "run name", size: 18 });
   ui.representation = el("select", { name: "representation" });

@@ -40,22 +40,29 @@ async function showSplit(view, heading) {
 async function loadFrozen() {
   clear(ui.result);
   clear(ui.audit);
-  try {
-    await showSplit(await api("GET", `${base()}/split`), "Frozen split");
-  } catch (err) {
-    if (err instanceof ApiError && err.status === 404) ui.result.append(el("p", { class: "muted" }, "This dataset has no frozen split yet."));
-    else throw err;
-  }
+  // The dataset's info says whether a split is frozen: no request that is bound to answer 404.
+  const info = await api("GET", base());
+  if (info.frozen_split) await showSplit(await api("GET", `${base()}/split`), "Frozen split");
+  else ui.result.append(el("p", { class: "muted" }, "This dataset has no frozen split yet."));
 }
 
 async function preview() {
   await attempt(async () => showSplit(await api("POST", `${base()}/split/preview`, config()), "Preview"));
 }
 
+/** Freeze; when a different split is frozen already the server refuses (409) and the page asks first. */
 async function freeze() {
   await attempt(async () => {
-    await showSplit(await api("PUT", `${base()}/split`, config()), "Frozen split");
-    toast("Split frozen into the dataset");
+    let view;
+    try {
+      view = await api("PUT", `${base()}/split`, config());
+    } catch (err) {
+      if (!(err instanceof ApiError && err.status === 409 && err.message.includes("frozen split"))) throw err;
+      if (!confirm(`${err.message.replace(/ \(send replace: true\)$/, "")}?`)) return;
+      view = await api("PUT", `${base()}/split`, { ...config(), replace: true });
+    }
+    await showSplit(view, "Frozen split");
+    toast(view.replaced ? `Split frozen; it replaced the split with digest ${view.replaced.slice(0, 12)}` : "Split frozen into the dataset");
   });
 }
 
