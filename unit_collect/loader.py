@@ -55,6 +55,18 @@ def _is_image(shape: tuple[int, ...], dtype: np.dtype) -> bool:
     return shape[0] >= 32 and shape[1] >= 32 and (len(shape) == 2 or shape[2] in (1, 3, 4))
 
 
+def _check_image_hw(image_hw: Any) -> tuple[int, int]:
+    """``image_hw`` as ``(height, width)`` of positive ints, or :class:`LoaderError` saying what is wrong."""
+    try:
+        h, w = image_hw
+    except (TypeError, ValueError):
+        raise LoaderError(f"image_hw must be (height, width) or None, got {image_hw!r}") from None
+    integers = all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in (h, w))
+    if not integers or h < 1 or w < 1:
+        raise LoaderError(f"image_hw must be two positive integers (height, width), got {image_hw!r}")
+    return int(h), int(w)
+
+
 def images_to_chw(
     images: np.ndarray, hw: tuple[int, int] | None = cv.MODEL_INPUT_HW, out: np.ndarray | None = None
 ) -> np.ndarray:
@@ -145,6 +157,10 @@ class TactileDataset(PerProcessStore, Dataset):
             raise LoaderError(f"pad_before and pad_after must be >= 0, got {pad_before}, {pad_after}")
         if side not in ("train", "val", "test", "all"):
             raise LoaderError(f"side must be train, val, test or all, got {side!r}")
+        if image_hw is not None:
+            image_hw = _check_image_hw(image_hw)
+        if keys is not None and len(keys) == 0:
+            raise LoaderError("keys is empty: name the data keys to load, or pass None for all of them")
         self.dataset_dir = Path(dataset_dir)
         self.side = side
         self.horizon = horizon

@@ -14,7 +14,7 @@ from loader_helpers import FRAMES, N_EPISODES
 
 from unit_collect.loader import LoaderError, TactileDataset, image_to_tensor
 from unit_collect.splits import NoSavedSplit, SplitConfig, make_split, save_split, split_indices
-from unit_collect.store import EpisodeStore
+from unit_collect.store import CorruptStoreError, EpisodeStore
 
 
 def _frames(ds: TactileDataset) -> list[int]:
@@ -148,3 +148,18 @@ def test_bad_arguments_are_clear_errors(store_path: Path) -> None:
         TactileDataset(store_path, side="all", keys=["label"], horizon=FRAMES + 1)
     with pytest.raises(IndexError):
         TactileDataset(store_path, side="all", keys=["label"])[N_EPISODES * FRAMES]
+    for hw in ((0, 0), (-5, 10), (128,), (128.0, 160), "128x160"):
+        with pytest.raises(LoaderError, match="image_hw must be"):
+            TactileDataset(store_path, side="all", keys=["cam_wrist"], image_hw=hw)  # type: ignore[arg-type]
+    with pytest.raises(LoaderError, match="keys is empty"):
+        TactileDataset(store_path, side="all", keys=[])
+
+
+def test_array_shorter_than_episode_ends_is_an_error_not_zeros(tmp_path: Path) -> None:
+    root = zarr.open_group(str(tmp_path / "unit" / "replay_buffer.zarr"), mode="w", zarr_format=2)
+    root.create_array("data/6Dpose", data=np.ones((15, 7), dtype=np.float32), chunks=(100, 7))
+    root.create_array("meta/episode_ends", data=np.array([10, 20], dtype=np.int64))
+    ds = TactileDataset(tmp_path / "unit", side="all", keys=["6Dpose"], drop_invalid=False)
+    assert len(ds) == 20 and float(ds[14]["6Dpose"][0]) == 1.0
+    with pytest.raises(CorruptStoreError, match="data/6Dpose has 15 rows but meta/episode_ends says 20"):
+        ds[15]

@@ -88,6 +88,23 @@ def test_show_without_a_saved_split_a_missing_store_and_an_empty_one(make_store,
     assert result.exit_code == 2 and "no episode to split" in result.stderr
 
 
+def test_show_refuses_the_options_of_a_new_split(make_store) -> None:
+    path = make_store(6)
+    assert _run(path, "--val-ratio", "0.5").exit_code == 0
+    saved = json.loads(_run(path, "--show", "--json").stdout)
+    # Even an option given at its default value is refused: it says the user expected it to act.
+    for args, named in (
+        (["--val-ratio", "0.1"], "--val-ratio"),
+        (["--seed", "7", "--mode", "stable"], "--seed, --mode"),
+        (["--dry-run", "--group-by", "object"], "--group-by, --dry-run"),
+    ):
+        result = _run(path, "--show", *args)
+        assert result.exit_code == 2 and "Traceback" not in result.output
+        assert f"makes no new one: drop {named}" in result.stderr
+    shown = json.loads(_run(path, "--json", "--show").stdout)
+    assert shown["digest"] == saved["digest"] and len(shown["val"]) == 3
+
+
 def test_a_second_writer_gets_a_clear_error_in_a_real_subprocess(make_store) -> None:
     path = make_store(3)
     with EpisodeStore.open(path, mode="a"):  # this process holds the writer lock

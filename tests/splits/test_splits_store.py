@@ -185,7 +185,7 @@ def test_saving_a_split_into_a_unit_store_adds_only_the_split_key(tmp_path: Path
     assert (
         set(after) - set(before) == {SPLIT_ATTR} and "unit_collect" not in after and "episodes" not in after
     )
-    with EpisodeStore.open(dataset) as store:  # still foreign; the positional uuids resolve the split
+    with EpisodeStore.open(dataset) as store:  # still foreign; the derived uuids resolve the split
         assert not store.is_native and "plain replay buffer" in store.info().summary()
         indices = split_indices(store, load_split(store))
         assert (

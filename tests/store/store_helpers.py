@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import numcodecs
 import numpy as np
+import zarr
 
 from unit_collect import conventions as cv
 from unit_collect.store import EpisodeStore
@@ -38,3 +42,36 @@ def check_episode(store: EpisodeStore, index: int, episode: int, n: int | None =
     for key, arr in want.items():
         got = store.read_range(key, sl.start, sl.stop)
         np.testing.assert_array_equal(got, arr, err_msg=f"{key} of episode {index}")
+
+
+def write_plain_store(
+    dataset: Path,
+    lengths: list[int],
+    *,
+    seed: int = 3,
+    image_chunk: int = 8,
+    rows: dict[str, int] | None = None,
+) -> dict[str, np.ndarray]:
+    """A replay buffer as diffusion_policy's ReplayBuffer writes one: lz4, multi-frame chunks, no attrs.
+
+    ``seed`` picks the frames; ``rows`` cuts an array short of ``episode_ends[-1]`` (a damaged store)."""
+    rng = np.random.default_rng(seed)
+    n = sum(lengths)
+    arrays = {
+        "tactile_left_image": rng.integers(0, 255, (n, *cv.TACTILE_SHAPE), dtype=np.uint8),
+        "6Dpose": rng.normal(size=(n, 7)).astype(np.float32),
+    }
+    arrays = {k: v[: (rows or {}).get(k, n)] for k, v in arrays.items()}
+    root = zarr.open_group(str(dataset / "replay_buffer.zarr"), mode="w", zarr_format=2)
+    lz4 = numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.NOSHUFFLE)
+    data = root.require_group("data")
+    chunks = {"tactile_left_image": (image_chunk, 240, 320, 3), "6Dpose": (max(n, 1), 7)}
+    for key, arr in arrays.items():
+        created = data.create_array(
+            key, shape=arr.shape, dtype=arr.dtype, chunks=chunks[key], compressors=lz4
+        )
+        if len(arr):
+            created[:] = arr
+    ends = np.cumsum(lengths).astype(np.int64)
+    root.require_group("meta").create_array("episode_ends", data=ends, compressors=None)
+    return arrays

@@ -221,3 +221,26 @@ def test_reader_during_a_live_write_sees_committed_episodes_only(filled, dataset
         with pytest.raises(IndexError):
             reader.read_frames(cv.TACTILE_KEY, [3])
     assert EpisodeStore.open(dataset).n_episodes == 2
+
+
+def test_raw_stream_shorter_than_its_records_is_an_error_not_zeros(dataset: Path, tmp_path: Path) -> None:
+    with EpisodeStore.create(dataset, durable=False) as store:
+        for e in range(2):
+            store.add_episode(episode_arrays(e, 3), raw={"mocap": {"t": np.arange(5.0) + 1}})
+    zarr.open_array(str(dataset / "replay_buffer.zarr" / "raw" / "mocap" / "data" / "t"), mode="r+").resize(
+        (7,)
+    )
+    with EpisodeStore.open(dataset) as store:
+        np.testing.assert_array_equal(store.raw("mocap", 0)["t"], np.arange(5.0) + 1)
+        with pytest.raises(
+            CorruptStoreError, match="raw/mocap/data/t has 7 samples but the episode records say 10"
+        ):
+            store.raw("mocap", 1)
+        with pytest.raises(
+            CorruptStoreError, match="raw/mocap/data/t has 7 samples, the episode records say 10"
+        ):
+            store.check_complete()
+        with EpisodeStore.create(tmp_path / "dst", durable=False) as dst:
+            with pytest.raises(CorruptStoreError, match="missing committed frames"):
+                dst.merge(store)
+            assert dst.n_episodes == 0

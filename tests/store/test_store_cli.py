@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import json
+import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from store_helpers import episode_arrays
+import zarr
+from store_helpers import episode_arrays, write_plain_store
 from typer.testing import CliRunner
 
 from unit_collect.cli import app
@@ -63,7 +67,7 @@ def test_compact_and_merge(filled, dataset: Path, tmp_path: Path) -> None:
     store.delete(0)
     store.close()
     result = runner.invoke(app, ["store", "compact", str(dataset)])
-    assert result.exit_code == 0 and "removed 1 episodes, frames 9 -> 6" in result.output
+    assert result.exit_code == 0 and "removed 1 episode, frames 9 -> 6, 2 episodes left" in result.output
     merged = tmp_path / "merged"
     result = runner.invoke(app, ["store", "merge", str(merged), str(dataset), str(dataset)])
     assert result.exit_code == 0, result.output
@@ -78,6 +82,78 @@ def test_merge_checks_every_source_before_writing(filled, dataset: Path, tmp_pat
     )
     assert result.exit_code == 2 and "does not exist" in result.output
     assert not (tmp_path / "new").exists()
+
+
+def _cli(*args: str | Path) -> subprocess.CompletedProcess:
+    return subprocess.run([str(CLI), *map(str, args)], capture_output=True, text=True, timeout=120)
+
+
+def _episode_uuids(dataset: Path) -> list[str]:
+    with EpisodeStore.open(dataset) as store:
+        return [m.uuid for m in store.episode_metas()]
+
+
+def test_merging_a_plain_store_again_or_a_copy_of_it_adds_nothing(tmp_path: Path) -> None:
+    write_plain_store(tmp_path / "unit", [3, 2, 0, 4])  # an empty episode has nothing to store
+    shutil.copytree(tmp_path / "unit", tmp_path / "copy")
+    first = _cli("store", "merge", tmp_path / "dst", tmp_path / "unit")
+    assert first.returncode == 0 and "added 3 episodes" in first.stdout, first.stderr
+    for source in ("unit", "copy"):
+        again = _cli("store", "merge", tmp_path / "dst", tmp_path / source)
+        assert again.returncode == 0
+        assert "added 0 episodes, skipped 3 already present and 0 deleted, 1 empty" in again.stdout
+    source_uuids = _episode_uuids(tmp_path / "unit")
+    assert _episode_uuids(tmp_path / "dst") == source_uuids[:2] + source_uuids[3:]
+    # One episode, one frame: the counts read right.
+    write_plain_store(tmp_path / "one", [1], seed=9)
+    one = _cli("store", "merge", tmp_path / "single", tmp_path / "one")
+    assert "added 1 episode," in one.stdout and "single/replay_buffer.zarr: 1 episode, 1 frame" in one.stdout
+
+
+def test_rerun_of_a_killed_plain_merge_copies_each_episode_once(tmp_path: Path) -> None:
+    n = 40
+    write_plain_store(tmp_path / "unit", [3] * n, image_chunk=3)
+    dst = tmp_path / "dst"
+    proc = subprocess.Popen(
+        [str(CLI), "store", "merge", str(dst), str(tmp_path / "unit")],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    attrs = dst / "replay_buffer.zarr" / ".zattrs"
+    deadline = time.monotonic() + 60
+    while proc.poll() is None and time.monotonic() < deadline:
+        try:
+            if len(json.loads(attrs.read_text())["episodes"]) >= 3:
+                break
+        except (OSError, ValueError, KeyError):
+            pass
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    assert proc.wait(timeout=30) == -signal.SIGKILL, "the merge finished before it could be killed"
+    copied = len(_episode_uuids(dst))
+    assert 3 <= copied < n
+    rerun = _cli("store", "merge", dst, tmp_path / "unit")
+    assert rerun.returncode == 0, rerun.stderr
+    assert f"added {n - copied} episodes, skipped {copied} already present" in rerun.stdout
+    assert _episode_uuids(dst) == _episode_uuids(tmp_path / "unit")
+    assert _cli("store", "verify", dst).returncode == 0
+
+
+def test_merge_refuses_a_source_missing_frames_before_creating_dst(tmp_path: Path) -> None:
+    write_plain_store(tmp_path / "good", [5, 5])
+    write_plain_store(tmp_path / "short", [10, 10], rows={"6Dpose": 15})
+    result = _cli("store", "merge", tmp_path / "dst", tmp_path / "good", tmp_path / "short")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "data/6Dpose has 15 rows, meta/episode_ends says 20" in result.stderr
+    assert not (tmp_path / "dst").exists()
+
+
+def test_negative_episode_ends_are_called_negative(tmp_path: Path) -> None:
+    write_plain_store(tmp_path / "neg", [5, 5])
+    ends = zarr.open_array(str(tmp_path / "neg" / "replay_buffer.zarr" / "meta" / "episode_ends"), mode="r+")
+    ends[:] = [-1, 10]
+    result = _cli("store", "info", tmp_path / "neg")
+    assert result.returncode == 2 and "meta/episode_ends has negative entries: [-1 10]" in result.stderr
 
 
 def _labelled_store(path: Path) -> Path:
@@ -200,11 +276,14 @@ def test_bench_store_runs_small(tmp_path: Path) -> None:
             "--codecs",
             "--json",
             "--workdir",
-            str(tmp_path),
+            str(tmp_path / "work"),
+            "--json-out",
+            str(tmp_path / "out dir" / "figures.json"),
         ],
     )
     assert result.exit_code == 0, result.output
     figures = json.loads(result.output)
+    assert json.loads((tmp_path / "out dir" / "figures.json").read_text()) == figures
     for rate in ("write", "read", "read_zarr_indexing", "baseline_read"):
         assert figures[rate]["per_s"] > 0 and figures[rate]["per_cpu_s"] > 0
     assert (
@@ -217,4 +296,4 @@ def test_bench_store_runs_small(tmp_path: Path) -> None:
     codecs = {c["codec"]: c for c in figures["codecs"]}
     assert len(codecs) == 9 and all(c["encode_per_s"] > 0 and c["ratio"] > 0.9 for c in codecs.values())
     assert codecs["jpeg q95 (lossy)"]["ratio"] > 5 * codecs["blosc lz4-5 bitshuffle (default)"]["ratio"]
-    assert list(tmp_path.iterdir()) == []  # cleaned up
+    assert list((tmp_path / "work").iterdir()) == []  # cleaned up

@@ -122,10 +122,15 @@ def test_episode_and_ids(filled) -> None:
     store = filled(3, 4)
     ep = store.episode(1, keys=[cv.POSE6D_KEY])
     assert list(ep.data) == [cv.POSE6D_KEY] and len(ep) == 4 and ep.meta.object == "obj1"
-    uid = store.episode_meta(-1).uuid
+    uid = store.episode_meta(1).uuid
     assert store.episode_slice(uid) == slice(3, 7) == store.episode_range(1)
-    with pytest.raises(EpisodeNotFoundError, match="out of range"):
+    with pytest.raises(EpisodeNotFoundError, match=r"out of range: .* has 2 episodes"):
         store.episode_meta(2)
+    # A stray -1 must not reach the last episode, neither for reads nor for edits.
+    for call in (store.episode_meta, store.delete, store.relabel, lambda i: store.trim(i, 0, 1)):
+        with pytest.raises(EpisodeNotFoundError, match="negative indexes are refused"):
+            call(-1)
+    assert store.active_episodes() == [0, 1] and store.episode_meta(1).trim is None
     with pytest.raises(EpisodeNotFoundError, match="uuid"):
         store.episode_meta("nope")
 
@@ -187,6 +192,10 @@ def test_create_refuses_existing_and_read_only_refuses_writes(filled, dataset: P
     filled(2).close()
     with pytest.raises(StoreExistsError, match="exist_ok"):
         EpisodeStore.create(dataset)
+    (dataset.parent / "afile").write_text("x")
+    for path in (dataset.parent / "afile", dataset.parent / "afile" / "sub"):
+        with pytest.raises(StoreExistsError, match=f"{dataset.parent / 'afile'} is a file, not a directory"):
+            EpisodeStore.create(path)
     again = EpisodeStore.create(dataset, exist_ok=True)
     assert again.n_episodes == 1
     again.close()
@@ -204,10 +213,13 @@ def test_attributes_round_trip(filled, dataset: Path) -> None:
         store.set_attr("episodes", [])
     with pytest.raises(ValueError, match="JSON"):
         store.set_attr("bad", object())
+    for value in (float("nan"), {"ratio": float("inf")}, [-float("inf")]):
+        with pytest.raises(ValueError, match="finite numbers only"):
+            store.set_attr("bad", value)
     store.close()
     reader = EpisodeStore.open(dataset)
     assert reader.get_attr("split")["mode"] == "unit" and reader.get_attr("missing", 3) == 3
-    assert reader.attrs == {"split": {"mode": "unit", "train": ["a"], "val": []}}
+    assert reader.attrs == {"split": {"mode": "unit", "train": ["a"], "val": []}}  # nothing "bad" saved
     assert json.loads((reader.zarr_path / ".zattrs").read_text())["split"]["train"] == ["a"]
 
 
@@ -231,5 +243,9 @@ def test_meta_validation() -> None:
         EpisodeMeta(trim=(5, 2))
     with pytest.raises(ValueError):
         EpisodeMeta(unknown_field=1)  # type: ignore[call-arg]
+    for bad in ("../../x", "a/b", ".hidden", "", "x" * 129, "with space"):
+        with pytest.raises(ValueError, match="uuid"):
+            EpisodeMeta(uuid=bad)
+    assert EpisodeMeta(uuid="ep-1_2.b").uuid == "ep-1_2.b"
     m = EpisodeMeta(created="2026-01-02T03:04:05")  # naive -> UTC
     assert m.created.tzinfo is not None and EpisodeMeta().uuid != EpisodeMeta().uuid

@@ -71,6 +71,7 @@ def _audit_summary(report: Any) -> str:
 
 
 def split_command(
+    ctx: typer.Context,
     dataset: Path = typer.Argument(..., help="Dataset directory (holding replay_buffer.zarr)."),
     val_ratio: float = typer.Option(
         0.1, "--val-ratio", help="Fraction of episodes (or groups) for val; 0 = none."
@@ -107,6 +108,20 @@ def split_command(
     from unit_collect import splits
     from unit_collect.store import EpisodeStore, StoreError
 
+    if show:
+        # --show prints what is saved; silently ignoring a ratio or seed given with it would mislead.
+        making = ("val_ratio", "test_ratio", "seed", "mode", "group_by", "max_train_episodes", "dry_run")
+        given = [
+            f"--{name.replace('_', '-')}"
+            for name in making
+            # typer ships its own click: compare the source's name, not click's enum
+            if getattr(ctx.get_parameter_source(name), "name", "DEFAULT") != "DEFAULT"
+        ]
+        if given:
+            raise _fail(
+                f"--show prints the split saved in the store and makes no new one: drop {', '.join(given)}"
+                " (or drop --show to make a split with them)"
+            )
     try:
         config = None
         if not show:

@@ -79,14 +79,14 @@ def compact(
     ),
 ) -> None:
     """Remove soft-deleted episodes for good and apply trims (rewrites the store; needs the writer lock)."""
-    from unit_collect.store import EpisodeStore
+    from unit_collect.store import EpisodeStore, count_noun
 
     with _user_errors(), EpisodeStore.open(dataset, mode="a") as store:
         before = store.n_frames
         removed = store.compact(drop_rejected=drop_rejected)
         typer.echo(
-            f"compacted {store.zarr_path}: removed {removed} episodes, frames {before} -> {store.n_frames}, "
-            f"{store.n_episodes} episodes left"
+            f"compacted {store.zarr_path}: removed {count_noun(removed, 'episode')}, frames {before} -> "
+            f"{store.n_frames}, {count_noun(store.n_episodes, 'episode')} left"
         )
 
 
@@ -99,10 +99,12 @@ def merge(
     Every source is checked against DST and against the other sources before anything is written:
     on any incompatibility DST is neither created nor changed.
     """
-    from unit_collect.store import EpisodeStore, NotAStoreError
+    from unit_collect.store import EpisodeStore, NotAStoreError, count_noun
 
     with _user_errors(), ExitStack() as stack:
         srcs = [stack.enter_context(EpisodeStore.open(src, mode="r")) for src in sources]
+        for src in srcs:  # a source missing committed frames is refused before DST is touched
+            src.check_complete()
         for j, later in enumerate(srcs):  # sources must agree with each other (DST may be new or empty)
             for earlier in srcs[:j]:
                 if earlier.zarr_path.resolve() != later.zarr_path.resolve():
@@ -121,11 +123,16 @@ def merge(
             store = stack.enter_context(EpisodeStore.create(dst))
         for path, src in zip(sources, srcs, strict=True):
             report = store.merge(src)
+            empty = f", {report.skipped_empty} empty (nothing to store)" if report.skipped_empty else ""
             typer.echo(
-                f"{path}: added {len(report.added)} episodes, skipped {len(report.skipped_duplicates)} "
-                f"already present and {report.skipped_deleted} deleted"
+                f"{path}: added {count_noun(len(report.added), 'episode')}, "
+                f"skipped {len(report.skipped_duplicates)} "
+                f"already present and {report.skipped_deleted} deleted{empty}"
             )
-        typer.echo(f"{store.zarr_path}: {store.n_episodes} episodes, {store.n_frames} frames")
+        typer.echo(
+            f"{store.zarr_path}: {count_noun(store.n_episodes, 'episode')}, "
+            f"{count_noun(store.n_frames, 'frame')}"
+        )
 
 
 def bench_store(
@@ -133,18 +140,30 @@ def bench_store(
     reads: int = typer.Option(1000, "--reads", min=10, help="Random single-frame reads per measurement."),
     workdir: Path | None = typer.Option(None, "--workdir", help="Where to write the temporary stores."),
     codecs: bool = typer.Option(False, "--codecs", help="Also compare the candidate image codecs."),
-    as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
+    as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON instead of the summary."),
+    json_out: Path | None = typer.Option(
+        None,
+        "--json-out",
+        metavar="PATH",
+        help="Also write the figures as JSON to PATH (its folder is created).",
+    ),
 ) -> None:
     """Live-write rate, random-read rate vs diffusion_policy's layout, and bytes per frame (one core)."""
     from unit_collect.store.bench import run_codec_bench, run_store_bench
 
     with _user_errors():
-        if workdir is not None:
-            workdir.mkdir(parents=True, exist_ok=True)  # like mkdir -p; a file in the way is an error
+        for folder in (workdir, json_out.parent if json_out else None):
+            if folder is not None:  # like mkdir -p, before the run so a bad path costs no figures
+                folder.mkdir(parents=True, exist_ok=True)
+        if json_out is not None and json_out.is_dir():
+            raise ValueError(f"--json-out {json_out} is a directory; give a file name")
         result = run_store_bench(frames, reads, workdir=workdir)
         table = run_codec_bench(min(frames, 40)) if codecs else []
+        figures = json.dumps({**result.model_dump(), "codecs": [c.model_dump() for c in table]}, indent=2)
+        if json_out is not None:
+            json_out.write_text(figures + "\n")
     if as_json:
-        typer.echo(json.dumps({**result.model_dump(), "codecs": [c.model_dump() for c in table]}, indent=2))
+        typer.echo(figures)
         return
     typer.echo(result.summary())
     if table:

@@ -28,6 +28,7 @@ from unit_collect.store.errors import (
     StoreLockedError,
     StoreWriteError,
     WriterStateError,
+    count_noun,
 )
 from unit_collect.store.meta import EpisodeMeta, EpisodeStatus
 from unit_collect.store.schema import KeySpec
@@ -56,4 +57,5 @@ __all__ = [
     "StoreLockedError",
     "StoreWriteError",
     "WriterStateError",
+    "count_noun",
 ]

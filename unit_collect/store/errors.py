@@ -60,3 +60,8 @@ class CorruptStoreError(StoreError):
 
 class IncompatibleStoreError(StoreError, ValueError):
     """Two stores (merge) or an episode and a store disagree on keys, shapes or dtypes."""
+
+
+def count_noun(n: int, noun: str) -> str:
+    """``"1 episode"``, ``"3 episodes"``: counts in messages and CLI output."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"

@@ -32,6 +32,7 @@ from unit_collect.store.errors import (
     FrameError,
     IncompatibleStoreError,
     StoreError,
+    count_noun,
 )
 from unit_collect.store.meta import EpisodeMeta
 from unit_collect.store.schema import KeySpec
@@ -74,8 +75,10 @@ class VerifyReport(BaseModel):
         """Human-readable lines for the CLI."""
         head = "OK" if self.ok else f"{len(self.errors)} ERROR(S)"
         lines = [
-            f"{head}: {self.path}: {self.n_episodes} episodes, {self.n_frames} frames, "
-            f"{self.chunks_checked} chunks {'decoded' if self.decoded else 'present (quick: not decoded)'}"
+            f"{head}: {self.path}: {count_noun(self.n_episodes, 'episode')}, "
+            f"{count_noun(self.n_frames, 'frame')}, "
+            f"{count_noun(self.chunks_checked, 'chunk')} "
+            f"{'decoded' if self.decoded else 'present (quick: not decoded)'}"
         ]
         lines += [f"  {p.severity}: {p.where}: {p.message}" for p in self.problems]
         return "\n".join(lines)
@@ -154,7 +157,9 @@ def verify_store(store: EpisodeStore, *, decode: bool = True) -> VerifyReport:
                 "(interrupted commit: the next open with mode='a' rewrites it)",
             )
         )
-    if len(ends) and (ends[0] < 0 or np.any(np.diff(ends) < 0)):
+    if len(ends) and ends.min() < 0:
+        problems.append(Problem(severity="error", where="meta/episode_ends", message="ends are negative"))
+    elif len(ends) and np.any(np.diff(ends) < 0):
         problems.append(
             Problem(severity="error", where="meta/episode_ends", message="ends are not non-decreasing")
         )
@@ -517,6 +522,10 @@ def check_mergeable(store: EpisodeStore, other: EpisodeStore) -> None:
     if other.zarr_path.resolve() == store.zarr_path.resolve():
         raise StoreError(f"cannot merge {store.zarr_path} into itself")
     where = f"cannot merge {other.zarr_path} into {store.zarr_path}"
+    try:
+        other.check_complete()
+    except CorruptStoreError as exc:
+        raise CorruptStoreError(f"{where}: {exc}") from exc
     if store.n_frames > 0 and other.n_frames > 0:
         mine = {k: store.spec(k) for k in store.keys}
         theirs = {k: other.spec(k) for k in other.keys}
@@ -555,13 +564,18 @@ def merge_store(store: EpisodeStore, other: EpisodeStore | str | os.PathLike) ->
             if meta.deleted:
                 report.skipped_deleted += 1
                 continue
-            if src.is_native and meta.uuid in have:
+            sl = src.episode_slice(i)
+            if sl.stop == sl.start:  # nothing to store (other tools' stores may hold empty episodes)
+                report.skipped_empty += 1
+                continue
+            # A plain source's uuids come from its episodes' contents (EpisodeStore._content_uuids), so
+            # they identify the same episode in a copy of the source and in a re-run merge too.
+            if meta.uuid in have:
                 report.skipped_duplicates.append(meta.uuid)
                 continue
             data = _trimmed_meta(meta, meta.n_frames or 0)
             data.update(n_frames=None, raw_samples={})
             if not src.is_native:
-                data.pop("uuid")  # foreign episodes get fresh uuids (theirs are only positional)
                 data["extra"] = {**data["extra"], "merged_from": str(src.zarr_path), "source_index": i}
             try:
                 index = _copy_episode(src, i, store, EpisodeMeta.model_validate(data))

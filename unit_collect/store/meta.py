@@ -19,6 +19,10 @@ EpisodeStatus = Literal["valid", "rejected"]
 STORE_MANAGED_FIELDS = frozenset({"uuid", "n_frames", "raw_samples", "recovered", "deleted", "trim"})
 
 
+#: What an episode uuid may look like: safe in file names, URLs and logs (no '/', no leading '.').
+UUID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$"
+
+
 def _utc_now() -> datetime:
     return datetime.now(timezone.utc)
 
@@ -39,7 +43,11 @@ class EpisodeMeta(BaseModel):
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
-    uuid: str = Field(default_factory=new_uuid, min_length=1, description="Stable id, kept across merges.")
+    uuid: str = Field(
+        default_factory=new_uuid,
+        pattern=UUID_PATTERN,
+        description="Stable id, kept across merges: letters, digits, '_', '-', '.' (not first), <= 128.",
+    )
     object: str | None = Field(None, description="Name of the pressed object, e.g. 'allen_key'.")
     sensor_serial: str | None = Field(None, description="GelSight serial, e.g. 'R0B 2G3K-V8RN', or 'sim'.")
     crop_profile: str | None = Field(None, description="Name of the crop used to make 240x320 frames.")

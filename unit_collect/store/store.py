@@ -28,6 +28,9 @@ Reading API for other modules (stable):
   safe to call from several threads or DataLoader workers (the store pickles in read mode).
 - ``store.episode(i, keys=None) -> Episode`` (arrays of the trimmed range + meta),
   ``store.raw(stream, i) -> dict[str, np.ndarray]``.
+- ``store.required_keys`` (the key set new frames must have, ``None`` while any is accepted),
+  ``store.check_complete()`` (raises if an array holds fewer rows than the episodes claim).
+- Episode ids: an index ``0 <= i < n_episodes`` (negative ones are refused) or a uuid.
 - ``store.get_attr(key, default)``, ``store.set_attr(key, value)``, ``store.del_attr(key)``,
   ``store.attrs`` (a copy of all of them): JSON user attributes in the root ``.zattrs`` (written
   atomically), for e.g. the frozen split.
@@ -35,13 +38,14 @@ Reading API for other modules (stable):
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
 import shutil
 import uuid as uuid_lib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -70,6 +74,7 @@ from unit_collect.store.errors import (
     StoreError,
     StoreExistsError,
     StoreWriteError,
+    count_noun,
 )
 from unit_collect.store.lock import WriterLock
 from unit_collect.store.meta import STORE_MANAGED_FIELDS, EpisodeMeta
@@ -144,6 +149,9 @@ class EpisodeStore:
         self._lock = lock
         self._writer: Any = None  # the live EpisodeWriter, if any
         self._closed = False
+        self._meta_list: list[EpisodeMeta] = []
+        # (starts, ends, first) while the uuids of episodes known only from episode_ends are not derived
+        self._uuids_pending: tuple[np.ndarray, np.ndarray, int] | None = None
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -176,7 +184,13 @@ class EpisodeStore:
                 f"{zdir} already exists: open it with EpisodeStore.open({str(dataset)!r}, mode='a') "
                 "or pass exist_ok=True"
             )
-        dataset.mkdir(parents=True, exist_ok=True)
+        try:
+            dataset.mkdir(parents=True, exist_ok=True)
+        except (FileExistsError, NotADirectoryError) as exc:
+            in_the_way = next((p for p in (dataset, *dataset.parents) if p.exists()), dataset)
+            raise StoreExistsError(
+                f"cannot create a store at {dataset}: {in_the_way} is a file, not a directory"
+            ) from exc
         lock = WriterLock(dataset)
         lock.acquire()
         try:
@@ -306,6 +320,7 @@ class EpisodeStore:
             str(self._zarr_dir), mode="r" if self._mode == "r" else "r+", zarr_format=2
         )
         self._native = isinstance(self._attrs.get("unit_collect"), dict)
+        self._uuids_pending = None
         self._arrays: dict[str, ArrayHandle] = {}
         if "data" in self._root:
             for name, arr in self._root["data"].arrays():
@@ -348,19 +363,97 @@ class EpisodeStore:
 
     def _adopt_foreign(self, zarr_ends: np.ndarray, first: int) -> None:
         """Synthesise metadata for episodes known only from ``meta/episode_ends``."""
-        if len(zarr_ends) and (np.any(np.diff(zarr_ends) < 0) or zarr_ends[0] < 0):
-            raise CorruptStoreError(
-                f"{self._zarr_dir}/meta/episode_ends is not non-decreasing: {zarr_ends[:20]}"
-            )
-        starts = np.concatenate([[0], zarr_ends[:-1]])
+        where = f"{self._zarr_dir}/meta/episode_ends"
+        if len(zarr_ends) and zarr_ends.min() < 0:
+            raise CorruptStoreError(f"{where} has negative entries: {zarr_ends[:20]}")
+        if len(zarr_ends) and np.any(np.diff(zarr_ends) < 0):
+            raise CorruptStoreError(f"{where} is not non-decreasing: {zarr_ends[:20]}")
+        self._warn_short_arrays(int(zarr_ends[-1]) if len(zarr_ends) else 0)
+        starts = np.concatenate([[0], zarr_ends[:-1]]).astype(np.int64)
         for i in range(first, len(zarr_ends)):
             n = int(zarr_ends[i] - starts[i])
-            # Deterministic uuid so a foreign store's "stable" split does not move between opens.
-            uid = uuid_lib.uuid5(FOREIGN_UUID_NAMESPACE, f"{i}:{starts[i]}:{zarr_ends[i]}").hex
-            self._metas.append(
-                EpisodeMeta(uuid=uid, n_frames=n, created=datetime(1970, 1, 1, tzinfo=timezone.utc))
-            )
+            self._meta_list.append(EpisodeMeta(n_frames=n, created=datetime(1970, 1, 1, tzinfo=timezone.utc)))
+        # Their uuids cost a read of some chunks: derive them when first asked for (a DataLoader
+        # worker that only reads frames never pays).
+        self._uuids_pending = (starts, np.asarray(zarr_ends, dtype=np.int64), first)
         self._ends = np.asarray(zarr_ends, dtype=np.int64).copy()
+
+    @property
+    def _metas(self) -> list[EpisodeMeta]:
+        """The episode records, in order (uuids of adopted episodes derived on first use)."""
+        if self._uuids_pending is not None:
+            starts, ends, first = self._uuids_pending
+            self._uuids_pending = None
+            for meta, uid in zip(
+                self._meta_list[first:], self._content_uuids(starts, ends, first), strict=True
+            ):
+                meta.uuid = uid
+        return self._meta_list
+
+    @_metas.setter
+    def _metas(self, metas: list[EpisodeMeta]) -> None:
+        self._meta_list = metas
+
+    def _warn_short_arrays(self, n_frames: int) -> None:
+        """Log arrays shorter than ``episode_ends[-1]`` (their missing rows raise when read)."""
+        for arr in self._arrays.values():
+            if arr.shape[0] < n_frames:
+                logger.warning(
+                    "%s/%s has %d rows but meta/episode_ends says %d: reading the missing rows fails",
+                    self._zarr_dir,
+                    arr.name,
+                    arr.shape[0],
+                    n_frames,
+                )
+
+    def _content_uuids(self, starts: np.ndarray, ends: np.ndarray, first: int) -> list[str]:
+        """uuids for episodes ``first..`` of a store without our records, from what they hold.
+
+        An episode's uuid hashes its length, every key's name, dtype and frame shape, and the decoded
+        values of its first and last frame of every key (an empty episode: the frame before it), plus
+        how many earlier episodes of the store hashed the same (so identical episodes in one store stay
+        apart). Not its position: a copy of the store (``cp -r``, another codec or chunking), a store
+        holding some of the same episodes in another order, or the store with episodes appended gives
+        the same episode the same uuid, and stores holding different frames never share one. Cost: one
+        read of the chunks holding those frames (about one chunk per episode and key).
+        """
+        rows_of: list[list[int]] = []
+        for i in range(first, len(ends)):
+            s, e = int(starts[i]), int(ends[i])
+            rows_of.append([s, e - 1] if e > s else ([s - 1] if s > 0 else []))
+        wanted = np.unique(np.asarray([r for rows in rows_of for r in rows], dtype=np.int64))
+        digests = [hashlib.sha256(f"{int(ends[i] - starts[i])}|".encode()) for i in range(first, len(ends))]
+        for key in sorted(self._arrays):
+            arr = self._arrays[key]
+            values = self._sample_rows(arr, wanted)
+            head = f"{key}|{np.dtype(arr.dtype).str}|{tuple(arr.frame_shape)}|".encode()
+            for digest, rows in zip(digests, rows_of, strict=True):
+                digest.update(head)
+                for r in rows:
+                    digest.update(values.get(r, b"<missing>"))
+        seen: dict[str, int] = {}
+        uids = []
+        for d in digests:
+            h = d.hexdigest()
+            seen[h] = seen.get(h, -1) + 1
+            uids.append(uuid_lib.uuid5(FOREIGN_UUID_NAMESPACE, f"{h}:{seen[h]}").hex)
+        return uids
+
+    @staticmethod
+    def _sample_rows(arr: ArrayHandle, rows: np.ndarray) -> dict[int, bytes]:
+        """Bytes of the given rows that exist and decode (a damaged chunk only leaves its rows out)."""
+        rows = rows[rows < arr.shape[0]]
+        if not len(rows):
+            return {}
+        try:
+            block = arr.read_rows(rows)
+            return {int(r): block[j].tobytes() for j, r in enumerate(rows)}
+        except Exception:  # a damaged chunk (numcodecs and zarr raise many types): go row by row
+            out = {}
+            for r in rows.tolist():
+                with suppress(Exception):  # verify names the chunk; the uuid does not use it
+                    out[r] = arr.read_rows(np.asarray([r]))[0].tobytes()
+            return out
 
     @property
     def _writing_path(self) -> Path:
@@ -389,7 +482,7 @@ class EpisodeStore:
     @property
     def n_episodes(self) -> int:
         """Committed episodes, including soft-deleted and rejected ones."""
-        return len(self._metas)
+        return len(self._meta_list)  # no uuid needed
 
     @property
     def n_frames(self) -> int:
@@ -441,7 +534,8 @@ class EpisodeStore:
 
     # ------------------------------------------------------------------ episodes
     def _index(self, episode: EpisodeId) -> int:
-        """Episode index from an index (negative counts from the end) or a uuid."""
+        """Episode index from an index (``0 <= i < n_episodes``; negative ones are refused, so a stray
+        ``-1`` never edits the last episode) or a uuid."""
         if isinstance(episode, str):
             for i, m in enumerate(self._metas):
                 if m.uuid == episode:
@@ -450,11 +544,16 @@ class EpisodeStore:
         if isinstance(episode, (bool, np.bool_)) or not isinstance(episode, (int, np.integer)):
             raise TypeError(f"episode must be an index or a uuid string, got {episode!r}")
         i = int(episode)
-        if not -self.n_episodes <= i < self.n_episodes:
+        if i < 0:
             raise EpisodeNotFoundError(
-                f"episode {i} out of range: {self._zarr_dir} has {self.n_episodes} episodes"
+                f"episode {i}: negative indexes are refused; {self._zarr_dir} has "
+                f"{count_noun(self.n_episodes, 'episode')}, indexed from 0"
             )
-        return i % self.n_episodes
+        if i >= self.n_episodes:
+            raise EpisodeNotFoundError(
+                f"episode {i} out of range: {self._zarr_dir} has {count_noun(self.n_episodes, 'episode')}"
+            )
+        return i
 
     def episode_meta(self, episode: EpisodeId) -> EpisodeMeta:
         """Metadata of one episode (a copy: change it with :meth:`relabel`)."""
@@ -478,7 +577,7 @@ class EpisodeStore:
         """The episode's frames after its trim, as a global slice (what readers should use)."""
         i = self._index(episode)
         full = self.episode_range(i)
-        trim = self._metas[i].trim
+        trim = self._meta_list[i].trim  # no uuid needed: frame reads stay free of the uuid derivation
         if trim is None:
             return full
         return slice(full.start + trim[0], full.start + min(trim[1], full.stop - full.start))
@@ -502,7 +601,14 @@ class EpisodeStore:
         counts = [m.raw_samples.get(stream, 0) for m in self._metas[: i + 1]]
         stop = int(sum(counts))
         start = stop - counts[-1]
-        return {name: arr.read_range(start, stop) for name, arr in self._raw_arrays[stream].items()}
+        arrays = self._raw_arrays[stream]
+        short = [a for a in arrays.values() if a.shape[0] < stop and stop > start]
+        if short:
+            raise CorruptStoreError(
+                f"{self._zarr_dir}/{short[0].name} has {short[0].shape[0]} samples but the episode "
+                f"records say {self._raw_committed(stream)}: samples {short[0].shape[0]}.. are missing"
+            )
+        return {name: arr.read_range(start, stop) for name, arr in arrays.items()}
 
     # ------------------------------------------------------------------ fast reads
     def read_frames(
@@ -520,7 +626,10 @@ class EpisodeStore:
             raise IndexError(
                 f"frame indices must lie in [0, {self.n_frames}) for {key!r}, got {idx.min()}..{idx.max()}"
             )
-        return self._array(key).read_rows(idx, out=out)
+        arr = self._array(key)
+        if len(idx):
+            self._require_rows(arr, int(idx.max()) + 1)
+        return arr.read_rows(idx, out=out)
 
     def read_range(self, key: str, start: int, stop: int) -> np.ndarray:
         """Rows ``[start, stop)`` of ``data/<key>`` (global frame indices, within the committed frames)."""
@@ -528,7 +637,19 @@ class EpisodeStore:
             raise IndexError(
                 f"range [{start}, {stop}) outside the {self.n_frames} committed frames of {key!r}"
             )
-        return self._array(key).read_range(start, stop)
+        arr = self._array(key)
+        if stop > start:
+            self._require_rows(arr, stop)
+        return arr.read_range(start, stop)
+
+    def _require_rows(self, arr: ArrayHandle, rows: int) -> None:
+        """Refuse to read rows an array does not have (chunk padding would read as made-up values)."""
+        if arr.shape[0] < rows:
+            raise CorruptStoreError(
+                f"{self._zarr_dir}/{arr.name} has {arr.shape[0]} rows but meta/episode_ends says "
+                f"{self.n_frames}: frames {arr.shape[0]}..{self.n_frames - 1} are missing "
+                "(run `unit-collect store verify`)"
+            )
 
     # ------------------------------------------------------------------ attributes
     @property
@@ -546,9 +667,11 @@ class EpisodeStore:
         if key in RESERVED_ATTRS:
             raise ValueError(f"attribute {key!r} is managed by the store; use another name")
         try:
-            json.dumps(value)
+            json.dumps(value, allow_nan=False)  # NaN/Infinity are not JSON: strict parsers reject them
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"attribute {key!r} is not JSON-serialisable: {exc}") from exc
+            raise ValueError(
+                f"attribute {key!r} is not JSON-serialisable (finite numbers only): {exc}"
+            ) from exc
         with self._editing():
             self._attrs[key] = value
             self._write_attrs(records=False)
@@ -607,8 +730,15 @@ class EpisodeStore:
 
     # ------------------------------------------------------------------ schema and low-level writes
     def _has_schema(self) -> bool:
-        """True once committed frames fix the store's key set, shapes and dtypes."""
-        return bool(self._arrays) and self.n_frames > 0
+        """True once committed frames fix the store's key set, shapes and dtypes, or (a plain replay
+        buffer made by other code) its declared arrays do, even with 0 rows: they are kept, not dropped."""
+        return bool(self._arrays) and (self.n_frames > 0 or not self._native)
+
+    @property
+    def required_keys(self) -> list[str] | None:
+        """The key set every new frame must have (sorted), or ``None`` while any key set is accepted
+        (one of our stores without frames). A recorder can check it before it starts."""
+        return self.keys if self._has_schema() else None
 
     def _check_keys(self, keys: Iterable[str], where: str) -> None:
         """The key set of new frames must equal the store's (once the store has any frames)."""
@@ -619,7 +749,8 @@ class EpisodeStore:
         if unknown or missing:
             parts = [f"unknown key(s) {unknown}"] if unknown else []
             parts += [f"missing key(s) {missing}"] if missing else []
-            raise FrameError(f"{where}: {'; '.join(parts)} (store keys: {sorted(have)})")
+            declared = "" if self.n_frames else ", declared by this plain replay buffer's empty arrays"
+            raise FrameError(f"{where}: {'; '.join(parts)} (store keys: {sorted(have)}{declared})")
 
     def _schema_for(self, sample: Mapping[str, Any], where: str) -> dict[str, KeySpec]:
         """Specs for a frame's keys: the store's, or new ones if the store has no frames yet."""
@@ -915,7 +1046,7 @@ class EpisodeStore:
                 raise type(exc)(
                     exc.errno,
                     f"{exc.strerror}; nothing of this episode was committed, "
-                    f"the {self.n_episodes} committed episodes are intact",
+                    f"committed episodes intact: {self.n_episodes}",
                 ) from exc
             raise
         self._write_progress(None)
@@ -1058,6 +1189,24 @@ class EpisodeStore:
         removed = compact_store(self, drop_rejected=drop_rejected)
         self._load()
         return removed
+
+    def check_complete(self) -> None:
+        """Raise :class:`CorruptStoreError` naming every array (data and raw) that holds fewer rows
+        than the committed episodes claim; cheap (reads no chunk), works on read-only stores."""
+        short = [
+            f"{arr.name} has {arr.shape[0]} rows, meta/episode_ends says {self.n_frames}"
+            for arr in (self._arrays[k] for k in self.keys)
+            if arr.shape[0] < self.n_frames
+        ]
+        for stream in self.raw_streams:
+            need = self._raw_committed(stream)
+            short += [
+                f"{arr.name} has {arr.shape[0]} samples, the episode records say {need}"
+                for arr in self._raw_arrays[stream].values()
+                if arr.shape[0] < need
+            ]
+        if short:
+            raise CorruptStoreError(f"{self._zarr_dir} is missing committed frames: {'; '.join(short)}")
 
     def check_mergeable(self, other: EpisodeStore) -> None:
         """Raise :class:`IncompatibleStoreError` (or :class:`StoreError` for the store itself) unless
