@@ -11,16 +11,18 @@ from __future__ import annotations
 
 import abc
 import contextlib
+import ipaddress
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 if TYPE_CHECKING:
+    from hardware.natnet.client import NatNetClient
     from hardware.natnet.sim_motive import SimMotiveConfig
     from hardware.sim.scenario import Scenario
 
@@ -60,6 +62,8 @@ class MocapStats(BaseModel):
     frames: int = Field(0, description="frames received since connect")
     drops: int = Field(0, description="frames missing from the frame-number sequence")
     malformed: int = Field(0, description="packets that could not be parsed (dropped and logged)")
+    foreign: int = Field(0, description="packets from other addresses than the server's (dropped)")
+    requeries: int = Field(0, description="server info asked again after a run of unparseable frames")
     software_latency_ms: float | None = Field(None, description="Motive transmit minus data received")
     system_latency_ms: float | None = Field(None, description="Motive transmit minus mid-exposure")
     last_frame_age_s: float | None = Field(None, description="host seconds since the last frame arrived")
@@ -156,30 +160,53 @@ def open_mocap(
     """
     from hardware.natnet.client import NatNetClient
 
-    spec = spec.strip()
-    if spec == "none":
+    kind = spec.strip().lower()
+    if kind == "none":
         return None
-    if spec == "sim":
+    if kind == "sim":
         from hardware.natnet.sim_motive import SimMotive, SimMotiveConfig
 
         config = (sim or SimMotiveConfig()).model_copy(update={"command_port": 0, "data_port": 0})
         server = SimMotive(config, scenario=scenario)
         return NatNetClient.for_server(server, bodies=bodies, connect_timeout_s=connect_timeout_s)
-    if spec.startswith("natnet://"):
-        host, port, query = parse_natnet_spec(spec)
-        up = query.get("up", "y").lower()
-        if up not in ("y", "z"):
-            raise MocapSpecError(f"mocap spec {spec!r}: up must be y or z, got {up!r}")
-        return NatNetClient(
-            host,
-            port,
-            multicast=query.get("multicast", "0").lower() in ("1", "true", "yes"),
-            local_ip=query.get("local", "0.0.0.0"),
-            up_axis=up,
-            bodies=bodies,
-            connect_timeout_s=connect_timeout_s,
-        )
+    if kind.startswith("natnet://"):
+        return natnet_client(spec, bodies=bodies, connect_timeout_s=connect_timeout_s)
     raise MocapSpecError(f"unknown mocap spec {spec!r}: use none, sim or natnet://HOST[:PORT]")
+
+
+def natnet_client(spec: str, **kwargs: Any) -> NatNetClient:
+    """A (not yet connected) client for ``natnet://HOST[:PORT][?multicast=1&up=y|z&local=IP]`` (or the
+    same without ``natnet://``), with every option of the spec applied: ``record``'s ``--mocap`` and
+    ``devices --natnet`` both come here. ``kwargs`` go to :class:`NatNetClient` (``bodies=``, ...)."""
+    from hardware.natnet.client import NatNetClient
+
+    host, port, query = parse_natnet_spec(spec)
+    up = query.get("up", "y").lower()
+    if up not in ("y", "z"):
+        raise MocapSpecError(f"mocap spec {spec!r}: up must be y or z, got {up!r}")
+    multicast = query.get("multicast", "0").lower()
+    if multicast not in _FLAGS:
+        raise MocapSpecError(f"mocap spec {spec!r}: multicast must be 1 or 0, got {multicast!r}")
+    return NatNetClient(
+        host,
+        port,
+        multicast=_FLAGS[multicast],
+        local_ip=query.get("local", "0.0.0.0"),
+        up_axis=up,  # type: ignore[arg-type]  (checked above)
+        **kwargs,
+    )
+
+
+_FLAGS = {
+    "1": True,
+    "true": True,
+    "yes": True,
+    "on": True,
+    "0": False,
+    "false": False,
+    "no": False,
+    "off": False,
+}
 
 
 def check_port(port: int | str, where: str) -> int:
@@ -202,11 +229,25 @@ def parse_natnet_spec(spec: str) -> tuple[str, int, dict[str, str]]:
     from hardware.natnet.protocol import DEFAULT_COMMAND_PORT
 
     text = spec.strip()
-    url = urlsplit(text if "://" in text else "natnet://" + text)
+    url = urlsplit(text if "://" in text else "natnet://" + text)  # the scheme comes out lower case
     if url.scheme != "natnet":
         raise MocapSpecError(f"mocap spec {spec!r}: use natnet://HOST[:PORT]")
     if not url.hostname:
         raise MocapSpecError(f"mocap spec {spec!r} names no host; use natnet://HOST[:PORT]")
+    if ":" in url.hostname:
+        raise MocapSpecError(
+            f"mocap spec {spec!r}: {url.hostname} is an IPv6 address, which NatNet does not support (Motive "
+            "streams over IPv4): give Motive's IPv4 address or host name"
+        )
+    local = {k: v[-1] for k, v in parse_qs(url.query).items()}.get("local")
+    if local is not None:
+        try:
+            ipaddress.IPv4Address(local)
+        except ValueError:
+            raise MocapSpecError(
+                f"mocap spec {spec!r}: local={local!r} is not an IPv4 address (give this host's interface "
+                "address facing Motive)"
+            ) from None
     # The port as typed (urlsplit's .port rejects bad ones with a message that names no spec).
     after_host = url.netloc.rpartition("]")[2] if url.netloc.startswith("[") else url.netloc
     _, colon, port_text = after_host.rpartition(":")
@@ -228,6 +269,7 @@ __all__ = [
     "MocapStats",
     "RigidBodySample",
     "check_port",
+    "natnet_client",
     "open_mocap",
     "parse_natnet_spec",
 ]

@@ -36,6 +36,16 @@ log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
 _JPEG_SUFFIXES = (".jpg", ".jpeg")
+_TACTILE_WH = (TACTILE_SHAPE[1], TACTILE_SHAPE[0])
+
+
+def _image_size(path: Path) -> tuple[int, int] | None:
+    """``(width, height)`` of an image file (a JPEG's from its header), ``None`` if it does not read."""
+    data = np.fromfile(path, np.uint8)
+    if path.suffix.lower() in _JPEG_SUFFIXES:
+        return jpeg_size(data[:65536])
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    return (image.shape[1], image.shape[0]) if image is not None else None
 
 
 class VideoSensor(TactileSensor):
@@ -81,7 +91,8 @@ class VideoSensor(TactileSensor):
             serial="video",
             device=str(self.path),
             raw_size=self._size,
-            crop=f"{self.crop} per side",
+            # Frames already 240x320 (stored tactile frames) are taken as they are: nothing is cropped.
+            crop="none (frames already 240x320)" if self._size == _TACTILE_WH else f"{self.crop} per side",
             rate_hz=self._rate,
             settings={"loop": self.loop, "frames": len(self._files) or None, "raw_mjpg": self._raw_packets},
             markers=self._tracker is not None,
@@ -97,6 +108,7 @@ class VideoSensor(TactileSensor):
                 raise DeviceNotFound(
                     f"video:{self.path}: the folder has no images ({', '.join(IMAGE_SUFFIXES)})"
                 )
+            self._size = self._size or _image_size(self._files[0])
         else:
             self._open_video()
         self._pos = 0
@@ -109,6 +121,8 @@ class VideoSensor(TactileSensor):
         cap = cv2.VideoCapture(str(self.path))
         if not cap.isOpened():
             raise DeviceNotFound(f"video:{self.path}: OpenCV cannot open this video")
+        width, height = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        self._size = self._size or ((width, height) if width > 0 and height > 0 else None)
         fps = cap.get(cv2.CAP_PROP_FPS)
         self._rate = self.rate_hz or (fps if fps and fps > 0 else NOMINAL_FPS)
         # Ask for the undecoded packets: MJPG packets then take the live sensor's reduced-size decode.
@@ -158,7 +172,7 @@ class VideoSensor(TactileSensor):
     def _process_jpeg(self, data: np.ndarray) -> np.ndarray:
         size = jpeg_size(data[:65536])
         self._size = self._size or size
-        if size == (TACTILE_SHAPE[1], TACTILE_SHAPE[0]):  # a stored tactile frame: no crop, no resize
+        if size == _TACTILE_WH:  # a stored tactile frame: no crop, no resize
             image = cv2.imdecode(data, cv2.IMREAD_COLOR)
             if image is None:
                 raise FrameDecodeError("JPEG did not decode")

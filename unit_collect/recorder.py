@@ -37,6 +37,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
+import zarr
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from hardware.errors import DeviceDisconnected, HardwareError, ReadTimeout, UnknownRigidBody
@@ -178,13 +179,15 @@ class LiveFrame:
 
 @dataclass(frozen=True)
 class EpisodeResult:
-    """How an episode ended: its store index (``None`` when cancelled in the countdown), frames, tags."""
+    """How an episode ended: its store index and uuid (``None`` when not committed, e.g. cancelled in
+    the countdown), frames, tags."""
 
     index: int | None
     frames: int
     duration_s: float
     tags: tuple[str, ...]
     reason: str
+    uuid: str | None = None
 
 
 FrameListener = Callable[[LiveFrame], None]
@@ -432,11 +435,9 @@ class Recorder:
         by itself after ``round(duration_s * rate_hz)`` ticks. Raises ``RuntimeError`` when an episode
         is already running.
         """
-        if duration_s is not None and not round(duration_s * self.config.rate_hz) >= 1:
-            raise ValueError(
-                f"duration_s must last at least one tick (1/{self.config.rate_hz:g} s), got {duration_s}"
-            )
-        check_store_keys(self.store, self.frame_keys())
+        if duration_s is not None:
+            check_duration(duration_s, self.config.rate_hz)
+        check_store_layout(self.store, self.layout())
         self.connect()
         with self._lock:
             if self._start_req is not None or self._episode is not None:
@@ -473,12 +474,41 @@ class Recorder:
         with self._lock:
             return self._results[-1] if self._results else None
 
-    def discard_last(self) -> None:
-        """Discard the last committed episode (re-record it). Not allowed while recording."""
+    @property
+    def last_committed(self) -> EpisodeResult | None:
+        """The last episode this recorder committed (``None`` before the first one)."""
+        with self._lock:
+            return next((r for r in reversed(self._results) if r.index is not None), None)
+
+    def discard_last(self) -> EpisodeMeta:
+        """Remove, for good, the episode this recorder committed last (to record it again at once);
+        returns its metadata.
+
+        Raises ``RuntimeError`` while an episode is being recorded, when this recorder has committed no
+        episode, and when the store's last episode is no longer that one (it was discarded already):
+        it never removes an episode it did not record. The dashboard's Discard last does not use this:
+        it soft-deletes that episode instead, so it can be undone (see docs/dashboard.md).
+        """
         with self._lock:
             if self._start_req is not None or self._episode is not None:
                 raise RuntimeError("cannot discard while an episode is being recorded: stop() first")
-            self.store.discard_last()
+            last = self.last_committed
+            if last is None:
+                raise RuntimeError("this recorder has committed no episode to discard")
+            n = self.store.n_episodes
+            if n == 0 or self.store.episode_meta(n - 1).uuid != last.uuid:
+                raise RuntimeError(
+                    f"the store's last episode is not episode {last.index} ({last.uuid}) that this "
+                    "recorder committed last (discarded already?): nothing discarded"
+                )
+            meta = self.store.discard_last()
+            self._committed_minutes = self._minutes_for(self._object_name)
+            return meta
+
+    def refresh_minutes(self) -> None:
+        """Re-read the minutes recorded toward the target after the store's episodes were edited
+        elsewhere (deleted, undeleted, rejected, relabelled): only active episodes count."""
+        with self._lock:
             self._committed_minutes = self._minutes_for(self._object_name)
 
     @property
@@ -669,11 +699,20 @@ class Recorder:
     def _mark_mocap_faults(self, ep: _Episode, now: float) -> None:
         """Tag the episode when the mocap fell silent or restarted during it (poses invalid meanwhile)."""
         with self._mocap_lock:
-            silent = self._mocap_state(now) == "silent"
+            state = self._mocap_state(now)
             restarts = self._mocap_restarts - ep.mocap_restarts0
-        if silent and TAG_MOCAP_SILENT not in ep.tags:
-            ep.mark(TAG_MOCAP_SILENT, f"no mocap frame for over {self.config.mocap_silent_s} s")
-            log.warning("mocap is silent: the poses of the coming frames are not valid")
+        # "waiting": not one frame since the source connected (a server that answers but does not
+        # stream, multicast that does not reach us): as silent as a stream that stopped.
+        never = state == "waiting" and now - ep.t_start > self.config.mocap_silent_s
+        if (state == "silent" or never) and TAG_MOCAP_SILENT not in ep.tags:
+            if never:
+                ep.mark(TAG_MOCAP_SILENT, "no mocap frame at all since the mocap source connected")
+                log.warning(
+                    "no mocap frame has arrived since connecting: the poses of this episode are not valid"
+                )
+            else:
+                ep.mark(TAG_MOCAP_SILENT, f"no mocap frame for over {self.config.mocap_silent_s} s")
+                log.warning("mocap is silent: the poses of the coming frames are not valid")
         if restarts > ep.mocap_restarts:
             ep.mocap_restarts = restarts
             ep.mark(TAG_MOCAP_RESTARTED, "mocap server restarted (frame numbers went back)")
@@ -757,7 +796,12 @@ class Recorder:
             ep.writer.abort()
             reason = f"{reason}; not committed: {e}"
         result = EpisodeResult(
-            index, ep.writer.n_frames if index is not None else 0, duration, tuple(ep.tags), reason
+            index,
+            ep.writer.n_frames if index is not None else 0,
+            duration,
+            tuple(ep.tags),
+            reason,
+            uuid=ep.writer.meta.uuid if index is not None else None,
         )
         with self._lock:
             self._episode = None
@@ -917,6 +961,10 @@ class Recorder:
         """The per-frame keys this recorder writes (see :func:`frame_keys`)."""
         return frame_keys(self.sensor.info, with_mocap=self.mocap is not None)
 
+    def layout(self) -> RigLayout:
+        """What this recorder writes into its store (see :func:`rig_layout`)."""
+        return rig_layout(self.sensor.info, self.config, with_mocap=self.mocap is not None)
+
     def _check_bodies(self) -> None:
         names = list(self.mocap.rigid_bodies)
         missing = [b for b in self._bodies if b not in names]
@@ -941,9 +989,10 @@ class Recorder:
             "clock_jumps": self._clock_jumps,
             "mocap_restarts": ep.mocap_restarts,
         }
-        ep.writer.meta = meta.model_copy(
-            update={"tags": tags, "notes": notes, "extra": {**meta.extra, "recording": stats}}
-        )
+        extra = {**meta.extra, "recording": stats}
+        if self.mocap is not None:
+            extra[POSE_FRAME_EXTRA] = self.layout().pose_frame
+        ep.writer.meta = meta.model_copy(update={"tags": tags, "notes": notes, "extra": extra})
 
     def _minutes_for(self, object_name: str | None) -> float:
         """Minutes of active committed episodes of ``object_name`` in the store."""
@@ -998,6 +1047,104 @@ def check_store_keys(store: EpisodeStore, keys: frozenset[str]) -> None:
     raise FrameError(f"{store.path} was recorded with other keys: {'; '.join(parts)}; {hint}")
 
 
+#: Longest episode ``duration_s`` accepted (a day): a typo such as ``inf`` or ``1e308`` is refused.
+MAX_EPISODE_S = 24 * 3600.0
+
+PoseFrame = Literal["sensor", "world"]
+#: Where an episode's ``extra`` says which frame its ``6Dpose`` is in (see :func:`pose_frame_of`).
+POSE_FRAME_EXTRA = "pose_frame"
+
+#: Raw mocap fields written per sample, besides ``<body>_pose`` and ``<body>_valid`` per rigid body.
+_RAW_BASE_FIELDS = (TIMESTAMP_KEY, "t_received", "frame_number")
+
+
+def check_duration(duration_s: float, rate_hz: float, *, name: str = "duration_s") -> None:
+    """Raise ``ValueError`` (starting with ``name``) unless ``duration_s`` is finite, at most
+    ``MAX_EPISODE_S`` and lasts at least one tick at ``rate_hz``."""
+    if not math.isfinite(duration_s) or not 0 < duration_s <= MAX_EPISODE_S:
+        raise ValueError(
+            f"{name}: {duration_s!r} is out of range (allowed: > 0 and <= {MAX_EPISODE_S:g} s, a day)"
+        )
+    if round(duration_s * rate_hz) < 1:
+        raise ValueError(f"{name}: {duration_s:g} s is shorter than one tick (1/{rate_hz:g} s)")
+
+
+def raw_fields(bodies: tuple[str, ...]) -> frozenset[str]:
+    """The fields of a raw mocap sample recorded for rigid ``bodies``."""
+    return frozenset((*_RAW_BASE_FIELDS, *(f"{b}_{part}" for b in bodies for part in ("pose", "valid"))))
+
+
+@dataclass(frozen=True)
+class RigLayout:
+    """What a rig writes into a store, all of which must match the store's earlier episodes: the
+    per-frame ``keys``, the raw mocap stream and its fields (``None``/empty without mocap) and the frame
+    of reference of ``6Dpose``: ``"sensor"`` (``T_sensor_object``) or ``"world"`` (single-body mode)."""
+
+    keys: frozenset[str]
+    raw_stream: str | None = None
+    raw_fields: frozenset[str] = frozenset()
+    pose_frame: PoseFrame | None = None
+
+
+def rig_layout(info: SensorInfo, config: RecorderConfig, *, with_mocap: bool) -> RigLayout:
+    """The :class:`RigLayout` of a sensor described by ``info`` recording with ``config``."""
+    keys = frame_keys(info, with_mocap=with_mocap)
+    if not with_mocap:
+        return RigLayout(keys)
+    bodies = tuple(b for b in (config.sensor_body, config.object_body) if b)
+    frame: PoseFrame = "sensor" if config.sensor_body else "world"
+    return RigLayout(keys, config.raw_stream, raw_fields(bodies), frame)
+
+
+def pose_frame_of(meta: EpisodeMeta) -> PoseFrame | None:
+    """The frame of an episode's ``6Dpose``: recorded in ``extra["pose_frame"]``; for episodes recorded
+    before that, read from the recorder settings the CLI kept (``extra["recorder"]["sensor_body"]``);
+    ``None`` when the metadata does not say."""
+    frame = meta.extra.get(POSE_FRAME_EXTRA)
+    if frame in ("sensor", "world"):
+        return frame
+    recorder = meta.extra.get("recorder")
+    if isinstance(recorder, dict) and "sensor_body" in recorder:
+        return "sensor" if recorder["sensor_body"] else "world"
+    return None
+
+
+def check_store_layout(store: EpisodeStore, layout: RigLayout) -> None:
+    """Raise ``FrameError`` when ``store`` holds episodes that ``layout`` does not match: other frame
+    keys (:func:`check_store_keys`), another pose frame of reference (world poses beside sensor-frame
+    ones in one ``6Dpose`` array), or other raw mocap fields (other rigid bodies: the raw stream would
+    be lost). Said before the countdown, not after minutes of recording."""
+    check_store_keys(store, layout.keys)
+    if store.n_frames == 0 or layout.pose_frame is None:
+        return
+    frames = {f for f in map(pose_frame_of, store.episode_metas()) if f is not None}
+    if not frames and isinstance(store.conventions, dict) and POSE6D_KEY in store.keys:
+        frames = {store.conventions.get("pose_frame")} & {"sensor", "world"}
+    if frames and frames != {layout.pose_frame}:
+        have = " and ".join(sorted(frames))
+        how = "--sensor-body none (single-body mode)" if "world" in frames else "a --sensor-body"
+        raise FrameError(
+            f"{store.path} holds {have}-frame poses (6Dpose) but this rig would record "
+            f"{layout.pose_frame}-frame poses; record with {how} like its other episodes, or into another "
+            "dataset"
+        )
+    have_fields = _raw_stream_fields(store, layout.raw_stream) if layout.raw_stream else None
+    if have_fields is not None and have_fields != layout.raw_fields:
+        raise FrameError(
+            f"{store.path} keeps raw mocap stream {layout.raw_stream!r} with fields {sorted(have_fields)}, "
+            f"but this rig would record {sorted(layout.raw_fields)} (other rigid bodies); record with the "
+            "--sensor-body / --object-body names of its other episodes, or into another dataset"
+        )
+
+
+def _raw_stream_fields(store: EpisodeStore, stream: str) -> frozenset[str] | None:
+    """The fields of raw ``stream`` in ``store`` (``raw/<stream>/data/<field>``), ``None`` if absent."""
+    if stream not in store.raw_streams:
+        return None
+    group = zarr.open_group(str(store.zarr_path), path=f"raw/{stream}/data", mode="r", zarr_format=2)
+    return frozenset(group.array_keys())
+
+
 def check_rate(config: RecorderConfig, info: SensorInfo) -> None:
     """Raise ``ValueError`` when ``config.rate_hz`` exceeds the sensor's frame rate."""
     fps = info.rate_hz
@@ -1042,7 +1189,7 @@ def open_rig(
 
     kind, _, arg = sensor_spec.partition(":")
     sim_sensor = kind.strip().lower() == "sim"
-    sim_mocap = mocap_spec.strip() == "sim"
+    sim_mocap = mocap_spec.strip().lower() == "sim"
     scenario = None
     if sim_sensor or sim_mocap:
         from hardware.sim import OBJECT_NAMES, Scenario, UnknownObject

@@ -7,7 +7,11 @@ names to streaming ids. One receive thread then reads every packet, parses it wi
 this host's clock (:mod:`hardware.natnet.clock`) and calls the listeners.
 
 The receive thread never dies of bad input: malformed packets are counted and logged (at most one log
-line per 5 s), a failing listener is logged. In unicast it keeps the stream alive with keep-alives.
+line per 5 s), a failing listener is logged. Packets count only from the server: server info and model
+definitions from the command port we talk to, frames from the server's address; others are dropped and
+counted (``stats().foreign``), so a stray server info cannot replace the real one. A run of frames that
+do not parse makes the client ask for the server info again (``stats().requeries``). In unicast it
+keeps the stream alive with keep-alives.
 When the server falls silent it keeps asking for a connection; when Motive restarts (a new server
 info, frame numbers going back, or the "models changed" flag) it fetches the model definitions again,
 restarts the clock estimate and logs it.
@@ -38,6 +42,19 @@ logger = logging.getLogger(__name__)
 
 _HINT = "run `unit-collect devices` to test the connection"
 _REORDER_WINDOW = 8  # a frame this many numbers behind the newest is a reordered packet, not a restart
+# This many frames in a row that do not parse (and no good one between) mean our idea of the server
+# (its NatNet version) is wrong, not that the network flipped bits: ask for the server info again.
+_MALFORMED_RUN = 10
+_REQUERY_INTERVAL_S = 1.0
+# Messages that only the server's command port sends; anything else from elsewhere is a stray packet.
+_COMMAND_MESSAGES = frozenset(
+    {
+        nn.MessageId.SERVER_INFO,
+        nn.MessageId.MODEL_DEF,
+        nn.MessageId.MESSAGE_STRING,
+        nn.MessageId.UNRECOGNIZED_REQUEST,
+    }
+)
 _NAN_POSE = np.full(7, np.nan)
 
 
@@ -97,6 +114,7 @@ class NatNetClient(MocapSource):
         self._stop = threading.Event()
         self._cond = threading.Condition()
         self._malformed_log = _RateLimitedLog()
+        self._foreign_log = _RateLimitedLog()
         self._error_log = _RateLimitedLog()
         self._reset_state()
 
@@ -123,6 +141,11 @@ class NatNetClient(MocapSource):
         self._frames = 0
         self._drops = 0
         self._malformed = 0
+        self._malformed_run = 0  # frames in a row that did not parse
+        self._foreign = 0
+        self._last_foreign: tuple[str, int] | None = None  # the last stray sender, for the messages
+        self._requeries = 0
+        self._last_requery = 0.0
         self._reconnects = 0
         self._recent: collections.deque[tuple[float, float, float]] = collections.deque()
         self._tracking: dict[str, bool] = {}
@@ -192,10 +215,17 @@ class NatNetClient(MocapSource):
             with self._cond:
                 self._cond.wait(min(0.25, max(0.0, deadline - time.monotonic())))
             if self._info is None and time.monotonic() >= deadline:
+                other = self._last_foreign
+                elsewhere = (
+                    f" (a NatNet answer came from {other[0]}:{other[1]} instead: if that is Motive, give "
+                    "that address and port)"
+                    if other
+                    else ""
+                )
                 raise DeviceNotFound(
-                    f"no NatNet server answered at {self.address} within {self.connect_timeout_s:g} s: "
-                    "check that Motive is running with streaming on (Edit > Settings > Streaming), the "
-                    f"address and command port, unicast/multicast, and the firewall; {_HINT}"
+                    f"no NatNet server answered at {self.address} within {self.connect_timeout_s:g} s"
+                    f"{elsewhere}: check that Motive is running with streaming on (Edit > Settings > "
+                    f"Streaming), the address and command port, unicast/multicast, and the firewall; {_HINT}"
                 )
         info = self._info
         logger.info(
@@ -271,6 +301,8 @@ class NatNetClient(MocapSource):
                 frames=self._frames,
                 drops=self._drops,
                 malformed=self._malformed,
+                foreign=self._foreign,
+                requeries=self._requeries,
                 software_latency_ms=float(np.mean([r[1] for r in recent])) if recent else None,
                 system_latency_ms=float(np.mean([r[2] for r in recent])) if recent else None,
                 last_frame_age_s=None if self._last_frame_mono is None else now - self._last_frame_mono,
@@ -339,25 +371,63 @@ class NatNetClient(MocapSource):
     def _drain(self, s: socket.socket) -> None:
         while True:
             try:
-                packet, _addr = s.recvfrom(nn.MAX_PACKET_BYTES)
+                packet, addr = s.recvfrom(nn.MAX_PACKET_BYTES)
             except (BlockingIOError, InterruptedError):
                 return
             except ConnectionRefusedError:
                 continue  # ICMP port unreachable from an earlier send: the server is down
-            self.handle_packet(packet, time.time())
+            self.handle_packet(packet, time.time(), source=addr)
 
-    def handle_packet(self, packet: bytes, t_received: float) -> None:
-        """Process one datagram received at host epoch ``t_received``; never raises on bad bytes."""
+    def _from_server(self, message_id: int | None, source: tuple[str, int]) -> bool:
+        """Whether a packet with ``message_id`` (``None``: no valid header) from ``source`` may be the
+        server's: server info and model definitions only from the command port we talk to, anything
+        else (frames, unicast or multicast) only from the server's address."""
+        if message_id in _COMMAND_MESSAGES:
+            return (source[0], source[1]) == (self._ip, self.command_port)
+        return source[0] == self._ip
+
+    def handle_packet(self, packet: bytes, t_received: float, source: tuple[str, int] | None = None) -> None:
+        """Process one datagram received at host epoch ``t_received`` from ``source`` (``(ip, port)``;
+        ``None``: trusted, e.g. a packet replayed in a test or benchmark); never raises on bad bytes.
+
+        A packet from anywhere but the server (see :meth:`_from_server`) is dropped and counted in
+        ``stats().foreign``: one stray server info must not replace the real server's version or clock.
+        """
+        message_id: int | None = None
+        header_error: nn.MalformedPacket | None = None
+        try:
+            message_id, payload = nn.parse_header(packet)
+        except nn.MalformedPacket as exc:
+            header_error = exc
+        if source is not None and not self._from_server(message_id, source):
+            with self._cond:
+                self._foreign += 1
+                self._last_foreign = (source[0], source[1])
+            self._foreign_log.warning(
+                "ignored a NatNet packet (message %s) from %s:%d: not the server %s",
+                message_id,
+                source[0],
+                source[1],
+                self.address,
+            )
+            return
         now = time.monotonic()
         gap, self._last_packet_mono = now - self._last_packet_mono, now
         try:
-            message_id, payload = nn.parse_header(packet)
+            if header_error is not None:
+                raise header_error
             if message_id == nn.MessageId.SERVER_INFO:
                 self._on_server_info(nn.parse_server_info(payload), gap)
             elif self._info is None:
                 return  # nothing is parseable before we know the version
             elif message_id == nn.MessageId.FRAME_OF_DATA:
-                self._on_frame(nn.parse_frame(payload, self._info.version), t_received)
+                try:
+                    frame = nn.parse_frame(payload, self._info.version)
+                except nn.MalformedPacket:
+                    self._malformed_frame(now)
+                    raise
+                self._malformed_run = 0
+                self._on_frame(frame, t_received)
             elif message_id == nn.MessageId.MODEL_DEF:
                 self._on_model_defs(nn.parse_model_defs(payload, self._info.version))
             elif message_id == nn.MessageId.MESSAGE_STRING:
@@ -369,6 +439,24 @@ class NatNetClient(MocapSource):
                 self._malformed += 1
             self._malformed_log.warning("dropped a malformed NatNet packet from %s: %s", self.address, exc)
 
+    def _malformed_frame(self, now: float) -> None:
+        """A frame did not parse: after a run of them, ask the server for its server info again (the
+        version we parse with may be wrong); its answer restarts the stream if it differs."""
+        self._malformed_run += 1
+        if self._malformed_run < _MALFORMED_RUN or now - self._last_requery < _REQUERY_INTERVAL_S:
+            return
+        self._last_requery = now
+        with self._cond:
+            self._requeries += 1
+        logger.warning(
+            "%d NatNet frames in a row from %s did not parse (NatNet %s assumed): asking for the server info "
+            "again",
+            self._malformed_run,
+            self.address,
+            "{}.{}".format(*self._info.version) if self._info else "?",
+        )
+        self._send(nn.pack_request(nn.MessageId.CONNECT, "Ping"))
+
     def _on_server_info(self, info: nn.ServerInfo, gap_s: float) -> None:
         """A server info: the handshake's answer, or (after a silence) a restarted Motive's."""
         reopen = False
@@ -377,9 +465,16 @@ class NatNetClient(MocapSource):
             self._info = info
             if old is None:
                 self._clock = ClockSync(info.clock_frequency_hz, window_s=self._clock_window_s)
-            elif old != info or gap_s > self.silence_s:
+            elif old != info or (gap_s > self.silence_s and self._frames > 0):
                 why = "new server info" if old != info else f"server info after {gap_s:.1f} s of silence"
                 self._restarted(why, info.clock_frequency_hz)
+            elif gap_s > self.silence_s:  # the answer to our ping: the server is there, its frames are not
+                self._error_log.warning(
+                    "NatNet server %s answers but no frame has arrived since connecting: is Motive live "
+                    "(not paused) with rigid bodies streaming%s?",
+                    self.address,
+                    "; in multicast, is local= this host's interface facing Motive" if self.multicast else "",
+                )
                 reopen = self.multicast and (old.data_port, old.multicast_group) != (
                     info.data_port,
                     info.multicast_group,
@@ -521,6 +616,11 @@ def resolve_host(host: str) -> str:
     Resolving up front turns a mistyped host name into that message, instead of a server that
     "does not answer", and spares a DNS lookup per packet.
     """
+    if ":" in host:
+        raise DeviceNotFound(
+            f"{host!r} is an IPv6 address, which NatNet does not support (Motive streams over IPv4): give "
+            "Motive's IPv4 address or host name"
+        )
     try:
         return socket.getaddrinfo(host, None, socket.AF_INET, socket.SOCK_DGRAM)[0][4][0]
     except (socket.gaierror, UnicodeError) as exc:

@@ -30,6 +30,9 @@ DEFAULT_COMMAND_PORT = 1510
 DEFAULT_DATA_PORT = 1511
 DEFAULT_MULTICAST_GROUP = "239.255.42.99"
 MAX_PACKET_BYTES = 65507  # the largest UDP payload over IPv4
+# Motive's clock is the Windows performance counter (10 MHz, or a few MHz on older systems); a server
+# info claiming a slower one (a stray or corrupt packet) would turn every timestamp into nonsense.
+MIN_CLOCK_FREQUENCY_HZ = 1000
 _NAME_BYTES = 256  # fixed-size application name in the server info
 
 
@@ -348,8 +351,8 @@ def parse_server_info(payload: bytes | memoryview) -> ServerInfo:
     nn = r.take(struct.Struct("<4B"))
     _check_version((nn[0], nn[1]))
     freq, data_port, multicast, *group = r.take(_SERVER_TAIL)
-    if freq == 0:
-        raise r.fail("clock frequency 0")
+    if freq < MIN_CLOCK_FREQUENCY_HZ:
+        raise r.fail(f"clock frequency {freq} Hz (a Motive clock ticks at least {MIN_CLOCK_FREQUENCY_HZ} Hz)")
     return ServerInfo(name, app, nn, freq, data_port, bool(multicast), ".".join(map(str, group)))
 
 

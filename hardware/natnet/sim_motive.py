@@ -18,6 +18,7 @@ Use it in a thread (``with SimMotive(config) as motive: ...``, ports 0 pick free
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import socket
@@ -59,9 +60,13 @@ class SimMotiveConfig(BaseModel):
     object: str = Field("usb_plug", description="scenario object (hardware.sim.objects)")
     seed: int = Field(0, ge=0, description="seed of the trajectory and of the faults")
     motion: Motion = Field("random", description="scenario motion: press, roll, slide, twist, random, pose")
-    start_time: float | None = Field(None, description="scenario start (host epoch s); None: now")
+    start_time: float | None = Field(
+        None, ge=-1e10, le=1e10, allow_inf_nan=False, description="scenario start (host epoch s); None: now"
+    )
     natnet_version: tuple[int, int] = Field((4, 1), description="bitstream version to speak (3.0 to 4.2)")
-    clock_frequency_hz: int = Field(10_000_000, gt=0, description="ticks per second of the server clock")
+    clock_frequency_hz: int = Field(
+        10_000_000, ge=nn.MIN_CLOCK_FREQUENCY_HZ, description="ticks per second of the server clock"
+    )
     up_axis: Literal["y", "z"] = Field("y", description="Motive streams Y up by default")
     latency_ms: float = Field(2.5, ge=0.0, le=100.0, description="mid-exposure to data received")
     jitter_ms: float = Field(0.0, ge=0.0, le=100.0, description="extra random delay before each send")
@@ -78,6 +83,8 @@ class SimMotiveConfig(BaseModel):
             raise ValueError(f"natnet_version {self.natnet_version} is outside 3.0 to 4.2")
         if self.sensor_body == self.object_body:
             raise ValueError("sensor_body and object_body must differ")
+        if self.command_port == self.data_port != 0:
+            raise ValueError(f"the command and data ports are both {self.data_port}: the ports must differ")
         return self
 
 
@@ -186,9 +193,14 @@ class SimMotive:
         except OSError as exc:
             cmd.close()
             data.close()
+            if isinstance(exc, socket.gaierror):
+                why = f"cannot resolve the host {c.host!r} ({exc}); give an IPv4 address of this machine"
+            elif exc.errno == errno.EADDRNOTAVAIL:
+                why = f"{c.host} is not an address of this machine ({exc}); use 127.0.0.1 or one of its own"
+            else:
+                why = f"{exc} (is Motive or another sim-motive running? choose other ports)"
             raise OSError(
-                f"simulated Motive cannot bind {c.host} ports {c.command_port}/{c.data_port}: {exc} "
-                "(is Motive or another sim-motive running? choose other ports)"
+                f"simulated Motive cannot bind {c.host} ports {c.command_port}/{c.data_port}: {why}"
             ) from exc
         cmd.settimeout(0.1)
         self._cmd, self._data = cmd, data

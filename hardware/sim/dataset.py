@@ -5,7 +5,8 @@
     from hardware.sim.dataset import write_sim_dataset
     summary = write_sim_dataset("datasets/sim", objects=["ball", "usb_plug"], episodes=4, frames=12, seed=0)
 
-Each object gets ``episodes`` episodes of ``frames`` frames at ``rate_hz``, rendered through the same
+Each object gets ``episodes`` episodes of ``frames`` frames at ``rate_hz`` (an object named twice gets
+twice as many), rendered through the same
 renderer as the live simulated sensor, and written with
 :meth:`unit_collect.store.EpisodeStore.add_episode` (one commit per episode). Keys: ``tactile_image``,
 ``6Dpose`` (the "measured" pose: the truth plus optional ``pose_noise_mm``/``pose_noise_deg``),
@@ -13,7 +14,9 @@ renderer as the live simulated sensor, and written with
 library class index, :func:`hardware.sim.objects.object_label`, stable across datasets). Every episode
 starts at the first touch of its scenario, so even a 12-frame episode shows contact. The USB plug uses
 the ``pose`` motion (held at varying angles and offsets) unless ``motion`` says otherwise; the other
-objects use ``random`` (press, slide, twist, roll).
+objects use ``random`` (press, slide, twist, roll). Each episode's scenario is seeded from (``seed``,
+the episode's index in the store, the object), so a dataset is reproducible for a seed and
+``append=True`` with the same seed adds new episodes, never copies of the ones there.
 """
 
 from __future__ import annotations
@@ -52,7 +55,9 @@ class SimDatasetConfig(BaseModel):
     pose_noise_mm: float = Field(0.0, ge=0.0, le=10.0, description="mocap noise on 6Dpose position")
     pose_noise_deg: float = Field(0.0, ge=0.0, le=10.0, description="mocap noise on 6Dpose rotation")
     markers: bool = Field(True, description="draw markers and store shear")
-    image_codec: ImageCodecName = Field("lossless", description="store image codec: lossless, lz4 or jpeg")
+    image_codec: ImageCodecName = Field(
+        "lossless", description="store image codec: lossless, zstd, lz4 or jpeg"
+    )
     append: bool = Field(False, description="add to an existing dataset instead of refusing")
 
     @field_validator("objects")
@@ -75,12 +80,13 @@ class SimDatasetSummary(BaseModel):
     cache_hits: int
 
 
-def episode_scenario(config: SimDatasetConfig, object_name: str, episode: int) -> Scenario:
-    """The scenario of one episode (its seed derives from the dataset seed, the object and the index)."""
-    seed = int(np.random.SeedSequence([config.seed, object_label(object_name), episode]).generate_state(1)[0])
+def episode_scenario(config: SimDatasetConfig, object_name: str, index: int) -> Scenario:
+    """The scenario of the episode that gets store index ``index``: its seed derives from the dataset
+    seed, that index and the object, so episodes added by ``append`` (same seed) or an object named twice
+    differ from the ones already there; its timeline starts 10 000 s after the previous index's."""
+    seed = int(np.random.SeedSequence([config.seed, index, object_label(object_name)]).generate_state(1)[0])
     motion = config.motion or ("pose" if object_name == "usb_plug" else "random")
-    start = START_EPOCH + 10_000.0 * (object_label(object_name) * 1000 + episode)
-    return Scenario(object_name, seed=seed, motion=motion, start_time=start)
+    return Scenario(object_name, seed=seed, motion=motion, start_time=START_EPOCH + 10_000.0 * index)
 
 
 def _noisy(poses: np.ndarray, config: SimDatasetConfig, rng: np.random.Generator) -> np.ndarray:
@@ -126,11 +132,12 @@ def write_sim_dataset(
         for name in config.objects:
             label = object_label(name)
             for ep in range(config.episodes):
-                scenario = episode_scenario(config, name, ep)
+                index = store.n_episodes  # the store-wide index: appends continue the sequence
+                scenario = episode_scenario(config, name, index)
                 first_touch, _ = scenario.contact_window(0)
                 times = first_touch + np.arange(config.frames) / config.rate_hz
                 images, shear, truth = render_at(scenario, times, renderer)
-                measured = _noisy(truth, config, np.random.default_rng([config.seed, label, ep, 1]))
+                measured = _noisy(truth, config, np.random.default_rng([config.seed, index, label, 1]))
                 arrays = {
                     cv.TACTILE_KEY: images,
                     cv.POSE6D_KEY: measured.astype(np.float32),
@@ -154,6 +161,7 @@ def write_sim_dataset(
                     extra={
                         "scenario": scenario.config.model_dump(mode="json"),
                         "generator": "hardware.sim.dataset.write_sim_dataset",
+                        "pose_frame": cv.POSE_FRAME,  # 6Dpose is T_sensor_object, as recorded episodes say
                         "pose_noise_mm": config.pose_noise_mm,
                         "pose_noise_deg": config.pose_noise_deg,
                     },

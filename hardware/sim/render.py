@@ -65,6 +65,8 @@ def get_taxim():  # -> taxim's TaximJax (left untyped: jax is an optional depend
     flags = os.environ.get("XLA_FLAGS", "")
     if _DETERMINISTIC_XLA not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} {_DETERMINISTIC_XLA}".strip()
+    # taxim runs on the CPU: without this jax probes for TPUs and GPUs and logs each failure.
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
     try:
         import jax
         import taxim

@@ -58,7 +58,13 @@ class ScenarioConfig(BaseModel):
     object_name: str = Field("ball", description=f"library object: {', '.join(OBJECT_NAMES)}")
     seed: int = Field(0, ge=0, description="random seed of the trajectory")
     motion: Motion = Field("random", description="press, roll, slide, twist, random or pose")
-    start_time: float = Field(0.0, description="time (s) at which cycle 0 starts, e.g. host epoch")
+    start_time: float = Field(
+        0.0,
+        ge=-1e10,
+        le=1e10,
+        allow_inf_nan=False,
+        description="time (s) at which cycle 0 starts, e.g. host epoch",
+    )
     period_s: float = Field(3.0, gt=0.5, le=60.0, description="one contact cycle")
     min_depth_mm: float = Field(0.3, gt=0.0, le=2.0, description="shallowest press (varying force)")
     max_depth_mm: float = Field(1.0, gt=0.0, le=2.0, description="deepest press")

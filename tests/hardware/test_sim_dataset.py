@@ -88,3 +88,28 @@ def test_cli_sim_dataset(tmp_path) -> None:
     assert bad.exit_code == 2 and "known objects" in bad.output
     again = runner.invoke(app, ["sim-dataset", str(out), "--objects", "screw", "--frames", "2"])
     assert again.exit_code == 2 and "pass --append" in again.output
+
+
+def test_append_and_a_repeated_object_add_new_episodes_not_copies(tmp_path, renderer: SimRenderer) -> None:
+    """Each episode is seeded from (seed, its index in the store, object): an append with the same seed
+    continues the sequence, and an object named twice gets two different episodes."""
+    path = tmp_path / "sd"
+    write_sim_dataset(path, objects=["ball"], episodes=2, frames=2, renderer=renderer)
+    write_sim_dataset(path, objects=["ball"], episodes=2, frames=2, renderer=renderer, append=True)
+    store = EpisodeStore.open(path)
+    poses = [store.episode(i)["6Dpose"] for i in range(store.n_episodes)]
+    assert len(poses) == 4
+    for i in range(4):
+        for j in range(i + 1, 4):
+            assert not np.array_equal(poses[i], poses[j]), (i, j)
+    starts = [float(store.episode(i)["timestamp"][0]) for i in range(4)]
+    assert starts == sorted(starts)  # one timeline across the appends
+    twice = tmp_path / "twice"
+    write_sim_dataset(twice, objects=["ball", "ball"], episodes=1, frames=2, renderer=renderer)
+    rep = EpisodeStore.open(twice)
+    assert rep.n_episodes == 2
+    assert not np.array_equal(rep.episode(0)["tactile_image"], rep.episode(1)["tactile_image"])
+    # and still reproducible: the same call on a fresh folder gives the same episodes
+    again = tmp_path / "again"
+    write_sim_dataset(again, objects=["ball", "ball"], episodes=1, frames=2, renderer=renderer)
+    assert np.array_equal(EpisodeStore.open(again).episode(1)["6Dpose"], rep.episode(1)["6Dpose"])

@@ -96,3 +96,15 @@ def test_unreadable_file_is_skipped(jpeg_folder: Path, caplog) -> None:
         b = sensor.read(timeout_ms=3000)
     assert np.array_equal(b.image, decode_frame(mini_jpeg(2))) and a.index < b.index
     assert sensor.skipped == 1 and "skipped frame" in caplog.text
+
+
+def test_crop_profile_says_none_for_frames_already_240x320(tmp_path: Path, jpeg_folder: Path) -> None:
+    """Stored-size frames are taken as they are: the metadata must not claim a 1/7 crop."""
+    small = tmp_path / "small"
+    small.mkdir()
+    for i in range(2):
+        cv2.imwrite(str(small / f"{i}.png"), np.full((240, 320, 3), 40 * i, np.uint8))
+    with open_sensor(f"video:{small}", rate_hz=10.0) as sensor:
+        assert sensor.info.crop == "none (frames already 240x320)"
+    with open_sensor(f"video:{jpeg_folder}", rate_hz=10.0) as sensor:  # full-size Mini frames are cropped
+        assert sensor.info.crop == "1/7 per side"

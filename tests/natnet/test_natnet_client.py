@@ -199,7 +199,8 @@ def test_malformed_packets_are_counted_and_the_stream_goes_on(start_motive, conn
         good = motive.frame_packet(3)
         for bad in (b"\x07", b"\x07\x00\xff\xff" + b"x" * 20, good[:40], b"\x05\x00\x04\x00\xff\xff\xff\x7f"):
             attacker.sendto(bad, client.local_address)
-        assert _until(lambda: client.stats().malformed == 4, 2.0)
+        # model definitions (message 5) count only from the server's command port: that one is foreign
+        assert _until(lambda: (client.stats().malformed, client.stats().foreign) == (3, 1), 2.0)
     finally:
         attacker.close()
     # a listener that raises does not stop the stream either
@@ -319,3 +320,26 @@ def test_host_clock_jump_restarts_the_estimate(caplog) -> None:
     assert client.stats().clock_resets == 1 and "clock jump" in caplog.text
     last = client.latest
     assert abs(last.t_exposure - (motive.exposure_time(40) + 5.0)) < 2e-3
+
+
+def test_specs_are_case_insensitive_and_refuse_ipv6_and_bad_options() -> None:
+    from hardware.mocap import natnet_client
+
+    client = open_mocap("NATNET://10.0.0.5:1600?multicast=1&local=10.0.0.2", bodies=["sensor"])
+    assert (client.host, client.command_port, client.multicast, client.local_ip) == (
+        "10.0.0.5",
+        1600,
+        True,
+        "10.0.0.2",
+    )
+    assert open_mocap(" None ") is None
+    assert natnet_client("10.0.0.5?up=z").up_axis == "z"  # `devices --natnet` form, no scheme
+    for spec, why in [
+        ("natnet://[::1]:1510", "IPv6"),
+        ("natnet://10.0.0.5?local=eth0", "not an IPv4 address"),
+        ("natnet://10.0.0.5?multicast=maybe", "multicast must be 1 or 0"),
+    ]:
+        with pytest.raises(MocapSpecError, match=why):
+            open_mocap(spec)
+    with pytest.raises(DeviceNotFound, match="IPv6"):
+        probe_natnet("::1")

@@ -97,8 +97,9 @@ def test_signal_ends_the_episode_cleanly(tmp_path: Path, sig: signal.Signals) ->
 
 
 def test_bench_capture_runs_and_reports_its_figures(tmp_path: Path) -> None:
-    """A smoke run of the benchmark's recording part (figures are measured, never asserted here)."""
-    out = tmp_path / "bench.json"
+    """A smoke run of the benchmark's recording part (figures are measured, never asserted here). The
+    --json file's folder does not exist yet: it is made before the run, so the figures are not lost."""
+    out = tmp_path / "out dir" / "bench.json"
     cmd = [CLI, "bench", "capture", "--minutes", "0.02", "--no-decode", "--no-parse", "--json", str(out)]
     run = subprocess.run([*cmd, "--sim-render-size", "60x80"], capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr[-3000:]

@@ -11,6 +11,7 @@ Motive share one :class:`hardware.sim.Scenario`, so the recorded poses can be ch
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import threading
 import time
@@ -59,6 +60,15 @@ _RECORD_OPTIONS = {
     "latency_offset_s": "--latency-offset",
     "target_minutes": "--target-minutes",
 }
+#: Fields of the models open_rig fills (simulated Motive, scenario, simulated Mini) -> `record` options.
+_RIG_OPTIONS = {
+    "SimMotiveConfig.rate_hz": "--mocap-rate",
+    "SimMotiveConfig.object": "--object",
+    "object_name": "--object",
+    "motion": "--motion",
+    "seed": "--seed",
+    "render_size": "--sim-render-size",
+}
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
@@ -70,7 +80,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             ..., help="Dataset directory; created if missing, appended to if not."
         ),
         object_name: str = typer.Option(..., "--object", help="Name of the object pressed on the sensor."),
-        duration: float = typer.Option(..., "--duration", min=0.1, help="Episode length in seconds."),
+        duration: float = typer.Option(..., "--duration", help="Episode length in seconds (at most a day)."),
         sensor: str = typer.Option("sim", help="sim | sim:OBJECT | gelsight[:SERIAL] | video:PATH"),
         mocap: str = typer.Option("sim", help="sim | none | natnet://HOST[:PORT][?multicast=1]"),
         sensor_body: str = typer.Option("sensor", help="Rigid body of the sensor ('none': world poses)."),
@@ -99,13 +109,18 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         from unit_collect.recorder import (
             Recorder,
             RecorderConfig,
+            check_duration,
             check_rate,
-            check_store_keys,
-            frame_keys,
+            check_store_layout,
             open_rig,
+            rig_layout,
         )
         from unit_collect.store import EpisodeMeta, EpisodeStore, NotAStoreError, StoreError
 
+        try:
+            render_size = parse_size(sim_render_size)
+        except typer.BadParameter as e:
+            raise fail(f"--sim-render-size: {e.message}") from None
         try:
             config = RecorderConfig(
                 rate_hz=rate,
@@ -116,8 +131,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 object_body=object_body,
                 target_minutes=target_minutes,
             )
+            check_duration(duration, config.rate_hz, name="--duration")
         except ValidationError as e:
             raise fail(validation_message(e, _RECORD_OPTIONS)) from None
+        except ValueError as e:
+            raise fail(str(e)) from None
         try:
             rig = open_rig(
                 sensor,
@@ -128,13 +146,19 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 seed=seed,
                 motion=motion,
                 mocap_rate_hz=mocap_rate,
-                sensor_options={"render_size": parse_size(sim_render_size)} if sim_render_size else None,
+                sensor_options={"render_size": render_size} if render_size else None,
             )
             check_rate(config, rig.sensor.info)
-            # An existing dataset must take this rig's keys: say so now, not after the episode.
+            # An existing dataset must take this rig's keys, raw fields and pose frame: say so now, not
+            # after the episode.
+            layout = rig_layout(rig.sensor.info, config, with_mocap=rig.mocap is not None)
+            if dataset.is_file():
+                raise NotADirectoryError(f"{dataset} is a file, not a dataset directory")
             with contextlib.suppress(NotAStoreError), EpisodeStore.open(dataset, mode="r") as existing:
-                check_store_keys(existing, frame_keys(rig.sensor.info, with_mocap=rig.mocap is not None))
-        except (ValueError, KeyError, HardwareError, StoreError) as e:
+                check_store_layout(existing, layout)
+        except ValidationError as e:
+            raise fail(validation_message(e, _RIG_OPTIONS)) from None
+        except (ValueError, KeyError, HardwareError, StoreError, OSError) as e:
             raise fail(str(e)) from None
         interrupt = _Interrupt()
         with interrupt.installed(), contextlib.ExitStack() as devices:
@@ -149,8 +173,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             if interrupt.event.is_set():  # Ctrl-C while the devices were starting
                 typer.echo("interrupted before recording: no episode")
                 raise typer.Exit(1)
-            try:
-                store = EpisodeStore.create(dataset, exist_ok=True)
+            try:  # a new dataset says which frame its poses are in (single-body mode: the world's)
+                conventions = {"pose_frame": layout.pose_frame} if layout.pose_frame else None
+                store = EpisodeStore.create(dataset, exist_ok=True, conventions=conventions)
             except (StoreError, OSError) as e:
                 raise fail(str(e)) from None
             with store:
@@ -200,16 +225,17 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     ) -> None:
         """List the tactile sensors found here and (with --natnet) test a Motive server."""
         from hardware.errors import HardwareError
-        from hardware.mocap import MocapSpecError, parse_natnet_spec
-        from hardware.natnet.client import NatNetClient, probe_natnet
+        from hardware.mocap import MocapSpecError, natnet_client
+        from hardware.natnet.client import probe_natnet
         from hardware.sensor import find_sensors
         from unit_collect.cli.errors import fail
 
         if natnet is not None:  # a bad address is a usage error: say so before anything else
-            try:
-                host, port, _ = parse_natnet_spec(natnet.strip().removeprefix("natnet://"))
+            try:  # the parser `record --mocap natnet://...` uses: every option of the spec applies
+                source = natnet_client(natnet, connect_timeout_s=timeout)
             except MocapSpecError as e:
                 raise fail(f"--natnet: {e}") from None
+            host, port = source.host, source.command_port
         for info in find_sensors():
             where = f" at {info.device}" if info.device else ""
             typer.echo(f"sensor  {info.spec:24s} {info.name}{where}")
@@ -228,8 +254,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             f"natnet  {address}: {info.app_name} {app_version}, NatNet {version}, {mode}, data port "
             f"{info.data_port}, clock {info.clock_frequency_hz} Hz"
         )
-        # Stream for a second: rigid body names, rate, latency, tracking.
-        source = NatNetClient(host, port, multicast=info.multicast)
+        # Stream for a second: rigid body names, rate, latency, tracking. The server says whether it
+        # multicasts; the spec's local= (the interface that joins the group) and up= apply.
+        source.multicast = info.multicast
         try:
             with source:
                 time.sleep(1.0)
@@ -243,7 +270,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         latency = f"{st.system_latency_ms:.1f} ms" if st.system_latency_ms is not None else "n/a"
         typer.echo(
             f"natnet  {address}: {st.frames} frames in 1 s ({st.rate_hz:.0f} Hz), drops {st.drops}, "
-            f"malformed {st.malformed}, system latency {latency}; rigid bodies: {tracking}"
+            f"malformed {st.malformed}, foreign {st.foreign}, system latency {latency}; "
+            f"rigid bodies: {tracking}"
         )
         if st.frames == 0:
             typer.echo(f"natnet  {address}: the server answered but streamed no frames", err=True)
@@ -269,7 +297,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         """Run a simulated Motive (NatNet 4.1 server) until Ctrl-C."""
         from pydantic import ValidationError
 
-        from hardware.natnet.sim_motive import SimMotiveConfig, run_sim_motive
+        from hardware.natnet.sim_motive import SimMotive, SimMotiveConfig
+        from hardware.sim.objects import UnknownObject
         from unit_collect.cli.errors import fail, validation_message
 
         try:
@@ -289,15 +318,21 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 dropout_prob=dropout_prob,
                 loss_prob=loss_prob,
             )
+            motive = SimMotive(config).start()
         except ValidationError as e:
             raise fail(validation_message(e, {"rate_hz": "--rate", "object": "--object"})) from None
+        except UnknownObject as e:
+            raise fail(f"--object: {e}") from None
+        except OSError as e:  # a port in use, a host that is not this machine's
+            raise fail(str(e)) from None
         interrupt = _Interrupt()
         mode = "multicast" if multicast else "unicast"
-        typer.echo(
-            f"simulated Motive on {host}:{command_port}/{data_port} ({mode}, {rate:g} Hz); Ctrl-C stops"
+        typer.echo(  # the bound ports: with 0 the system chose them
+            f"simulated Motive on {host}:{motive.command_port}/{motive.data_port} ({mode}, {rate:g} Hz); "
+            "Ctrl-C stops"
         )
         with interrupt.installed():
-            run_sim_motive(config, stop_event=interrupt.event)
+            motive.serve(interrupt.event)
 
     @bench.command("capture")
     def bench_capture(
@@ -315,6 +350,41 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         """Decode speed, a simulated recording over UDP (jitter, loss, alignment, CPU), NatNet parsing."""
         import json
 
+        from pydantic import ValidationError
+
+        from hardware.natnet.sim_motive import SimMotiveConfig
+        from hardware.sim.scenario import ScenarioConfig
+        from unit_collect.cli.errors import fail, validation_message
+        from unit_collect.recorder import RecorderConfig
+
+        if not (decode or record or parse):
+            raise fail("nothing to run: --no-decode, --no-record and --no-parse leave no benchmark")
+        # Every option is checked before the benchmarks run (minutes), not when its part starts.
+        try:
+            render_size = parse_size(sim_render_size)
+        except typer.BadParameter as e:
+            raise fail(f"--sim-render-size: {e.message}") from None
+        try:
+            RecorderConfig(rate_hz=rate)
+            SimMotiveConfig(rate_hz=mocap_rate, seed=seed, motion=motion)  # type: ignore[arg-type]
+            ScenarioConfig(object_name="usb_plug", seed=seed, motion=motion)  # type: ignore[arg-type]
+        except ValidationError as e:
+            raise fail(
+                validation_message(
+                    e, {"RecorderConfig.rate_hz": "--rate", "SimMotiveConfig.rate_hz": "--mocap-rate"}
+                )
+            ) from None
+        if json_out is not None:  # where the figures go must exist before the run, not after it
+            try:
+                json_out.parent.mkdir(parents=True, exist_ok=True)
+                if json_out.is_dir():
+                    raise IsADirectoryError(
+                        f"{json_out} is a folder; give a file name, e.g. {json_out}/x.json"
+                    )
+                if not os.access(json_out.parent, os.W_OK):
+                    raise PermissionError(f"the folder {json_out.parent} is not writable")
+            except OSError as e:
+                raise fail(f"--json: cannot write {json_out}: {e}") from None
         figures: dict[str, Any] = {}
         if decode:
             from hardware.bench import bench_decode
@@ -333,7 +403,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                     mocap_rate_hz=mocap_rate,
                     seed=seed,
                     motion=motion,
-                    render_size=parse_size(sim_render_size),
+                    render_size=render_size,
                 )
             except RuntimeError as e:
                 typer.echo(f"recording benchmark failed: {e}", err=True)

@@ -17,19 +17,23 @@ _BOUNDS = {"gt": ">", "ge": ">=", "lt": "<", "le": "<="}
 
 
 def validation_message(exc: ValidationError, options: Mapping[str, str] | None = None) -> str:
-    """``"<option>: <reason> (allowed: ...)"`` for each error of ``exc``, joined with ``"; "``.
+    """``"<option>: <reason> (allowed: ...)"`` for each error of ``exc``, joined with ``"; "`` (a check
+    across fields gives its reason alone).
 
-    ``options`` maps a model field to its command-line option (``{"rate_hz": "--rate"}``); other fields
-    are shown as ``--field-name``.
+    ``options`` maps a model field to its command-line option (``{"rate_hz": "--rate"}``), or
+    ``"Model.field"`` when one command fills several models with a field of the same name
+    (``{"SimMotiveConfig.rate_hz": "--mocap-rate"}``); other fields are shown as ``--field-name``.
     """
-    return "; ".join(_one(e, options or {}) for e in exc.errors())
+    return "; ".join(_one(e, exc.title, options or {}) for e in exc.errors())
 
 
-def _one(error: Any, options: Mapping[str, str]) -> str:
+def _one(error: Any, model: str, options: Mapping[str, str]) -> str:
     loc = error.get("loc") or ()
     field = str(loc[0]) if loc else ""
-    where = options.get(field, "--" + field.replace("_", "-")) if field else "options"
     reason = str(error.get("msg", "invalid value")).removeprefix("Value error, ")
+    if not field:  # a check across fields: its message says which options
+        return reason
+    where = options.get(f"{model}.{field}", options.get(field, "--" + field.replace("_", "-")))
     ctx = error.get("ctx") or {}
     if error.get("type") == "literal_error" and "expected" in ctx:
         allowed = str(ctx["expected"]).replace("'", "").replace(" or ", ", ")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import typer
 
@@ -14,9 +15,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def sim_dataset(
         dataset: str = typer.Argument(..., help="Dataset folder (replay_buffer.zarr is made inside)."),
         objects: str = typer.Option("ball", help="Comma-separated library objects, e.g. ball,usb_plug."),
-        episodes: int = typer.Option(4, min=1, help="Episodes PER OBJECT."),
+        episodes: int = typer.Option(
+            4, min=1, help="Episodes PER OBJECT (an object named twice gets twice)."
+        ),
         frames: int = typer.Option(12, min=1, help="Frames per episode."),
-        seed: int = typer.Option(0, min=0, help="Seed of all scenarios."),
+        seed: int = typer.Option(
+            0, min=0, help="Seed of all scenarios (each episode's: seed, store index, object)."
+        ),
         rate: float = typer.Option(10.0, min=0.1, max=60.0, help="Frame rate (Hz) of the timestamps."),
         motion: str = typer.Option(
             None, help="press, roll, slide, twist, random or pose (default: pose for usb_plug, else random)."
@@ -25,7 +30,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         pose_noise_deg: float = typer.Option(0.0, min=0.0, help="Simulated mocap noise on 6Dpose (deg)."),
         markers: bool = typer.Option(True, help="Draw the 7x9 markers and store shear."),
         append: bool = typer.Option(False, help="Add episodes to an existing dataset."),
-        image_codec: str = typer.Option("lossless", help="lossless, lz4 or jpeg."),
+        image_codec: str = typer.Option("lossless", help="lossless, zstd, lz4 or jpeg."),
     ) -> None:
         """Render a simulated GelSight Mini dataset offline (taxim, not real time) into DATASET."""
         from pydantic import ValidationError
@@ -38,6 +43,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         names = [o.strip() for o in objects.split(",") if o.strip()]
         if not names:
             raise fail(f"--objects: name at least one object (allowed: {', '.join(OBJECT_NAMES)})")
+        if Path(dataset).is_file():
+            raise fail(f"{dataset} is a file, not a dataset directory")
         try:
             summary = write_sim_dataset(
                 dataset,
@@ -60,10 +67,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 f"{dataset} already holds a dataset: pass --append to add episodes to it, or choose "
                 "another folder"
             ) from None
-        except (UnknownObject, StoreError) as exc:
+        except (UnknownObject, StoreError, OSError) as exc:
             raise fail(str(exc)) from None
         typer.echo(
-            f"wrote {summary.episodes} episodes, {summary.frames} frames of {', '.join(summary.objects)} "
+            f"wrote {summary.episodes} episode{'s' * (summary.episodes != 1)}, {summary.frames} "
+            f"frame{'s' * (summary.frames != 1)} of {', '.join(dict.fromkeys(summary.objects))} "
             f"to {summary.path} in {summary.seconds:.1f} s "
             f"({summary.taxim_frames} rendered, {summary.cache_hits} from the frame cache)"
         )

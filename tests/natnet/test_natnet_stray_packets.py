@@ -1,0 +1,124 @@
+"""Stray and spoofed NatNet packets over real UDP on loopback: the stream survives them."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import pytest
+
+from hardware.natnet import protocol as nn
+
+
+def _until(predicate, timeout_s: float = 3.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def _stray_info(version: tuple[int, int], clock_hz: int) -> bytes:
+    """A server info as another NatNet server (or a replayed capture) on the network would send it."""
+    info = nn.ServerInfo("junk", (1, 0, 0, 0), (*version, 0, 0), clock_hz, 1511, False, "239.255.42.99")
+    return nn.pack_server_info(info)
+
+
+@pytest.mark.parametrize(
+    ("version", "clock_hz"), [((3, 0), 10_000_000), ((4, 1), 1000)], ids=["v3.0", "1kHz"]
+)
+def test_a_server_info_from_another_port_is_ignored(start_motive, connect_client, version, clock_hz) -> None:
+    motive = start_motive()
+    client = connect_client(motive)
+    client.wait_frame(2.0)
+    offset = client.stats().clock_offset_s
+    stray = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        stray.sendto(_stray_info(version, clock_hz), client.local_address)
+        assert _until(lambda: client.stats().foreign == 1, 2.0)
+    finally:
+        stray.close()
+    n = client.stats().frames
+    assert _until(lambda: client.stats().frames > n + 30, 3.0), "the stream must go on"
+    st = client.stats()
+    assert (st.natnet_version, st.reconnects, st.malformed) == ("4.1", 0, 0)
+    assert st.server == "Motive (simulated) 3.1.0.0" and abs(st.clock_offset_s - offset) < 0.01
+
+
+@pytest.mark.parametrize("multicast", [False, True], ids=["unicast", "multicast"])
+def test_frames_from_another_address_are_dropped(start_motive, connect_client, multicast: bool) -> None:
+    """A frame numbered far ahead from 127.0.0.2 would make every real frame look like a restart."""
+    motive = start_motive(multicast=multicast)
+    client = connect_client(motive)
+    client.wait_frame(2.0)
+    stray = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        stray.bind(("127.0.0.2", 0))
+        target = (motive.config.multicast_group, motive.data_port) if multicast else client.local_address
+        if multicast:
+            stray.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.2"))
+            stray.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        for k in range(3):
+            stray.sendto(motive.frame_packet(10**7 + k), target)
+        assert _until(lambda: client.stats().foreign >= 3, 2.0)
+    finally:
+        stray.close()
+    n = client.stats().frames
+    assert _until(lambda: client.stats().frames > n + 30, 3.0)
+    assert client.latest.frame_number < 10**7 and client.stats().reconnects == 0
+
+
+def test_a_run_of_unparseable_frames_asks_for_the_server_info_again(
+    start_motive, connect_client, caplog
+) -> None:
+    """A wrong server info that does come from the server's address (spoofed; or Motive reconfigured
+    between two answers): 4.1 frames read as 3.0 do not parse. After a run of them the client asks the
+    server again, gets the real server info and streams on; stats show it."""
+    motive = start_motive()
+    client = connect_client(motive)
+    client.wait_frame(2.0)
+    server = (motive.host, motive.command_port)
+    client.handle_packet(_stray_info((3, 0), 10_000_000), time.time(), source=server)
+    assert client.stats().natnet_version == "3.0"
+    assert _until(lambda: client.stats().requeries >= 1, 3.0), "a run of malformed frames re-queries"
+    assert _until(lambda: client.stats().natnet_version == "4.1", 2.0)
+    n = client.stats().frames
+    assert _until(lambda: client.stats().frames > n + 30, 3.0)
+    st = client.stats()
+    assert st.malformed >= 10 and st.reconnects >= 1
+    assert "asking for the server info again" in caplog.text
+
+
+def test_an_answer_from_another_port_is_named_when_the_connect_fails() -> None:
+    """A server info from a port we did not ask is not taken, but the time-out message names it."""
+    import threading
+
+    from hardware.errors import DeviceNotFound
+    from hardware.natnet.client import NatNetClient
+
+    asked, other = (
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM),
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM),
+    )
+    asked.bind(("127.0.0.1", 0))
+    other.bind(("127.0.0.1", 0))
+    asked.settimeout(2.0)
+
+    def answer_from_elsewhere() -> None:
+        _, client_address = asked.recvfrom(2048)
+        other.sendto(_stray_info((4, 1), 10_000_000), client_address)
+
+    thread = threading.Thread(target=answer_from_elsewhere, daemon=True)
+    thread.start()
+    client = NatNetClient("127.0.0.1", asked.getsockname()[1], connect_timeout_s=0.8)
+    try:
+        with pytest.raises(
+            DeviceNotFound, match=rf"a NatNet answer came from 127\.0\.0\.1:{other.getsockname()[1]}"
+        ):
+            client.connect()
+        assert client.stats().foreign == 1
+    finally:
+        thread.join(3.0)
+        asked.close()
+        other.close()
