@@ -1030,9 +1030,10 @@ def check_store_keys(store: EpisodeStore, keys: frozenset[str]) -> None:
     A store takes one key set, so such an episode could never be committed: saying so before the
     countdown beats recording for minutes and failing on every frame.
     """
-    if store.n_frames == 0:
+    required = store.required_keys  # None while any key set is accepted (a store of ours, no frames)
+    if required is None:
         return
-    have = set(store.keys)
+    have = set(required)
     missing, extra = sorted(have - keys), sorted(keys - have)
     if not (missing or extra):
         return

@@ -153,7 +153,7 @@ def test_bench_capture_checks_its_options_first(args: list[str], starts: str) ->
 
 
 def test_bench_capture_refuses_a_json_path_that_is_a_folder_before_the_run(tmp_path: Path) -> None:
-    line = _one_error_line(_run("bench", "capture", "--json", str(tmp_path)), "error: --json: ")
+    line = _one_error_line(_run("bench", "capture", "--json-out", str(tmp_path)), "error: --json-out: ")
     assert "is a folder" in line
 
 

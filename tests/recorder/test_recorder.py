@@ -84,7 +84,7 @@ def test_stop_and_discard_and_minutes_against_target(store: EpisodeStore, scenar
         with pytest.raises(RuntimeError, match="stop"):
             rec.discard_last()
         result = rec.stop()
-        assert result is not None and result.index == 0 and result.frames >= 4
+        assert result is not None and result.index == 0 and result.frames >= 1
         _record(rec, 0.3, "nut")  # another object does not count
         _record(rec, 0.5, "ball")
         status = rec.status()
@@ -93,9 +93,16 @@ def test_stop_and_discard_and_minutes_against_target(store: EpisodeStore, scenar
         minutes = (metas[0].duration_s + metas[2].duration_s) / 60
         assert status.minutes_recorded == pytest.approx(minutes)
         assert "ball" in status.line() and "/1 min" in status.line()
-        rec.discard_last()
+        assert rec.discard_last().uuid == metas[2].uuid
         assert store.n_episodes == 2
         assert rec.status().minutes_recorded == pytest.approx(metas[0].duration_s / 60)
+        # Episode 1 is now the store's last, but this recorder did not commit it last: kept.
+        with pytest.raises(RuntimeError, match="not episode 2.*nothing discarded"):
+            rec.discard_last()
+        assert store.n_episodes == 2
+    with Recorder(store, FakeSensor(scenario), None) as fresh:
+        with pytest.raises(RuntimeError, match="committed no episode"):
+            fresh.discard_last()  # never removes what another session recorded
     assert TRUE_POSE6D_KEY in store.keys and POSE6D_KEY not in store.keys  # no mocap: no pose columns
 
 

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+import zarr
 from recorder_fakes import FakeMocap, FakeSensor
 
 from unit_collect import conventions as cv
@@ -113,3 +114,20 @@ def test_a_mocap_never_heard_from_tags_the_episode_silent(store: EpisodeStore, s
     assert TAG_MOCAP_SILENT in meta.tags and "no mocap frame at all" in meta.notes
     assert meta.extra["recording"]["pose_valid_fraction"] == 0.0
     assert "restarted" not in caplog.text
+
+
+def test_an_empty_unit_store_keeps_its_keys_and_refuses_another_rig(tmp_path, scenario) -> None:
+    """A replay buffer made by the UniT authors' code with no episode yet: its arrays say what it takes."""
+    root = zarr.open_group(str(tmp_path / "unit" / "replay_buffer.zarr"), mode="w", zarr_format=2)
+    data = root.require_group("data")
+    data.create_array(
+        "tactile_left_image", shape=(0, *cv.TACTILE_SHAPE), dtype=np.uint8, chunks=(8, 240, 320, 3)
+    )
+    data.create_array("6Dpose", shape=(0, 7), dtype=np.float32, chunks=(100, 7))
+    root.require_group("meta").create_array("episode_ends", data=np.zeros(0, np.int64))
+    store = EpisodeStore.open(tmp_path / "unit", mode="a")
+    with Recorder(store, FakeSensor(scenario), None) as rec:
+        with pytest.raises(FrameError, match=r"would not write \['6Dpose', 'tactile_left_image'\]"):
+            rec.start_episode(EpisodeMeta(object="ball"), duration_s=0.3)  # refused before the countdown
+        assert rec.state == "idle"
+    assert store.n_episodes == 0 and set(store.keys) == {"tactile_left_image", "6Dpose"}

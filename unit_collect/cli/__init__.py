@@ -13,6 +13,8 @@ import typer
 
 from unit_collect.cli import capture, demo, serve, sim, split, store, train
 
+OWN_PACKAGES = ("unit_collect", "hardware", "training")  # logged at INFO by default
+
 app = typer.Typer(
     name="unit-collect",
     help="Collect GelSight Mini + OptiTrack episodes, store and split them, and train UniT on them.",
@@ -27,10 +29,13 @@ app.add_typer(bench, name="bench")
 
 @app.callback()
 def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug messages.")) -> None:
+    # Our packages log at INFO (DEBUG with -v); libraries (jax, httpx, ...) only warnings and worse.
     logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO,
+        level=logging.DEBUG if verbose else logging.WARNING,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    for package in OWN_PACKAGES:
+        logging.getLogger(package).setLevel(logging.DEBUG if verbose else logging.INFO)
 
 
 for _module in (store, split, sim, capture, train, serve, demo):

@@ -345,7 +345,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         decode: bool = typer.Option(True, help="Run the decode benchmark."),
         record: bool = typer.Option(True, help="Run the simulated recording."),
         parse: bool = typer.Option(True, help="Run the NatNet parse benchmark."),
-        json_out: Path | None = typer.Option(None, "--json", help="Also write the figures as JSON here."),
+        json_out: Path | None = typer.Option(
+            None, "--json-out", "--json", help="Also write the figures as JSON here (--json: old spelling)."
+        ),
     ) -> None:
         """Decode speed, a simulated recording over UDP (jitter, loss, alignment, CPU), NatNet parsing."""
         import json
@@ -384,7 +386,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 if not os.access(json_out.parent, os.W_OK):
                     raise PermissionError(f"the folder {json_out.parent} is not writable")
             except OSError as e:
-                raise fail(f"--json: cannot write {json_out}: {e}") from None
+                raise fail(f"--json-out: cannot write {json_out}: {e}") from None
         figures: dict[str, Any] = {}
         if decode:
             from hardware.bench import bench_decode

@@ -33,7 +33,7 @@ def is_sim(sensor_spec: str) -> bool:
 
 def is_sim_pair(sensor_spec: str, mocap_spec: str) -> bool:
     """Both simulated: they share a scenario, and the object's rigid body is named after the object."""
-    return is_sim(sensor_spec) and mocap_spec.strip() == "sim"
+    return is_sim(sensor_spec) and mocap_spec.strip().lower() == "sim"
 
 
 def open_devices(

@@ -21,8 +21,8 @@ from unit_collect.recorder import (
     LiveFrame,
     Recorder,
     RecorderConfig,
-    check_store_keys,
-    frame_keys,
+    check_store_layout,
+    rig_layout,
 )
 from unit_collect.service import devices
 from unit_collect.service.datasets import ZARR_NAME, DatasetRegistry
@@ -97,16 +97,17 @@ class Rig:
         return by_age[-1] if by_age else DEFAULT_DATASET
 
     def _fit_problem(self, name: str, store: EpisodeStore | None = None) -> str | None:
-        """Why an episode of this rig could not go into dataset ``name`` (other frame keys), or None."""
+        """Why an episode of this rig could not go into dataset ``name`` (other frame keys, raw mocap
+        fields or pose frame: what the recorder would refuse at Record), or None."""
         if self.sensor is None:
             return None
-        keys = frame_keys(self.sensor.info, with_mocap=self.mocap is not None)
+        layout = rig_layout(self.sensor.info, self.recorder_config(), with_mocap=self.mocap is not None)
         try:
             if store is None:
                 if not (self.datasets.path(name) / ZARR_NAME).is_dir():
                     return None
                 store = EpisodeStore.open(self.datasets.path(name), mode="r")
-            check_store_keys(store, keys)
+            check_store_layout(store, layout)
         except StoreError as exc:  # other frame keys (FrameError), or a store that does not open
             return f"cannot record into {name!r}: {exc}"
         return None
