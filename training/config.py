@@ -4,7 +4,8 @@ Every job has one top-level model (:class:`PretrainConfig`, :class:`PoseConfig`,
 built from nested sections. Defaults are the UniT paper's protocol (``../shared/docs/reference.md``,
 section 1). A config is resolved in this order, later wins:
 
-1. the preset (``paper`` / ``small`` / ``tiny``) of the architecture and schedule,
+1. the preset (``paper`` / ``small`` / ``tiny``) of the architecture and schedule, wherever it is named
+   (``--preset``, the file's or ``--set``'s ``preset`` field; two different names are an error),
 2. a JSON or YAML file (``--config FILE``), a nested mapping shaped like the model,
 3. the explicit CLI flags (``--steps``, ``--batch-size``, ...),
 4. ``--set section.field=value`` overrides (values parsed as YAML scalars / lists).
@@ -17,7 +18,7 @@ from __future__ import annotations
 import copy
 import json
 from pathlib import Path
-from typing import Any, ClassVar, Literal, TypeVar
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -30,6 +31,15 @@ PoseTask = Literal["3d", "6d"]
 Backbone = Literal["unit", "resnet34-scratch", "cnn-scratch"]
 
 M = TypeVar("M", bound=BaseModel)
+
+#: One Adam/AdamW beta: in [0, 1) (1 would never forget; torch refuses it with a traceback).
+Beta = Annotated[float, Field(ge=0.0, lt=1.0)]
+#: A channel width / multiplier / layer size of a list field (each item >= 1).
+Width = Annotated[int, Field(ge=1, le=8192)]
+
+#: Upper bounds of a schedule (far beyond any real run; they keep the dashboard's forms sane).
+MAX_STEPS = 10_000_000
+MAX_EPOCHS = 100_000
 
 
 class ConfigError(ValueError):
@@ -51,7 +61,7 @@ class VQGANModelConfig(_Section):
         MODEL_INPUT_HW, description="Input (height, width) in pixels; frames are bilinearly resized to it."
     )
     ch: int = Field(128, ge=4, le=512, description="Base channel count of encoder and decoder.")
-    ch_mult: list[int] = Field(
+    ch_mult: list[Annotated[int, Field(ge=1, le=64)]] = Field(
         [1, 1, 2, 4],
         min_length=1,
         max_length=6,
@@ -134,8 +144,12 @@ class TrainerConfig(_Section):
     amp: bool = Field(True, description="bf16 autocast on CUDA (ignored on CPU).")
     channels_last: bool = Field(True, description="channels_last memory format on CUDA.")
     batch_size: int = Field(32, ge=1, le=8192, description="Per-process batch size.")
-    epochs: int | None = Field(None, ge=1, description="Epochs to train (ignored when steps is set).")
-    steps: int | None = Field(None, ge=1, description="Optimiser steps to train (wins over epochs).")
+    epochs: int | None = Field(
+        None, ge=1, le=MAX_EPOCHS, description="Epochs to train (ignored when steps is set)."
+    )
+    steps: int | None = Field(
+        None, ge=1, le=MAX_STEPS, description="Optimiser steps to train (wins over epochs)."
+    )
     num_workers: int = Field(0, ge=0, le=64, description="DataLoader worker processes.")
     log_every: int = Field(10, ge=1, description="Steps between metrics.jsonl lines.")
     checkpoint_every: int = Field(500, ge=1, description="Steps between 'latest' checkpoints.")
@@ -152,7 +166,7 @@ class PretrainOptimConfig(_Section):
     """Two Adam optimisers (autoencoder, discriminator), lr scaled by the effective batch."""
 
     base_lr: float = Field(4.5e-6, gt=0.0, le=1.0, description="lr per sample: lr = base_lr x batch x gpus.")
-    betas: tuple[float, float] = Field((0.5, 0.9), description="Adam betas of both optimisers.")
+    betas: tuple[Beta, Beta] = Field((0.5, 0.9), description="Adam betas of both optimisers, each in [0, 1).")
     scale_lr: bool = Field(True, description="Multiply base_lr by batch_size x world size (as the paper).")
 
 
@@ -160,7 +174,7 @@ class HeadOptimConfig(_Section):
     """AdamW with cosine schedule and warm-up, as the UniT heads."""
 
     lr: float = Field(1e-4, gt=0.0, le=1.0, description="Peak learning rate.")
-    betas: tuple[float, float] = Field((0.95, 0.999), description="AdamW betas.")
+    betas: tuple[Beta, Beta] = Field((0.95, 0.999), description="AdamW betas, each in [0, 1).")
     weight_decay: float = Field(1e-6, ge=0.0, le=1.0, description="AdamW weight decay.")
     warmup_steps: int = Field(500, ge=0, description="Linear warm-up steps before the cosine decay.")
     grad_clip: float = Field(1.0, gt=0.0, description="Max global grad norm.")
@@ -172,10 +186,12 @@ class HeadOptimConfig(_Section):
 class HeadConfig(_Section):
     """Conv+GroupNorm+SE head and MLP of the UniT downstream tasks."""
 
-    channels: list[int] = Field([128, 256, 512], min_length=1, max_length=6, description="Conv block widths.")
+    channels: list[Width] = Field(
+        [128, 256, 512], min_length=1, max_length=6, description="Conv block widths (each >= 1)."
+    )
     groups: int = Field(4, ge=1, le=64, description="GroupNorm groups in each conv block.")
     se_reduction: int = Field(16, ge=1, le=256, description="Squeeze-excitation reduction ratio.")
-    mlp: list[int] = Field([256, 128], max_length=6, description="Hidden widths of the MLP.")
+    mlp: list[Width] = Field([256, 128], max_length=6, description="Hidden widths of the MLP (each >= 1).")
     dropout: float = Field(0.2, ge=0.0, le=0.9, description="Dropout between MLP layers.")
 
 
@@ -197,6 +213,8 @@ class PretrainConfig(_Section):
 
     #: Top-level fields a resumed run must keep (its checkpoint holds weights of this architecture).
     architecture: ClassVar[tuple[str, ...]] = ("preset", "model", "disc")
+    #: Files a resumed run must keep reading (see :func:`input_changes`).
+    inputs: ClassVar[tuple[str, ...]] = ("data.dataset",)
 
     job: Literal["pretrain"] = "pretrain"
     preset: Preset = Field("paper", description="Architecture preset the config started from.")
@@ -224,6 +242,7 @@ class SplitConfig(_Section):
 
 class _HeadJobConfig(_Section):
     architecture: ClassVar[tuple[str, ...]] = ("preset", "backbone", "finetune", "head")
+    inputs: ClassVar[tuple[str, ...]] = ("data.dataset", "representation")
 
     preset: Preset = Field("paper", description="Head/schedule preset the config started from.")
     data: DataConfig
@@ -365,7 +384,7 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 def build_config(
     model: type[M],
     *,
-    preset: str = "paper",
+    preset: str | None = None,
     presets: dict[str, dict[str, Any]] | None = None,
     file: Path | None = None,
     flags: dict[str, Any] | None = None,
@@ -374,23 +393,40 @@ def build_config(
 ) -> M:
     """Resolve a job config: preset < file < CLI flags < ``--set`` overrides (see module docstring).
 
+    The preset is applied from wherever it is named (``preset`` = the ``--preset`` flag, a ``preset``
+    field in the file or in ``--set``), so a config never says one preset and holds another's
+    architecture; naming two different presets is a :class:`ConfigError`. None anywhere = ``paper``.
     ``base`` (a saved ``config.json``, when resuming) replaces the preset as the starting point.
     """
+    from_file = load_config_file(file) if file is not None else {}
+    from_set = parse_overrides(overrides) if overrides else {}
     if base is not None:
         data: dict[str, Any] = deep_merge({}, base)
     else:
         table = PRESETS if presets is None else presets
-        if preset not in table:
-            raise ConfigError(f"unknown preset {preset!r}; choose one of {sorted(table)}")
-        data = deep_merge({}, table[preset])
+        named = {
+            where: value
+            for where, value in (
+                ("--preset", preset),
+                ("--config", from_file.get("preset")),
+                ("--set", from_set.get("preset")),
+            )
+            if value is not None
+        }
+        if len(set(named.values())) > 1:
+            raise ConfigError(
+                "conflicting presets: " + ", ".join(f"{where} {value}" for where, value in named.items())
+            )
+        chosen = next(iter(named.values()), "paper")
+        if chosen not in table:
+            raise ConfigError(f"unknown preset {chosen!r}; choose one of {sorted(table)}")
+        data = deep_merge(_section_defaults(model), table[chosen])
         if "preset" in model.model_fields:
-            data["preset"] = preset
-    if file is not None:
-        data = deep_merge(data, load_config_file(file))
+            data["preset"] = chosen
+    data = deep_merge(data, from_file)
     if flags:
         data = deep_merge(data, flags)
-    if overrides:
-        data = deep_merge(data, parse_overrides(overrides))
+    data = deep_merge(data, from_set)
     # A preset (or saved config) that fixes 'steps' must not shadow an explicit --epochs.
     trainer = data.get("trainer", {})
     if flags and "epochs" in flags.get("trainer", {}) and "steps" not in flags.get("trainer", {}):
@@ -398,14 +434,29 @@ def build_config(
     return validate_config(model, data)
 
 
+def _section_defaults(model: type[BaseModel]) -> dict[str, Any]:
+    """The job's default sections as mappings (e.g. the trainer's epochs), so a flag that sets one field
+    of a section (``--device``) merges into its defaults instead of replacing the whole section."""
+    out: dict[str, Any] = {}
+    for name, info in model.model_fields.items():
+        if info.default_factory is not None:
+            value = info.default_factory()
+            if isinstance(value, BaseModel):
+                out[name] = value.model_dump(mode="json")
+    return out
+
+
 def validate_config(model: type[M], data: dict[str, Any]) -> M:
     """``model.model_validate(data)`` with a readable :class:`ConfigError` listing every bad field."""
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        lines = [
-            f"  {'.'.join(str(p) for p in err['loc']) or '<root>'}: {err['msg']}" for err in exc.errors()
-        ]
+        lines = []
+        for err in exc.errors():
+            # A validator's ValueError reads "Value error, <text>": the text is the message.
+            msg = err["msg"].removeprefix("Value error, ")
+            where = ".".join(str(p) for p in err["loc"])
+            lines.append(f"  {where}: {msg}" if where else f"  {msg}")
         raise ConfigError(f"invalid {model.__name__}:\n" + "\n".join(lines)) from None
 
 
@@ -425,6 +476,25 @@ def architecture_changes(model: type[BaseModel], saved: dict[str, Any], new: Bas
     for name in getattr(model, "architecture", ()):
         if name in saved:
             walk(saved[name], fresh.get(name), name)
+    return changes
+
+
+def input_changes(model: type[BaseModel], saved: dict[str, Any], new: BaseModel) -> list[str]:
+    """``"field: saved -> new"`` for each of ``model.inputs`` (dotted paths: the dataset, the
+    representation) where ``new`` names another file than the ``saved`` config.json. Paths are equal when
+    spelled the same or when they resolve to the same place from here."""
+    fresh = new.model_dump(mode="json")
+    changes: list[str] = []
+    for name in getattr(model, "inputs", ()):
+        old, cur = saved, fresh
+        for part in name.split("."):
+            old = old.get(part) if isinstance(old, dict) else None
+            cur = cur.get(part) if isinstance(cur, dict) else None
+        if old is None or old == cur:
+            continue
+        if cur is not None and Path(old).resolve() == Path(cur).resolve():
+            continue
+        changes.append(f"{name}: {old} -> {cur}")
     return changes
 
 

@@ -29,29 +29,68 @@ class DataError(ValueError):
     """The store lacks what a job needs (the message lists the keys it has)."""
 
 
-def store_keys(dataset: Path) -> list[str]:
-    """The data keys of the store at ``dataset`` (:class:`DataError` when it is not a readable store)."""
+def key_specs(dataset: Path, *, what: str = "the dataset") -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Per-frame (shape, dtype) of every data key of the store at ``dataset`` (:class:`DataError` naming
+    ``what`` - e.g. "the --other store" - when it is not a readable store)."""
     try:
         store = EpisodeStore.open(dataset, mode="r")
     except StoreError as exc:
-        raise DataError(f"cannot open the dataset: {exc}") from None
+        raise DataError(f"cannot open {what}: {exc}") from None
     try:
-        return list(store.keys)
+        return {k: (tuple(store.spec(k).shape), np.dtype(store.spec(k).dtype)) for k in store.keys}
     finally:
         store.close()
 
 
-def require_keys(dataset: Path, keys: Sequence[str], *, job: str, field: str = "data.image_key") -> list[str]:
+def store_keys(dataset: Path, *, what: str = "the dataset") -> list[str]:
+    """The data keys of the store at ``dataset`` (:class:`DataError` when it is not a readable store)."""
+    return list(key_specs(dataset, what=what))
+
+
+def describe_keys(specs: dict[str, tuple[tuple[int, ...], np.dtype]]) -> str:
+    """``"key (shape) dtype, ..."`` of a store's keys, for error messages."""
+    return ", ".join(f"{k} {shape} {dtype}" for k, (shape, dtype) in specs.items()) or "no keys"
+
+
+def require_keys(
+    dataset: Path,
+    keys: Sequence[str],
+    *,
+    job: str,
+    field: str = "data.image_key",
+    what: str = "the dataset",
+) -> list[str]:
     """Raise :class:`DataError` naming the missing keys, the keys present and the config ``field`` that
     picks another key (as a ``--set`` override); returns the keys present."""
-    present = store_keys(dataset)
+    present = store_keys(dataset, what=what)
     missing = [k for k in keys if k not in present]
     if missing:
+        where = str(dataset) if what == "the dataset" else f"{what} {dataset}"
         raise DataError(
-            f"{dataset}: the {job} job needs key(s) {', '.join(missing)}, but the store has only "
+            f"{where}: the {job} job needs key(s) {', '.join(missing)}, but the store has only "
             f"{', '.join(present) or 'no keys'}; choose another key with --set {field}=KEY"
         )
     return present
+
+
+def is_image_spec(shape: tuple[int, ...], dtype: np.dtype) -> bool:
+    """True for per-frame colour images: (H, W, 3) uint8."""
+    return np.dtype(dtype) == np.uint8 and len(shape) == 3 and shape[2] == 3
+
+
+def require_image_key(dataset: Path, key: str, *, job: str, what: str = "the dataset") -> None:
+    """:class:`DataError` unless ``key`` of the store holds (H, W, 3) uint8 images (the message names its
+    shape and dtype and the store's image keys)."""
+    specs = key_specs(dataset, what=what)
+    require_keys(dataset, [key], job=job, what=what)
+    shape, dtype = specs[key]
+    if not is_image_spec(shape, dtype):
+        images = [k for k, (sh, dt) in specs.items() if is_image_spec(sh, dt)]
+        raise DataError(
+            f"{dataset}: data.image_key {key!r} holds {shape} {dtype} per frame, not (H, W, 3) uint8 "
+            f"images; image keys of this store: {', '.join(images) or 'none'} "
+            "(choose one with --set data.image_key=KEY)"
+        )
 
 
 def resolve_image_key(data: DataConfig) -> str:
@@ -109,6 +148,7 @@ def resolve_split(dataset: Path, *, val_ratio: float, seed: int) -> ResolvedSpli
         try:
             split = load_split(store)
             source = "saved"
+            _warn_unsplit_episodes(store, split, dataset)
         except NoSavedSplit:
             split = make_split(store, StoreSplitConfig(mode="unit", val_ratio=val_ratio, seed=seed))
             source = f"made (not saved): unit mode, seed {seed}, val_ratio {val_ratio}"
@@ -134,6 +174,22 @@ def resolve_split(dataset: Path, *, val_ratio: float, seed: int) -> ResolvedSpli
         eval_side,
     )
     return ResolvedSplit(split, eval_side, source)
+
+
+def _warn_unsplit_episodes(store: EpisodeStore, split: SavedSplit, dataset: Path) -> None:
+    """Warn when active episodes are on no side of the saved split (added after it was made): the job
+    does not see them."""
+    known = {*split.train, *split.val, *split.test, *(e.uuid for e in split.excluded)}
+    metas = store.episode_metas()
+    new = [metas[int(i)].uuid for i in store.active_episodes() if metas[int(i)].uuid not in known]
+    if new:
+        log.warning(
+            "%s: %d episode(s) were added after the saved split was made and are not used; "
+            "save a new split (`unit-collect split %s`) to train on them",
+            dataset,
+            len(new),
+            dataset,
+        )
 
 
 def episode_metas(dataset: Path) -> dict[int, EpisodeMeta]:
@@ -172,3 +228,11 @@ def read_images(ds: TactileDataset, key: str, samples: Sequence[int]) -> torch.T
 def default_pose_key(task: str) -> str:
     """The store key of a pose task's target: ``3Dpose`` for 3d, ``6Dpose`` for 6d."""
     return cv.POSE3D_KEY if task == "3d" else cv.POSE6D_KEY
+
+
+def smallest_key(dataset: Path) -> str:
+    """The store key with the fewest bytes per frame (to walk frames when only their index is needed)."""
+    specs = key_specs(dataset)
+    if not specs:
+        raise DataError(f"{dataset}: the store has no data keys")
+    return min(specs, key=lambda k: int(np.prod(specs[k][0], dtype=np.int64)) * specs[k][1].itemsize)

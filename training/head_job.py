@@ -25,10 +25,10 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from training.config import ConfigError, VQGANModelConfig, _HeadJobConfig
-from training.data import ResolvedSplit, open_side, resolve_split
+from training.data import ResolvedSplit, open_side, resolve_split, smallest_key
 from training.pose_head import HeadModel, PoseHead, count_trainable
 from training.rundir import RunDir
-from training.trainer import Loop, Runtime, cosine_with_warmup, run_job, setup_runtime
+from training.trainer import Loop, Runtime, cosine_with_warmup, open_run, run_job, setup_runtime
 from training.vqgan import FrozenEncoder, load_encoder, load_state_strict
 
 log = logging.getLogger(__name__)
@@ -131,8 +131,10 @@ def _encode_all(
 
 def _targets(cfg: _HeadJobConfig, task: HeadTask, split: ResolvedSplit, side: str) -> torch.Tensor:
     """Targets of one side, read without the images."""
+    # Labels from episode metadata need only the episode index: walk the smallest key for it.
+    keys = task.keys or [smallest_key(cfg.data.dataset)]
     ds = open_side(
-        cfg.data.dataset, task.keys, side=side, split=split.split, image_hw=None, with_index=task.with_index
+        cfg.data.dataset, keys, side=side, split=split.split, image_hw=None, with_index=task.with_index
     )
     out = []
     for start in range(0, len(ds), 1024):
@@ -143,21 +145,32 @@ def _targets(cfg: _HeadJobConfig, task: HeadTask, split: ResolvedSplit, side: st
 
 def run_head_job(cfg: _HeadJobConfig, out: Path, task: HeadTask, *, resume: bool = False) -> dict[str, Any]:
     """Train and evaluate ``task`` per ``cfg`` into run directory ``out``; returns the summary."""
-    # The representation is loaded before the run directory is made, so a bad one leaves nothing behind
-    # (its random init before setup_runtime's seeding is then overwritten: runs stay deterministic).
+    # The representation and the split are resolved before the run directory is made, so a bad one
+    # leaves nothing behind (the encoder's random init before setup_runtime's seeding is then
+    # overwritten: runs stay deterministic).
+    if cfg.backbone == "resnet34-scratch" and (cfg.representation is not None or cfg.finetune):
+        log.warning(
+            "backbone resnet34-scratch trains from scratch: --representation and --finetune are ignored"
+        )
     pretrained = load_encoder(cfg.representation) if cfg.representation is not None else None
-    run = RunDir(out)
-    run.prepare(resume=resume)
-    run.write_config(cfg)
-    return run_job(run, lambda: _train(cfg, run, task, resume, pretrained))
+    split = resolve_split(cfg.data.dataset, val_ratio=cfg.split.val_ratio, seed=cfg.split.seed)
+    run, finished = open_run(out, cfg, resume=resume)
+    if finished is not None:
+        return finished
+    return run_job(run, lambda: _train(cfg, run, task, resume, pretrained, split))
 
 
 def _train(
-    cfg: _HeadJobConfig, run: RunDir, task: HeadTask, resume: bool, pretrained: FrozenEncoder | None
+    cfg: _HeadJobConfig,
+    run: RunDir,
+    task: HeadTask,
+    resume: bool,
+    pretrained: FrozenEncoder | None,
+    split: ResolvedSplit,
 ) -> dict[str, Any]:
     rt = setup_runtime(cfg.trainer)
     image_key = cfg.data.image_key
-    split: ResolvedSplit = resolve_split(cfg.data.dataset, val_ratio=cfg.split.val_ratio, seed=cfg.split.seed)
+    log.info("%s on %s, images from key %s; split %s", task.name, cfg.data.dataset, image_key, split.source)
     backbone, info = build_backbone(cfg, pretrained)
     keys = [image_key, *[k for k in task.keys if k != image_key]]
     sides = {
@@ -258,12 +271,13 @@ def _train(
         opt.load_state_dict(state["opt"])
         sched.load_state_dict(state["sched"])
 
+    train_indices = np.arange(min(len(train_ds), cfg.data.max_frames or len(train_ds)))
     loop = Loop(
         run,
         rt,
         cfg.trainer,
         train_ds,
-        np.arange(min(len(train_ds), cfg.data.max_frames or len(train_ds))),
+        train_indices,
         job_config=cfg.model_dump(mode="json"),
         state_fn=state_fn,
         load_fn=load_fn,
@@ -300,7 +314,7 @@ def _train(
             "eval_side": split.eval_side,
             "train_episodes": len(split.split.train),
             "eval_episodes": len(split.split.side(split.eval_side)),
-            "train_frames": len(train_ds),
+            "train_frames": len(train_indices),
             "eval_frames": len(eval_ds),
         },
         "trainable_parameters": n_train,

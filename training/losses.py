@@ -158,7 +158,12 @@ def load_lpips(path: Path) -> LPIPS:
         try:
             state = torch.load(f, map_location="cpu", weights_only=True)
         except Exception as exc:
-            raise LPIPSWeightsError(f"cannot read LPIPS weights {f}: {exc}") from exc
+            # torch's own text is paragraphs of advice (incl. weights_only=False, unsafe here): one line.
+            raise LPIPSWeightsError(
+                f"cannot read LPIPS weights {f}: not a PyTorch tensor state-dict file ({type(exc).__name__})"
+            ) from None
+        if not isinstance(state, dict):
+            raise LPIPSWeightsError(f"LPIPS weights {f} hold a {type(state).__name__}, not a state dict")
         if isinstance(state, dict) and "state_dict" in state:
             state = state["state_dict"]
         for key, value in state.items():

@@ -22,7 +22,14 @@ import torch
 import torch.nn.functional as F
 
 from training.config import PoseConfig
-from training.data import default_pose_key, require_keys, resolve_image_key
+from training.data import (
+    DataError,
+    default_pose_key,
+    key_specs,
+    require_image_key,
+    require_keys,
+    resolve_image_key,
+)
 from training.head_job import HeadTask, run_head_job
 from unit_collect import conventions as cv
 from unit_collect.geometry import quat_angle, quat_normalize
@@ -62,19 +69,24 @@ def constant_baseline(train: torch.Tensor, test: torch.Tensor) -> dict[str, floa
 def pose_task(cfg: PoseConfig) -> HeadTask:
     """The :class:`HeadTask` of a pose config (checks the store has the target key)."""
     cfg.data.image_key = resolve_image_key(cfg.data)
+    require_image_key(cfg.data.dataset, cfg.data.image_key, job="pose")
+    specs = key_specs(cfg.data.dataset)
     key = cfg.pose_key or default_pose_key(cfg.task)
-    present = require_keys(cfg.data.dataset, [cfg.data.image_key], job="pose")
-    if key not in present and cfg.pose_key is None and cfg.task == "3d" and cv.POSE6D_KEY in present:
+    if key not in specs and cfg.pose_key is None and cfg.task == "3d" and cv.POSE6D_KEY in specs:
         log.info("%s has no %s: using the rotation part of %s", cfg.data.dataset, key, cv.POSE6D_KEY)
         key = cv.POSE6D_KEY
     require_keys(cfg.data.dataset, [key], job=f"pose ({cfg.task})", field="pose_key")
     dim = cv.POSE3D_DIM if cfg.task == "3d" else cv.POSE6D_DIM
+    shape, dtype = specs[key]
+    if len(shape) != 1 or shape[0] < dim or not np.issubdtype(dtype, np.floating):
+        raise DataError(
+            f"{cfg.data.dataset}: pose key {key!r} holds {shape} {dtype} per frame; task {cfg.task} needs "
+            f"a float vector of {dim} values ({'qx qy qz qw' if dim == 4 else 'x y z qx qy qz qw'}); "
+            f"choose another with --set pose_key=KEY or --task"
+        )
 
     def target_fn(batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        y = batch[key].float()
-        if y.shape[-1] < dim:
-            raise ValueError(f"{key} has {y.shape[-1]} values per frame; task {cfg.task} needs {dim}")
-        return y[:, -dim:]  # 3d from a 6Dpose: its quaternion
+        return batch[key].float()[:, -dim:]  # 3d from a 6Dpose: its quaternion
 
     def loss_fn(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         loss = quaternion_angle_loss(pred[:, -4:], target[:, -4:])

@@ -16,7 +16,6 @@ latent as an RGB image (Fig. 5) to ``images/``, and logs the probe frames' L1 (`
 from __future__ import annotations
 
 import logging
-import os
 import time
 from pathlib import Path
 from typing import Any
@@ -32,13 +31,13 @@ from training.data import (
     evenly_spaced,
     open_side,
     read_images,
-    require_keys,
+    require_image_key,
     resolve_image_key,
     sample_episodes,
 )
 from training.losses import adaptive_weight, generator_loss, hinge_d_loss, load_lpips, ssim
-from training.rundir import RunDir
-from training.trainer import Loop, run_job, setup_runtime, unwrap
+from training.rundir import RunDir, write_bytes_atomic
+from training.trainer import Loop, open_run, run_job, setup_runtime, unwrap
 from training.vqgan import VQGAN, CheckpointError, PatchDiscriminator, describe, load_state_strict
 from unit_collect.loader import TactileDataset
 
@@ -51,21 +50,18 @@ def run_pretrain(cfg: PretrainConfig, out: Path, *, resume: bool = False) -> dic
     With ``resume`` the run continues from ``out/checkpoints/latest.pt`` (``cfg`` should be the saved
     config, possibly with a longer schedule). Raises :class:`training.trainer.JobCancelled` on SIGTERM.
     """
-    # Inputs first: a bad store must not leave a run directory behind.
+    # Inputs first (store keys, LPIPS weights, device): a bad one must not leave a run directory behind.
     cfg.data.image_key = resolve_image_key(cfg.data)
-    require_keys(cfg.data.dataset, [cfg.data.image_key], job="pretrain")
+    require_image_key(cfg.data.dataset, cfg.data.image_key, job="pretrain")
     if cfg.other_dataset is not None:
-        require_keys(cfg.other_dataset, [cfg.data.image_key], job="pretrain (--other)")
-    run = RunDir(out)
-    run.prepare(resume=resume)
-    if setup_is_main():
-        run.write_config(cfg)
-    return run_job(run, lambda: _train(cfg, run, resume))
-
-
-def setup_is_main() -> bool:
-    """True unless this process is a non-zero torchrun rank (only rank 0 writes the run directory)."""
-    return int(os.environ.get("RANK", "0")) == 0
+        require_image_key(cfg.other_dataset, cfg.data.image_key, job="pretrain", what="the --other store")
+    lpips = None
+    if cfg.loss.lpips_path is not None and cfg.loss.perceptual_weight > 0:
+        lpips = load_lpips(cfg.loss.lpips_path)
+    run, finished = open_run(out, cfg, resume=resume)
+    if finished is not None:
+        return finished
+    return run_job(run, lambda: _train(cfg, run, resume, lpips))
 
 
 def _resize(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -95,12 +91,13 @@ class _Probes:
         elif not is_main.all():
             # Less frequent objects of the same store: trained on too, but not the main object.
             self.other = read_images(ds, key, evenly_spaced(indices[~is_main], n))
-            self.other_label = f"objects {sorted(set(names) - {main})} of the same store (also trained on)"
+            others = sorted(str(n) for n in set(names) - {main})
+            self.other_label = f"objects {', '.join(others)} of the same store (also trained on)"
         else:
             log.info("no other-object frames for the generalisation grid (give --other DATASET)")
 
 
-def _train(cfg: PretrainConfig, run: RunDir, resume: bool) -> dict[str, Any]:
+def _train(cfg: PretrainConfig, run: RunDir, resume: bool, lpips: torch.nn.Module | None) -> dict[str, Any]:
     rt = setup_runtime(cfg.trainer)
     key = cfg.data.image_key
     dataset = open_side(cfg.data.dataset, [key], side="all", split=None, image_hw=cfg.model.image_size)
@@ -111,9 +108,8 @@ def _train(cfg: PretrainConfig, run: RunDir, resume: bool) -> dict[str, Any]:
 
     model = rt.prepare(VQGAN(cfg.model))
     disc = rt.prepare(PatchDiscriminator(cfg.disc, cfg.model.in_channels)) if cfg.disc.enabled else None
-    lpips = None
-    if cfg.loss.lpips_path is not None and cfg.loss.perceptual_weight > 0:
-        lpips = rt.prepare(load_lpips(cfg.loss.lpips_path))
+    if lpips is not None:
+        lpips = rt.prepare(lpips)
     lr = cfg.optim.base_lr * (cfg.trainer.batch_size * rt.world_size if cfg.optim.scale_lr else 1)
     log.info(
         "autoencoder / discriminator lr %.3g (batch %d x %d processes)",
@@ -260,7 +256,11 @@ def _write_grid(path: Path, rows: list[torch.Tensor]) -> None:
     scale = max(1, 128 // rows[0].shape[-2])  # small presets: enlarge so the grid can be looked at
     if scale > 1:
         grid = cv2.resize(grid, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-    cv2.imwrite(str(path), grid)
+    ok, png = cv2.imencode(".png", grid)
+    if not ok:
+        raise RuntimeError(f"cv2 could not encode the {grid.shape} grid for {path}")
+    # Atomic: the dashboard serves these files while the job runs.
+    write_bytes_atomic(path, png.tobytes())
 
 
 def _write_latent_image(path: Path, x: torch.Tensor, z: torch.Tensor) -> None:

@@ -7,12 +7,12 @@ Layout (docs/training.md)::
       metrics.jsonl    one JSON object per logged step or evaluation (see :meth:`RunDir.append_metrics`)
       progress.json    :class:`Progress`: state, fraction done, ETA, last error
       checkpoints/     latest.pt (resume) and best.pt (lowest validation metric)
-      images/          PNGs with the step in the name (reconstruction grids, latent images)
+      images/          pretraining only: PNGs with the step in the name (reconstruction grids, latents)
       summary.json     final metrics, written once at the end
       train.log        the job's log lines
 
-The dashboard only reads these files; jobs write them atomically (temp file + rename) so a reader never
-sees half a JSON document.
+The dashboard only reads these files while a job runs; jobs write every one of them (JSON and PNG)
+atomically (temp file in the same folder + rename) so a reader never sees half a file.
 """
 
 from __future__ import annotations
@@ -57,18 +57,31 @@ class RunDirError(RuntimeError):
     """A run directory that cannot be used as asked (e.g. exists without --resume)."""
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Write ``data`` as JSON to ``path`` through a temp file and a rename."""
+def plain_json(value: Any) -> Any:
+    """``json.dump``'s ``default``: numpy scalars and arrays as plain numbers / lists, paths (and anything
+    else) as strings, so files never hold reprs like ``np.str_('ball')``."""
+    if hasattr(value, "tolist"):  # numpy scalar or array (and torch tensors)
+        return value.tolist()
+    return str(value)
+
+
+def write_bytes_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temp file in the same folder and a rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, default=str)
-            f.write("\n")
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write ``data`` as JSON to ``path`` through a temp file and a rename."""
+    text = json.dumps(data, indent=2, default=plain_json) + "\n"
+    write_bytes_atomic(path, text.encode())
 
 
 class RunDir:
@@ -132,7 +145,10 @@ class RunDir:
 
     def prepare(self, *, resume: bool) -> None:
         """Create the directories. A run that saved a checkpoint is only continued with ``resume``; one that
-        never did (it failed or was stopped during setup) is started afresh, its old files replaced."""
+        never did (it failed or was stopped during setup) is started afresh, its old files replaced.
+        ``images/`` is made by the jobs that write images (pretraining), when they first write one."""
+        if self.path.exists() and not self.path.is_dir():
+            raise RunDirError(f"--out {self.path} is a file, not a run directory; pick another --out")
         if resume:
             if not self.exists():
                 raise RunDirError(f"cannot resume: {self.path} holds no run (no config.json)")
@@ -148,7 +164,6 @@ class RunDir:
         elif self.exists():
             self._clear()
         self.checkpoints_dir.mkdir(parents=True, exist_ok=True)
-        self.images_dir.mkdir(parents=True, exist_ok=True)
 
     def _clear(self) -> None:
         """Remove the files of a run that never saved a checkpoint (anything else in the folder stays)."""
@@ -172,7 +187,7 @@ class RunDir:
         ``samples_per_s``, eval metrics, and ``time`` (epoch s, added when absent)."""
         record = {"time": round(time.time(), 3), **record}
         with self.metrics_path.open("a") as f:
-            f.write(json.dumps(record, default=float) + "\n")
+            f.write(json.dumps(record, default=plain_json) + "\n")
             f.flush()
 
     def read_metrics(self) -> list[dict[str, Any]]:

@@ -119,12 +119,34 @@ def seed_everything(seed: int) -> None:
 
 
 def resolve_device(name: str) -> torch.device:
-    """``cpu`` / ``cuda`` / ``auto`` (CUDA when torch sees a GPU, else CPU) as a torch device."""
-    if name == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("--device cuda was asked for but torch sees no CUDA device; use --device cpu")
+    """``cpu`` / ``cuda`` / ``auto`` (CUDA when torch sees a GPU, else CPU) as a torch device.
+
+    A GPU asked for but absent, or an unknown name, is a :class:`ConfigError` (the user's to fix).
+    """
     if name not in {"cpu", "cuda", "auto"}:
-        raise ValueError(f"unknown device {name!r} (use cpu, cuda or auto)")
+        raise ConfigError(f"unknown device {name!r} (use cpu, cuda or auto)")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(
+            "--device cuda was asked for but torch sees no CUDA device; use --device cpu or auto"
+        )
     return torch.device("cuda" if name == "cuda" or (name == "auto" and torch.cuda.is_available()) else "cpu")
+
+
+def is_main_process() -> bool:
+    """True unless this process is a non-zero torchrun rank (only rank 0 writes the run directory)."""
+    return int(os.environ.get("RANK", "0")) == 0
+
+
+def init_distributed(cfg: TrainerConfig) -> bool:
+    """Join the DDP group when launched by torchrun (``WORLD_SIZE`` > 1; nccl on CUDA, else gloo);
+    returns True when this process is part of a group of several."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    use_cuda = resolve_device(cfg.device).type == "cuda"
+    if use_cuda:
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+    if world > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if use_cuda else "gloo")
+    return world > 1
 
 
 def setup_runtime(cfg: TrainerConfig) -> Runtime:
@@ -133,15 +155,10 @@ def setup_runtime(cfg: TrainerConfig) -> Runtime:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     use_cuda = resolve_device(cfg.device).type == "cuda"
-    if use_cuda:
-        torch.cuda.set_device(local_rank)
-        device = torch.device("cuda", local_rank)
-    else:
-        device = torch.device("cpu")
+    device = torch.device("cuda", local_rank) if use_cuda else torch.device("cpu")
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
-    if world > 1 and not torch.distributed.is_initialized():
-        torch.distributed.init_process_group("nccl" if use_cuda else "gloo")
+    init_distributed(cfg)
     seed_everything(cfg.seed + rank)
     torch.use_deterministic_algorithms(cfg.deterministic, warn_only=True)
     if use_cuda:
@@ -388,6 +405,7 @@ class Loop:
         self.best: float | None = None
         self.window = _Window()
         self.last_eval: dict[str, float] = {}
+        self.last_eval_step: int | None = None
         self.started = time.time()
         self._bar: Any = None
 
@@ -398,6 +416,10 @@ class Loop:
             "config": self.job_config,
             "step": self.step,
             "best": self.best,
+            "total_steps": self.total_steps,
+            "steps_per_epoch": self.steps_per_epoch,
+            "last_eval": self.last_eval,
+            "last_eval_step": self.last_eval_step,
             "window": self.window.__dict__.copy(),
             "rng": rng_state(),
             "saved_at": time.time(),
@@ -424,9 +446,15 @@ class Loop:
         saved_job = state.get("config", {}).get("job")
         if saved_job != self.job_config.get("job"):
             raise CheckpointError(f"{path} is a {saved_job!r} checkpoint, not {self.job_config.get('job')!r}")
+        step = int(state["step"])
+        if step > self.total_steps:
+            raise RunDirError(_beyond_message(self.run_dir, step, self.total_steps))
         self.load_fn(state)
-        self.step = int(state["step"])
+        self.step = step
         self.best = state.get("best")
+        # The last evaluation's metrics, so a resumed run's summary has them even if it trains no step.
+        self.last_eval = dict(state.get("last_eval") or {})
+        self.last_eval_step = state.get("last_eval_step")
         self.window = _Window(**state.get("window", {}))
         set_rng_state(state["rng"])
         if self.rt.is_main:
@@ -479,6 +507,7 @@ class Loop:
             return
         metrics = self.eval_fn(self.step, epoch)
         self.last_eval = metrics
+        self.last_eval_step = self.step
         if self.rt.is_main:
             self.run_dir.append_metrics({"kind": "eval", "step": self.step, "epoch": epoch, **metrics})
         if self.best_key is not None and self.best_key in metrics:
@@ -520,6 +549,11 @@ class Loop:
         self._progress("running", "training")
         last_progress = time.time()
         pin = self.rt.device.type == "cuda"
+        if self.step >= self.total_steps and self.eval_fn is not None and self.last_eval_step != self.step:
+            # Resumed exactly at the end (e.g. stopped at step N, resumed with --steps N): the final
+            # evaluation has not run yet.
+            self._evaluate(self.step // self.steps_per_epoch)
+            self.save("latest")
         try:
             with _ACTIVE_STOP[-1] if _ACTIVE_STOP else StopSignal() as stop:
                 while self.step < self.total_steps:
@@ -584,6 +618,76 @@ def _batch_size(batch: Any) -> int:
     return 1
 
 
+# --- opening a run directory ----------------------------------------------------------------------
+
+
+def _beyond_message(run: RunDir, step: int, total: int) -> str:
+    return (
+        f"cannot resume {run.path}: it is at step {step}, beyond the {total} steps asked for; "
+        f"ask for more (e.g. --steps {step + 1} or more), or leave the run as it is"
+    )
+
+
+def _finished_summary(run: RunDir, cfg: TrainerConfig) -> dict[str, Any] | None:
+    """On ``--resume``: the run's summary when it already finished the steps asked for (nothing to do);
+    None when there is training (or the final evaluation) left. Asking for fewer steps than the run's
+    checkpoint holds is a :class:`RunDirError`. Reads only the checkpoint's counters (memory-mapped)."""
+    path = run.latest_checkpoint
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
+    except Exception as exc:  # truncated or overwritten file: the user's to fix, not a crash
+        raise CheckpointError(f"cannot read checkpoint {path}: {exc}") from None
+    if not isinstance(state, dict) or "step" not in state:
+        raise CheckpointError(f"{path} is not a checkpoint of this trainer (no step / rng state)")
+    step = int(state["step"])
+    per_epoch = state.get("steps_per_epoch")
+    total = cfg.steps if cfg.steps is not None else (cfg.epochs * per_epoch if per_epoch else None)
+    if total is None or step < total:
+        return None
+    if step > total:
+        raise RunDirError(_beyond_message(run, step, total))
+    progress = run.read_progress() if run.progress_path.is_file() else None
+    summary = run.read_summary()
+    if summary is None or progress is None or progress.state != "done" or progress.step != step:
+        return None  # stopped or killed exactly at the end: the final evaluation and summary are left
+    log.warning("%s already finished its %d steps: nothing to do (summary.json kept)", run.path, step)
+    return summary
+
+
+def open_run(out: Path | str, config: Any, *, resume: bool) -> tuple[RunDir, dict[str, Any] | None]:
+    """Check the device, prepare the run directory ``out`` and write ``config.json`` (rank 0 only; the
+    other torchrun ranks wait for it), for a job whose ``config.trainer`` is a :class:`TrainerConfig`.
+
+    Returns ``(run, summary)``: ``summary`` is not None when ``resume`` finds the run already finished
+    (the caller returns it and changes nothing). Raises :class:`ConfigError` / :class:`RunDirError` /
+    :class:`CheckpointError` before anything is written.
+    """
+    cfg: TrainerConfig = config.trainer
+    resolve_device(cfg.device)  # a GPU asked for and absent: say so before any file exists
+    run = RunDir(out)
+    if resume and run.latest_checkpoint.is_file():
+        done = _finished_summary(run, cfg)
+        if done is not None:
+            return run, done
+    distributed = init_distributed(cfg)
+    failure: Exception | None = None
+    if is_main_process():
+        try:
+            run.prepare(resume=resume)
+            run.write_config(config)
+        except Exception as exc:
+            failure = exc
+    if distributed:
+        # Rank 0 alone prepares (another rank would clear its fresh files); the others learn how it went.
+        message = [None if failure is None else str(failure)]
+        torch.distributed.broadcast_object_list(message, src=0)
+        if failure is None and message[0] is not None:
+            raise RunDirError(message[0])
+    if failure is not None:
+        raise failure
+    return run, None
+
+
 # --- job wrapper ----------------------------------------------------------------------------------
 
 
@@ -600,7 +704,10 @@ def run_job(run: RunDir, body: Callable[[], dict[str, Any]]) -> dict[str, Any]:
     if root.level > logging.INFO or root.level == logging.NOTSET:
         root.setLevel(logging.INFO)
     if run.replaced_earlier:
-        log.warning(REPLACED_MESSAGE, run.path)
+        # Already said on the console by RunDir.prepare: repeat it in train.log only.
+        handler.handle(
+            log.makeRecord(log.name, logging.WARNING, __file__, 0, REPLACED_MESSAGE, (run.path,), None)
+        )
     try:
         # Handlers from the start: a SIGTERM during setup (e.g. caching latents) stops after the first step.
         with StopSignal() as stop:
@@ -609,7 +716,12 @@ def run_job(run: RunDir, body: Callable[[], dict[str, Any]]) -> dict[str, Any]:
                 return body()
             finally:
                 _ACTIVE_STOP.pop()
-    except JobCancelled:
+    except JobCancelled as exc:
+        log.warning("cancelled: %s", exc)
+        raise
+    except RunDirError as exc:
+        # A resume that does not fit the run (Loop.resume): the run stays as it was, not failed.
+        log.error("not resumed: %s", exc)
         raise
     except BaseException as exc:
         previous = run.read_progress() if run.progress_path.is_file() else None
@@ -618,7 +730,7 @@ def run_job(run: RunDir, body: Callable[[], dict[str, Any]]) -> dict[str, Any]:
         progress.last_error = f"{type(exc).__name__}: {exc}"
         progress.message = "failed"
         progress.updated_at = time.time()
-        if int(os.environ.get("RANK", "0")) == 0:
+        if is_main_process():
             run.write_progress(progress)
         if isinstance(exc, USER_ERRORS):
             log.error("job failed: %s", exc)

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from training_helpers import pose_frame, run_cli, train_tiny, write_episodes
 
+from training.config import PretrainConfig, build_config
 from training.rundir import RunDir
 from training.trainer import run_job
 from unit_collect import conventions as cv
@@ -79,8 +80,18 @@ def test_a_run_that_never_saved_a_checkpoint_is_replaced_not_refused(
 ) -> None:
     out = tmp_path / "failed"
     r = train_tiny("pretrain", pose_store, out, "--steps", "2", "--lpips", tmp_path / "no_weights.pth")
-    assert r.exit_code == 2  # fails inside the job, after the run dir was made
+    assert r.exit_code == 2 and not out.exists()  # the weights are checked before the run dir is made
+    # A run that failed inside the job, after its run dir was made (as a crash during setup leaves it).
+    cfg = build_config(PretrainConfig, preset="tiny", flags={"data": {"dataset": str(pose_store)}})
     run = RunDir(out)
+    run.prepare(resume=False)
+    run.write_config(cfg)
+
+    def crash() -> dict:
+        raise RuntimeError("setup crashed")
+
+    with pytest.raises(RuntimeError):
+        run_job(run, crash)
     assert run.read_progress().state == "failed" and not run.has_checkpoint()
     r = train_tiny("pretrain", pose_store, out, "--steps", "2", "--resume")
     assert r.exit_code == 2 and "never saved a checkpoint" in r.output and "without --resume" in r.output
@@ -88,8 +99,7 @@ def test_a_run_that_never_saved_a_checkpoint_is_replaced_not_refused(
     assert r.exit_code == 0, r.output
     assert run.read_progress().state == "done" and run.latest_checkpoint.is_file()
     log = run.log_path.read_text()
-    assert "never saved a checkpoint" in log and "no_weights" not in log  # the old log was replaced
-    assert run.read_config()["loss"]["lpips_path"] is None
+    assert "never saved a checkpoint" in log and "setup crashed" not in log  # the old log was replaced
     r = train_tiny("pretrain", pose_store, out, "--steps", "2")
     assert r.exit_code == 2 and "already holds a run" in r.output  # it has a checkpoint now
 
@@ -112,10 +122,10 @@ def test_a_corrupt_checkpoint_is_one_line_without_traceback(
     RunDir(out).latest_checkpoint.write_bytes(b"not a checkpoint")
     r = run_cli("train", "pretrain", pose_store, "--out", out, "--resume", "--steps", "101")
     assert r.exit_code == 2 and "cannot read checkpoint" in r.output and "Traceback" not in r.output
-    log = RunDir(out).log_path.read_text()
-    assert "cannot read checkpoint" in log and "Traceback" not in log
-    progress = RunDir(out).read_progress()
-    assert progress.state == "failed" and "CheckpointError" in progress.last_error
+    assert len(r.output.strip().splitlines()) == 1, r.output
+    # Refused before the run is touched: its files stay those of the finished run.
+    for name in ("config.json", "summary.json", "progress.json", "train.log"):
+        assert (out / name).read_bytes() == (pretrained / name).read_bytes(), name
 
 
 def test_an_internal_failure_keeps_its_traceback(tmp_path: Path) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from training.config import ConfigError
 from training.trainer import resolve_device
 
 
@@ -17,7 +18,7 @@ def test_bad_device_names_are_refused() -> None:
     with pytest.raises(ValueError, match="unknown device 'tpu'"):
         resolve_device("tpu")
     if not torch.cuda.is_available():
-        with pytest.raises(RuntimeError, match="no CUDA device"):
+        with pytest.raises(ConfigError, match="no CUDA device"):
             resolve_device("cuda")
 
 

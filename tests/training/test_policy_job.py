@@ -14,7 +14,7 @@ import torch
 from training_helpers import metrics_of, write_episodes
 
 from training.config import PretrainConfig, build_config
-from training.data import resolve_split
+from training.data import DataError, resolve_split
 from training.policy.config import POLICY_PRESETS, PolicyConfig, PolicyDataConfig
 from training.policy.data import PolicyDataError, discover_keys
 from training.policy.job import PolicyJob, train_policy
@@ -150,6 +150,8 @@ def test_tiny_policy_on_the_unit_layout_beats_constant_predictors(
     executed = runner.executed(runner.predict(obs))
     assert executed.shape == (8, 14)
     assert np.mean((executed - true) ** 2) < 0.25 * np.mean(true**2)
+    with pytest.raises(ValueError, match=r"qpos: expected \(2, 14\) values .* got \(2, 5\)"):
+        runner.predict({**obs, "qpos": obs["qpos"][:, :5]})
 
 
 def test_our_store_derives_actions_from_the_next_pose(
@@ -180,6 +182,21 @@ def test_store_without_actions_lists_the_keys_present(tmp_path: Path, representa
     assert not (tmp_path / "run").exists()  # checked before the run directory is made
 
 
+def test_windows_and_split_are_checked_before_the_run_dir_exists(
+    our_store: Path, representation: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "run"
+    # Episodes of 32 frames cannot hold a 128-frame window.
+    cfg = _config(our_store, representation, model={"horizon": 128})
+    with pytest.raises(PolicyDataError, match=r"model.horizon 128"):
+        train_policy(cfg, out)
+    assert not out.exists()
+    cfg = _config(our_store, representation, split={"val_ratio": 0.0})
+    with pytest.raises(DataError, match="no val episode to evaluate on"):
+        train_policy(cfg, out)
+    assert not out.exists()
+
+
 def test_key_discovery_rules() -> None:
     keys = {
         "tactile_left_image": ((240, 320, 3), "uint8"),
@@ -198,6 +215,8 @@ def test_key_discovery_rules() -> None:
     no_fallback = PolicyDataConfig(dataset=Path("."), action_key="act", action_fallback=None)
     with pytest.raises(PolicyDataError, match="no action key 'act'"):
         discover_keys(keys, no_fallback)
+    with pytest.raises(PolicyDataError, match=r"keys \['qpos'\] do not hold \(H, W, 3\) uint8 images"):
+        discover_keys(keys, PolicyDataConfig(dataset=Path("."), tactile_keys=["qpos"]))
 
 
 def test_the_encoder_stays_frozen_while_the_policy_trains(

@@ -55,6 +55,7 @@ def test_other_objects_grid_and_no_vq_no_disc_ablation(
     assert grid.shape[0] == 4 * 32 * 4
     summary = RunDir(out).read_summary()
     assert "probe_l1_other_objects" in summary["final_eval"]
+    assert not list(RunDir(out).images_dir.glob(".*.tmp"))  # images written through temp files
 
 
 def test_two_runs_are_identical_and_resume_continues_exactly(pose_store: Path, tmp_path: Path) -> None:
@@ -150,6 +151,7 @@ def test_sigterm_leaves_a_resumable_checkpoint(pose_store: Path, tmp_path: Path)
     proc.send_signal(signal.SIGTERM)
     output = proc.communicate(timeout=60)[0].decode()
     assert proc.returncode == 3, output
+    assert "cancelled: stopped at step" in output and "error" not in output.lower(), output
     progress = run.read_progress()
     assert progress.state == "cancelled" and "resumable" in progress.message
     state = torch.load(run.latest_checkpoint, weights_only=False)

@@ -52,6 +52,11 @@ def register(train_app: typer.Typer) -> None:
         flags: dict[str, Any] = {"data": {"dataset": str(dataset)}, "representation": str(representation)}
         if eval_every is not None:
             flags["eval_every"] = eval_every
+        if tiny and preset is not None and preset.value != "tiny":
+            typer.echo(
+                f"error: --tiny means --preset tiny; it conflicts with --preset {preset.value}", err=True
+            )
+            raise typer.Exit(common.EXIT_USAGE)
         preset_name = "tiny" if tiny else (None if preset is None else preset.value)
         common.run_job(
             train_policy,
@@ -92,16 +97,21 @@ def register_bench(bench: typer.Typer) -> None:
         """Diffusion-policy training steps/s and DDIM inference latency per preset."""
         import json
 
+        from training.config import ConfigError
         from training.policy.bench import bench_policy, format_rows
 
-        rows = bench_policy(
-            presets,
-            device=device.value,
-            steps=steps,
-            batch_size=batch_size,
-            n_cameras=cameras,
-            threads=threads,
-        )
+        try:
+            rows = bench_policy(
+                presets,
+                device=device.value,
+                steps=steps,
+                batch_size=batch_size,
+                n_cameras=cameras,
+                threads=threads,
+            )
+        except ConfigError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(common.EXIT_USAGE) from None
         typer.echo(json.dumps([r.model_dump() for r in rows], indent=2) if as_json else format_rows(rows))
 
     bench.command("policy")(bench_policy_command)

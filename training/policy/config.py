@@ -14,7 +14,7 @@ from typing import Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from training.config import HeadOptimConfig, SplitConfig, TrainerConfig
+from training.config import HeadOptimConfig, SplitConfig, TrainerConfig, Width
 from unit_collect.conventions import POSE6D_KEY
 
 
@@ -89,7 +89,7 @@ class PolicyModelConfig(_Section):
     horizon: int = Field(16, ge=1, le=1024, description="Length of each predicted action sequence (frames).")
     n_obs_steps: int = Field(2, ge=1, le=64, description="Observation frames the policy conditions on.")
     n_action_steps: int = Field(8, ge=1, le=1024, description="Actions executed per prediction at rollout.")
-    down_dims: list[int] = Field(
+    down_dims: list[Width] = Field(
         [256, 512, 1024], min_length=1, max_length=6, description="Channels of the U-Net levels."
     )
     kernel_size: int = Field(5, ge=1, le=31, description="Temporal kernel of the U-Net convs (odd).")
@@ -98,7 +98,7 @@ class PolicyModelConfig(_Section):
     input_perturb: float = Field(
         0.1, ge=0.0, le=1.0, description="Extra noise added to the noised input only (DDPM-IP, as released)."
     )
-    tactile_channels: list[int] = Field(
+    tactile_channels: list[Width] = Field(
         [128, 256, 512], min_length=1, max_length=6, description="Conv block widths of each tactile head."
     )
     tactile_groups: int = Field(4, ge=1, le=64, description="GroupNorm groups of the tactile head.")
@@ -109,7 +109,7 @@ class PolicyModelConfig(_Section):
         "released code's flattened last feature map.",
     )
     tactile_embed_dim: int = Field(512, ge=1, le=8192, description="Feature size per tactile key and frame.")
-    camera_blocks: list[int] = Field(
+    camera_blocks: list[Width] = Field(
         [3, 4, 6, 3], min_length=1, max_length=6, description="Residual blocks per stage (ResNet34: 3,4,6,3)."
     )
     camera_width: int = Field(64, ge=16, le=512, description="Channels of the first ResNet stage (64).")
@@ -152,6 +152,8 @@ class PolicyConfig(_Section):
 
     #: Top-level fields a resumed run must keep (see training.config.architecture_changes).
     architecture: ClassVar[tuple[str, ...]] = ("preset", "model", "ddim")
+    #: Files a resumed run must keep reading (see training.config.input_changes).
+    inputs: ClassVar[tuple[str, ...]] = ("data.dataset", "representation")
 
     job: Literal["policy"] = Field("policy", description="Job kind (fixed).")
     preset: Literal["paper", "tiny"] = Field("paper", description="Preset the config started from.")

@@ -83,6 +83,12 @@ def discover_keys(store_keys: dict[str, tuple[tuple[int, ...], str]], cfg: Polic
     )
     need(tactile, "tactile keys")
     need(camera, "camera keys")
+    not_images = [k for k in [*tactile, *camera] if k not in images]
+    if not_images:
+        raise PolicyDataError(
+            f"tactile/camera keys {not_images} do not hold (H, W, 3) uint8 images per frame; "
+            f"image keys of this store: {', '.join(images) or 'none'} (keys present: {present})"
+        )
 
     action_from = None
     if cfg.action_key in store_keys:

@@ -17,9 +17,8 @@ on windows of the HELD-OUT episodes of the saved split (its ``test`` side when i
 from __future__ import annotations
 
 import logging
-import os
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,10 +26,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from training.data import resolve_split, store_keys
+from training.data import ResolvedSplit, resolve_split, store_keys
 from training.policy.config import PolicyConfig
 from training.policy.data import (
     PolicyDataError,
+    PolicyKeys,
     PolicyWindows,
     discover_keys,
     episode_ranges,
@@ -42,8 +42,8 @@ from training.policy.ema import EMA
 from training.policy.model import PolicyNet, RangeNormalizer
 from training.policy.obs_encoder import ObsEncoder, TactileLatents
 from training.rundir import RunDir
-from training.trainer import Loop, Runtime, cosine_with_warmup, run_job, setup_runtime
-from training.vqgan import load_encoder, load_state_strict
+from training.trainer import Loop, Runtime, cosine_with_warmup, open_run, run_job, setup_runtime
+from training.vqgan import FrozenEncoder, load_encoder, load_state_strict
 from unit_collect.loader import LoaderError, TactileDataset
 from unit_collect.splits import split_indices
 from unit_collect.store import EpisodeStore
@@ -61,17 +61,20 @@ def _store_keys(store: EpisodeStore) -> dict[str, tuple[tuple[int, ...], str]]:
 class PolicyJob:
     """Everything the policy job builds before training (data, models, optimiser); see the module doc."""
 
-    def __init__(self, cfg: PolicyConfig, run: RunDir, rt: Runtime) -> None:
+    def __init__(
+        self, cfg: PolicyConfig, run: RunDir, rt: Runtime, inputs: PolicyInputs | None = None
+    ) -> None:
         self.cfg = cfg
         self.run = run
         self.rt = rt
         m = cfg.model
         dataset_dir = Path(cfg.data.dataset)
+        inputs = inputs or check_inputs(cfg)
+        self.keys = inputs.keys
+        split, self.heldout_side = inputs.split.split, inputs.split.eval_side
+        self.train_frames, self.held_frames = inputs.train_frames, inputs.held_frames
         store = EpisodeStore.open(dataset_dir, mode="r")
         try:
-            self.keys = discover_keys(_store_keys(store), cfg.data)
-            resolved = resolve_split(dataset_dir, val_ratio=cfg.split.val_ratio, seed=cfg.split.seed)
-            split, self.heldout_side = resolved.split, resolved.eval_side
             side_eps = split_indices(store, split)
             n_frames = int(store.episode_ends[-1]) if store.n_episodes else 0
             lowdim_raw = {
@@ -84,15 +87,6 @@ class PolicyJob:
         finally:
             store.close()
 
-        window_keys = list(dict.fromkeys([self.keys.action, *self.keys.lowdim]))
-        pads = {"horizon": m.horizon, "pad_before": m.n_obs_steps - 1, "pad_after": m.n_action_steps - 1}
-        try:
-            self.train_frames, self.held_frames = (
-                window_frames(TactileDataset(dataset_dir, side=side, keys=window_keys, split=split, **pads))
-                for side in ("train", self.heldout_side)
-            )
-        except LoaderError as exc:  # e.g. episodes shorter than a window
-            raise PolicyDataError(str(exc)) from None
         if len(self.held_frames) > cfg.eval_max_samples:
             pick = np.linspace(0, len(self.held_frames) - 1, cfg.eval_max_samples).round().astype(int)
             self.held_frames = self.held_frames[pick]
@@ -112,8 +106,8 @@ class PolicyJob:
         # Frozen encoder (never in the optimiser, the EMA or the checkpoints' trainable state).
         self.tactile_encoder: TactileLatents | None = None
         latent_shape = None
-        if self.keys.tactile:
-            self.tactile_encoder = TactileLatents(load_encoder(cfg.representation, device=rt.device))
+        if inputs.encoder is not None:
+            self.tactile_encoder = TactileLatents(inputs.encoder.to(rt.device))
             latent_shape = self.tactile_encoder.latent_shape
         latents, latent_row, self.latent_cache_s = self._cache_latents(dataset_dir, n_frames)
 
@@ -287,17 +281,41 @@ def _parameter_count(module: nn.Module | None) -> int:
     return 0 if module is None else sum(p.numel() for p in module.parameters())
 
 
-def _check_inputs(cfg: PolicyConfig) -> None:
-    """Fail on a store without the policy's keys or an unloadable representation before the run dir
-    exists (:class:`PolicyDataError` / :class:`CheckpointError`; the job itself loads both again)."""
-    store_keys(cfg.data.dataset)  # a DataError naming the path when it is not a store
-    store = EpisodeStore.open(Path(cfg.data.dataset), mode="r")
+@dataclass
+class PolicyInputs:
+    """What the policy job checks before its run directory exists (and then trains with)."""
+
+    keys: PolicyKeys
+    split: ResolvedSplit
+    train_frames: np.ndarray  # (n_windows, horizon) global frame indices
+    held_frames: np.ndarray
+    encoder: FrozenEncoder | None  # on the CPU; None without tactile keys
+
+
+def check_inputs(cfg: PolicyConfig) -> PolicyInputs:
+    """The store's policy keys, the split (with a held-out side), the windows (episodes long enough for
+    the horizon) and the frozen encoder: :class:`PolicyDataError` / :class:`CheckpointError` for what is
+    wrong, so a bad input fails before the run directory exists."""
+    dataset_dir = Path(cfg.data.dataset)
+    store_keys(dataset_dir)  # a DataError naming the path when it is not a store
+    store = EpisodeStore.open(dataset_dir, mode="r")
     try:
         keys = discover_keys(_store_keys(store), cfg.data)
     finally:
         store.close()
-    if keys.tactile:
-        load_encoder(cfg.representation)
+    split = resolve_split(dataset_dir, val_ratio=cfg.split.val_ratio, seed=cfg.split.seed)
+    m = cfg.model
+    window_keys = list(dict.fromkeys([keys.action, *keys.lowdim]))
+    pads = {"horizon": m.horizon, "pad_before": m.n_obs_steps - 1, "pad_after": m.n_action_steps - 1}
+    try:
+        train_frames, held_frames = (
+            window_frames(TactileDataset(dataset_dir, side=side, keys=window_keys, split=split.split, **pads))
+            for side in ("train", split.eval_side)
+        )
+    except LoaderError as exc:  # e.g. episodes shorter than a window
+        raise PolicyDataError(f"{dataset_dir}: {exc} (model.horizon {m.horizon})") from None
+    encoder = load_encoder(cfg.representation) if keys.tactile else None
+    return PolicyInputs(keys, split, train_frames, held_frames, encoder)
 
 
 def train_policy(cfg: PolicyConfig, out: Path | str, *, resume: bool = False) -> dict[str, Any]:
@@ -308,16 +326,15 @@ def train_policy(cfg: PolicyConfig, out: Path | str, *, resume: bool = False) ->
     after SIGTERM (a resumable checkpoint is written first), :class:`PolicyDataError` for a store that
     cannot feed the policy.
     """
-    _check_inputs(cfg)
-    run = RunDir(out)
-    run.prepare(resume=resume)
-    if int(os.environ.get("RANK", "0")) == 0:
-        run.write_config(cfg)
+    inputs = check_inputs(cfg)
+    run, finished = open_run(out, cfg, resume=resume)
+    if finished is not None:
+        return finished
 
     def body() -> dict[str, Any]:
         t0 = time.perf_counter()
         rt = setup_runtime(cfg.trainer)
-        job = PolicyJob(cfg, run, rt)
+        job = PolicyJob(cfg, run, rt, inputs)
         loop = Loop(
             run,
             rt,

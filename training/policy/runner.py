@@ -106,6 +106,12 @@ class PolicyRunner:
             if key in self.keys.tactile:
                 value = self.tactile_encoder(value)
             elif key in self.keys.lowdim:
+                width = int(self.net.normalizers[key].scale.numel())
+                if value.dim() != 2 or value.shape[1] != width:
+                    raise ValueError(
+                        f"{key}: expected ({n_obs}, {width}) values (the width it was trained on), "
+                        f"got {tuple(value.shape)}"
+                    )
                 value = self.net.normalizers[key](value.float())
             batch[key] = value[None]  # (1, n_obs, ...)
         generator = torch.Generator(device=self.device).manual_seed(seed)

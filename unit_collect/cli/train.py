@@ -219,7 +219,7 @@ def _resolve(
 ) -> Any:
     """The job's config; on --resume the saved one, refusing a preset or architecture field the command
     line changes (the checkpoint holds weights of the saved architecture)."""
-    from training.config import ConfigError, architecture_changes, build_config
+    from training.config import ConfigError, architecture_changes, build_config, input_changes
     from training.rundir import RunDir
 
     base = None
@@ -227,14 +227,23 @@ def _resolve(
         run = RunDir(out)
         if not run.exists():
             raise _fail(f"cannot resume: {out} holds no run (no config.json)")
-        base = run.read_config()
+        try:
+            base = run.read_config()
+        except (OSError, ValueError) as exc:
+            raise _fail(f"cannot resume: {run.config_path} is not readable JSON ({exc})") from None
+        saved_job, this_job = base.get("job"), model.model_fields["job"].default
+        if saved_job != this_job:
+            raise _fail(
+                f"cannot resume: {out} is a {saved_job} run, not a {this_job} run; "
+                f"resume it with `unit-collect train {saved_job} ... --resume`"
+            )
         saved_preset = base.get("preset")
         if preset is not None and saved_preset is not None and preset != saved_preset:
             raise _fail(f"run {out} was trained with preset {saved_preset}; drop --preset or start a new run")
     try:
         cfg = build_config(
             model,
-            preset=preset or PresetName.paper.value,
+            preset=preset,
             presets=presets,
             file=job.config,
             flags=flags,
@@ -248,6 +257,12 @@ def _resolve(
         raise _fail(
             f"run {out} was trained with another architecture than the command line asks for "
             f"({'; '.join(changes)}); drop those options or start a new run"
+        )
+    changes = input_changes(model, base, cfg) if base is not None else []
+    if changes:
+        raise _fail(
+            f"run {out} was trained on other inputs than the command line gives "
+            f"({'; '.join(changes)}); give the same ones to resume, or start a new run"
         )
     return cfg
 
@@ -275,7 +290,9 @@ def run_job(
     try:
         summary = fn(cfg, out, resume=job.resume)
     except JobCancelled as exc:
-        raise _fail(f"{exc} (run dir {out})", EXIT_CANCELLED) from None
+        # Not an error: the run is resumable (progress.json says cancelled).
+        typer.echo(f"cancelled: {exc} (run dir {out})", err=True)
+        raise typer.Exit(EXIT_CANCELLED) from None
     except (*USER_ERRORS, FileNotFoundError) as exc:
         raise _fail(str(exc)) from None
     except Exception as exc:
@@ -449,7 +466,7 @@ def _describe(
     try:
         cfg = build_config(
             PretrainConfig,
-            preset=_name(preset) or PresetName.paper.value,
+            preset=_name(preset),
             presets=PRESETS,
             file=config,
             flags=flags,
@@ -487,11 +504,15 @@ def _bench_train(
     import torch
 
     from training.bench import bench_train, format_table
+    from training.config import ConfigError
 
     if threads is not None:
         torch.set_num_threads(threads)
 
-    result = bench_train(presets, device=device.value, steps=steps, batch_size=batch_size, loader=loader)
+    try:
+        result = bench_train(presets, device=device.value, steps=steps, batch_size=batch_size, loader=loader)
+    except ConfigError as exc:
+        raise _fail(str(exc)) from None
     typer.echo(json.dumps(result.model_dump(), indent=2) if as_json else format_table(result))
 
 
