@@ -49,9 +49,9 @@ from training.config import (
     ConfigError,
     PoseConfig,
     PretrainConfig,
+    build_config,
     deep_merge,
 )
-from training.config import validate_config as validate_training_config
 from training.policy.config import POLICY_PRESETS, PolicyConfig
 from training.rundir import Progress, RunDir
 
@@ -138,13 +138,17 @@ def build_job_config(
             node = node.get(part) if isinstance(node, dict) else None
         if node is not None:
             raise ConfigError(f"config.{'.'.join(path)} is set by the job's dataset/representation fields")
-    data = deep_merge(spec.presets[preset], overrides)
-    data = deep_merge(data, {"data": {"dataset": str(dataset)}})
-    if "preset" in spec.model.model_fields:
-        data["preset"] = preset
+    named = overrides.get("preset")
+    if named is not None and named != preset:
+        raise ConfigError(f"conflicting presets: preset {preset}, config.preset {named}")
+    flags = deep_merge(
+        {k: v for k, v in overrides.items() if k != "preset"}, {"data": {"dataset": str(dataset)}}
+    )
     if representation is not None:
-        data["representation"] = str(representation)
-    return validate_training_config(spec.model, data)
+        flags["representation"] = str(representation)
+    # The CLI's own resolution (preset < flags, the section defaults the preset leaves out): a job
+    # launched here gets the config that `unit-collect train` would build from the same choices.
+    return build_config(spec.model, preset=preset, presets=spec.presets, flags=flags)
 
 
 class JobRecord(BaseModel):

@@ -8,6 +8,7 @@ import time
 import natnet
 import numpy as np
 import pytest
+from natnet_helpers import until
 
 from hardware.errors import DeviceNotFound, UnknownRigidBody
 from hardware.mocap import MocapFrame, MocapSpecError, open_mocap
@@ -23,15 +24,6 @@ def _collect(source, seconds: float) -> list[MocapFrame]:
     time.sleep(seconds)
     source.remove_listener(frames.append)
     return frames
-
-
-def _until(predicate, timeout_s: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 @pytest.mark.parametrize(("version", "up"), [((4, 1), "y"), ((3, 0), "y"), ((4, 2), "z")])
@@ -178,10 +170,10 @@ def test_motive_restart_is_followed(start_motive, connect_client, caplog) -> Non
     client.wait_frame(2.0)
     ports = {"command_port": first.command_port, "data_port": first.data_port}
     first.stop()
-    assert _until(lambda: client.stats().silent, 2.0), "a silent server must show in the stats"
+    assert until(lambda: client.stats().silent, 2.0), "a silent server must show in the stats"
     # Motive comes back on the same ports with new streaming ids and frame numbers from 1
     second = start_motive(seed=9, first_body_id=20, **ports)
-    assert _until(lambda: client.stats().reconnects >= 1 and not client.stats().silent, 4.0)
+    assert until(lambda: client.stats().reconnects >= 1 and not client.stats().silent, 4.0)
     after = client.wait_frame(2.0)
     # the new streaming ids (20, 21) were learnt from the new model definitions: the names still resolve
     assert set(after.bodies) == {"sensor", "usb_plug"} and after.bodies["sensor"].valid
@@ -200,13 +192,13 @@ def test_malformed_packets_are_counted_and_the_stream_goes_on(start_motive, conn
         for bad in (b"\x07", b"\x07\x00\xff\xff" + b"x" * 20, good[:40], b"\x05\x00\x04\x00\xff\xff\xff\x7f"):
             attacker.sendto(bad, client.local_address)
         # model definitions (message 5) count only from the server's command port: that one is foreign
-        assert _until(lambda: (client.stats().malformed, client.stats().foreign) == (3, 1), 2.0)
+        assert until(lambda: (client.stats().malformed, client.stats().foreign) == (3, 1), 2.0)
     finally:
         attacker.close()
     # a listener that raises does not stop the stream either
     client.add_listener(lambda frame: 1 / 0)
     n = client.stats().frames
-    assert _until(lambda: client.stats().frames > n + 5, 2.0)
+    assert until(lambda: client.stats().frames > n + 5, 2.0)
     assert client.is_connected
 
 
@@ -223,7 +215,7 @@ def test_server_forgets_clients_that_stop_keepaliving(start_motive, connect_clie
         assert nn.parse_server_info(payload).clock_frequency_hz == motive.config.clock_frequency_hz
         assert quiet.getsockname() in motive.clients
         assert nn.parse_header(quiet.recv(4096))[0] == nn.MessageId.FRAME_OF_DATA  # streamed to it
-        assert _until(lambda: quiet.getsockname() not in motive.clients, 2.0)
+        assert until(lambda: quiet.getsockname() not in motive.clients, 2.0)
         assert client.local_address[1] in [port for _, port in motive.clients]  # ours keeps itself alive
     finally:
         quiet.close()
@@ -234,7 +226,7 @@ def test_probe_reports_the_server_info(start_motive) -> None:
     info = probe_natnet(motive.host, motive.command_port, timeout_s=1.0)
     assert info.version == (4, 2) and info.clock_frequency_hz == 3_000_000
     assert info.app_name == "Motive (simulated)"
-    assert _until(lambda: motive.clients == [], 1.0), "the probe says goodbye"
+    assert until(lambda: motive.clients == [], 1.0), "the probe says goodbye"
 
 
 def test_open_mocap_specs() -> None:

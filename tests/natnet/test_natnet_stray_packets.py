@@ -6,17 +6,9 @@ import socket
 import time
 
 import pytest
+from natnet_helpers import until
 
 from hardware.natnet import protocol as nn
-
-
-def _until(predicate, timeout_s: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def _stray_info(version: tuple[int, int], clock_hz: int) -> bytes:
@@ -36,11 +28,11 @@ def test_a_server_info_from_another_port_is_ignored(start_motive, connect_client
     stray = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         stray.sendto(_stray_info(version, clock_hz), client.local_address)
-        assert _until(lambda: client.stats().foreign == 1, 2.0)
+        assert until(lambda: client.stats().foreign == 1, 2.0)
     finally:
         stray.close()
     n = client.stats().frames
-    assert _until(lambda: client.stats().frames > n + 30, 3.0), "the stream must go on"
+    assert until(lambda: client.stats().frames > n + 30, 3.0), "the stream must go on"
     st = client.stats()
     assert (st.natnet_version, st.reconnects, st.malformed) == ("4.1", 0, 0)
     assert st.server == "Motive (simulated) 3.1.0.0" and abs(st.clock_offset_s - offset) < 0.01
@@ -61,11 +53,11 @@ def test_frames_from_another_address_are_dropped(start_motive, connect_client, m
             stray.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
         for k in range(3):
             stray.sendto(motive.frame_packet(10**7 + k), target)
-        assert _until(lambda: client.stats().foreign >= 3, 2.0)
+        assert until(lambda: client.stats().foreign >= 3, 2.0)
     finally:
         stray.close()
     n = client.stats().frames
-    assert _until(lambda: client.stats().frames > n + 30, 3.0)
+    assert until(lambda: client.stats().frames > n + 30, 3.0)
     assert client.latest.frame_number < 10**7 and client.stats().reconnects == 0
 
 
@@ -81,10 +73,10 @@ def test_a_run_of_unparseable_frames_asks_for_the_server_info_again(
     server = (motive.host, motive.command_port)
     client.handle_packet(_stray_info((3, 0), 10_000_000), time.time(), source=server)
     assert client.stats().natnet_version == "3.0"
-    assert _until(lambda: client.stats().requeries >= 1, 3.0), "a run of malformed frames re-queries"
-    assert _until(lambda: client.stats().natnet_version == "4.1", 2.0)
+    assert until(lambda: client.stats().requeries >= 1, 3.0), "a run of malformed frames re-queries"
+    assert until(lambda: client.stats().natnet_version == "4.1", 2.0)
     n = client.stats().frames
-    assert _until(lambda: client.stats().frames > n + 30, 3.0)
+    assert until(lambda: client.stats().frames > n + 30, 3.0)
     st = client.stats()
     assert st.malformed >= 10 and st.reconnects >= 1
     assert "asking for the server info again" in caplog.text

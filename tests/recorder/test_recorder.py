@@ -191,8 +191,11 @@ def test_slow_listener_never_slows_recording(store: EpisodeStore, scenario) -> N
         rec.add_frame_listener(slow)
         fast: list[LiveFrame] = []
         remove = rec.add_frame_listener(fast.append)
-        time.sleep(0.3)  # idle: listeners see a live preview
-        assert fast and not fast[-1].recording
+        deadline = time.monotonic() + 5.0  # idle: listeners see a live preview (once the sensor streams)
+        while not fast:
+            assert time.monotonic() < deadline, "no preview frame while idle"
+            time.sleep(0.05)
+        assert not fast[-1].recording
         _record(rec, 1.0)
         remove()
         release.set()

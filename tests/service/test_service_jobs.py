@@ -350,3 +350,19 @@ def test_queue_of_an_older_release_gains_the_dependency_column(tmp_path: Path) -
     )
     assert head.depends_on == old.id and head.waiting_for is None  # its representation already succeeded
     q.close()
+
+
+def test_job_configs_resolve_like_the_cli(tmp_path: Path) -> None:
+    """A form override of the paper preset keeps the paper's other trainer defaults (342 epochs), and a
+    preset named inside the overrides is applied or refused, never saved as a mere label."""
+    from training.config import ConfigError, PretrainConfig, build_config
+
+    form = {"trainer": {"batch_size": 8}}
+    cli = build_config(PretrainConfig, preset="paper", flags={**form, "data": {"dataset": str(tmp_path)}})
+    job = build_job_config("pretrain", dataset=tmp_path, preset="paper", overrides=form)
+    assert job.trainer == cli.trainer and job.trainer.epochs == 342 and job.trainer.batch_size == 8
+    same = build_job_config("pretrain", dataset=tmp_path, preset="tiny", overrides={"preset": "tiny"})
+    tiny = build_config(PretrainConfig, preset="tiny", flags={"data": {"dataset": str(tmp_path)}})
+    assert same.preset == "tiny" and same.model == tiny.model
+    with pytest.raises(ConfigError, match="conflicting presets"):
+        build_job_config("pretrain", dataset=tmp_path, preset="tiny", overrides={"preset": "small"})

@@ -97,9 +97,8 @@ class LiveScene:
         else:
             port = settings.port + 1 if settings.port else 0
         server = viser.ViserServer(host=VIEWER_HOST, port=port, label="UniT Collect", verbose=False)
-        server.gui.configure_theme(
-            control_layout="collapsible", control_width="small", show_logo=False, show_share_button=False
-        )
+        server.gui.configure_theme(control_width="small", show_logo=False, show_share_button=False)
+        server.gui.main_panel.dock_right()  # what viser's deprecated control_layout="collapsible" did
         logger.info("3D viewer on %s:%d (served at /viewer/)", VIEWER_HOST, server.get_port())
         return cls(server, rig)
 
