@@ -10,6 +10,7 @@ Layout (docs/training.md)::
       images/          pretraining only: PNGs with the step in the name (reconstruction grids, latents)
       summary.json     final metrics, written once at the end
       train.log        the job's log lines
+      .run.lock        flock held by the job writing the run: a second job on the same RUN_DIR is refused
 
 The dashboard only reads these files while a job runs; jobs write every one of them (JSON and PNG)
 atomically (temp file in the same folder + rename) so a reader never sees half a file.
@@ -27,6 +28,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, Field
+
+from unit_collect.store.errors import StoreLockedError
+from unit_collect.store.lock import WriterLock
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +54,7 @@ class Progress(BaseModel):
     pid: int | None = Field(None, description="Process id of the job (to cancel it with SIGTERM).")
 
 
+LOCK_NAME = ".run.lock"  # held by the job writing the run (see RunDir.prepare)
 REPLACED_MESSAGE = "%s held a run that never saved a checkpoint: its files were replaced by this new run"
 
 
@@ -89,6 +94,7 @@ class RunDir:
 
     def __init__(self, path: Path | str) -> None:
         self.path = Path(path)
+        self._writer_lock: WriterLock | None = None
         #: True when :meth:`prepare` replaced the files of an earlier run that never saved a checkpoint
         #: (the job's train.log, opened later, repeats :data:`REPLACED_MESSAGE`).
         self.replaced_earlier = False
@@ -157,13 +163,36 @@ class RunDir:
                     f"cannot resume: {self.latest_checkpoint} does not exist (the run never saved a "
                     "checkpoint); run the same command without --resume to start it again"
                 )
-        elif self.has_checkpoint():
-            raise RunDirError(
-                f"{self.path} already holds a run; pass --resume to continue it or pick another --out"
+        self.path.mkdir(parents=True, exist_ok=True)
+        self._lock()  # before anything is cleared: the folder may be another job's live run
+        try:
+            if not resume and self.has_checkpoint():
+                raise RunDirError(
+                    f"{self.path} already holds a run; pass --resume to continue it or pick another --out"
+                )
+            if not resume and self.exists():
+                self._clear()
+            self.checkpoints_dir.mkdir(parents=True, exist_ok=True)
+        except BaseException:
+            self.release()
+            raise
+
+    def release(self) -> None:
+        """Drop the run directory's lock (the job ended; safe to call twice or without a lock)."""
+        if self._writer_lock is not None:
+            self._writer_lock.release()
+
+    def _lock(self) -> None:
+        """Hold the run directory's one-writer lock until :meth:`release` (the kernel drops it when the
+        process ends, even by SIGKILL), so two jobs never write one run at once."""
+        if self._writer_lock is None:
+            self._writer_lock = WriterLock(
+                self.path, name=LOCK_NAME, advice="Wait for that job, or pick another --out."
             )
-        elif self.exists():
-            self._clear()
-        self.checkpoints_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            self._writer_lock.acquire()
+        except StoreLockedError as exc:
+            raise RunDirError(str(exc)) from None
 
     def _clear(self) -> None:
         """Remove the files of a run that never saved a checkpoint (anything else in the folder stays)."""

@@ -676,6 +676,7 @@ def open_run(out: Path | str, config: Any, *, resume: bool) -> tuple[RunDir, dic
             run.prepare(resume=resume)
             run.write_config(config)
         except Exception as exc:
+            run.release()
             failure = exc
     if distributed:
         # Rank 0 alone prepares (another rank would clear its fresh files); the others learn how it went.
@@ -740,3 +741,4 @@ def run_job(run: RunDir, body: Callable[[], dict[str, Any]]) -> dict[str, Any]:
     finally:
         root.removeHandler(handler)
         handler.close()
+        run.release()

@@ -206,3 +206,19 @@ def test_a_damaged_chunk_does_not_stop_uuids_or_verify(tmp_path: Path) -> None:
         assert not report.ok and "data/tactile_left_image/0.0.0.0" in report.summary()
         with pytest.raises(CorruptStoreError, match=r"cannot decode chunk data/tactile_left_image/0\.0"):
             store.episode(0)
+
+
+def test_episodes_that_start_and_end_alike_but_differ_inside_are_both_merged(tmp_path: Path) -> None:
+    """Two policy episodes from the home pose back to it: same length, same first and last frame of
+    every key, other qpos in between. They are different episodes, so merge must copy both."""
+    for name, middle in (("home_a", 1.0), ("home_b", 2.0)):
+        root = zarr.open_group(str(tmp_path / name / "replay_buffer.zarr"), mode="w", zarr_format=2)
+        qpos = np.zeros((20, 7), np.float32)
+        qpos[5:15] = middle
+        root.require_group("data").create_array("qpos", data=qpos, chunks=(20, 7))
+        root.require_group("meta").create_array("episode_ends", data=np.array([20], np.int64))
+    assert _uuids(tmp_path / "home_a") != _uuids(tmp_path / "home_b")
+    dst = EpisodeStore.create(tmp_path / "merged", durable=False)
+    assert dst.merge(tmp_path / "home_a").added == [0]
+    assert dst.merge(tmp_path / "home_b").added == [1]
+    np.testing.assert_array_equal(dst.read_range("qpos", 20, 40)[10], np.full(7, 2.0, np.float32))

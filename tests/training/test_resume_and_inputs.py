@@ -27,7 +27,7 @@ from training.config import (
 )
 from training.data import DataError
 from training.pretrain import run_pretrain
-from training.rundir import RunDir, write_json_atomic
+from training.rundir import RunDir, RunDirError, write_json_atomic
 from unit_collect import conventions as cv
 from unit_collect.store import EpisodeMeta
 
@@ -69,7 +69,7 @@ def test_resume_with_fewer_steps_than_done_is_refused_and_keeps_the_run(
 
 
 def test_a_run_stopped_at_its_last_step_evaluates_and_keeps_its_metrics_on_resume(
-    pretrained: Path, pose_store: Path, tmp_path: Path
+    pretrained: Path, pose_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     out = tmp_path / "pose"
     r = train_tiny(
@@ -110,6 +110,16 @@ def test_a_run_stopped_at_its_last_step_evaluates_and_keeps_its_metrics_on_resum
     r = run_cli("train", "pretrain", pose_store, "--out", out, "--resume")
     assert r.exit_code == 2 and "is a pose run, not a pretrain run" in r.output, r.output
     assert "Extra inputs" not in r.output
+    # Paths are kept absolute: the same files named relative to another working directory are the same
+    # inputs, and the same relative name somewhere else is another input.
+    monkeypatch.chdir(pose_store.parent)
+    r = run_cli("train", "pose", pose_store.name, "--out", out, "--resume")
+    assert r.exit_code == 0, r.output
+    elsewhere = tmp_path / "elsewhere"
+    shutil.copytree(pose_store, elsewhere / pose_store.name)
+    monkeypatch.chdir(elsewhere)
+    r = run_cli("train", "pose", pose_store.name, "--out", out, "--resume")
+    assert r.exit_code == 2 and f"data.dataset: {pose_store} -> {elsewhere / pose_store.name}" in r.output
 
 
 def test_two_processes_write_one_complete_run_directory(pose_store: Path, tmp_path: Path) -> None:
@@ -270,3 +280,32 @@ def test_preset_is_applied_wherever_it_is_named(tmp_path: Path) -> None:
 def test_out_of_bounds_fields_are_config_errors_naming_the_field(model: type, data: dict, where: str) -> None:
     with pytest.raises(ConfigError, match=rf"{re.escape(where)}:"):
         validate_config(model, {"data": {"dataset": "d"}, **data})
+
+
+def test_a_second_job_on_a_live_run_dir_is_refused_until_the_first_dies(tmp_path: Path) -> None:
+    """Two jobs writing one run directory interleave metrics and replace each other's files: the second
+    is refused, naming the holder; the lock dies with its process, even by SIGKILL."""
+    run_path = tmp_path / "run"
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from training.rundir import RunDir; "
+            f"RunDir({str(run_path)!r}).prepare(resume=False); print('ready', flush=True); time.sleep(60)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "ready"
+        (run_path / "config.json").write_text("{}")  # the live job's first file
+        with pytest.raises(
+            RunDirError, match=rf"being written by another process \(pid {holder.pid} .*another --out"
+        ):
+            RunDir(run_path).prepare(resume=False)
+        assert (run_path / "config.json").is_file()  # refused before clearing anything
+    finally:
+        holder.kill()
+        holder.wait(timeout=10)
+    RunDir(run_path).prepare(resume=False)  # the killed holder's lock is gone
+    assert not (run_path / "config.json").exists()  # a run without a checkpoint is started afresh

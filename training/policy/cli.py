@@ -49,7 +49,10 @@ def register(train_app: typer.Typer) -> None:
         from training.policy.config import POLICY_PRESETS, PolicyConfig
         from training.policy.job import train_policy
 
-        flags: dict[str, Any] = {"data": {"dataset": str(dataset)}, "representation": str(representation)}
+        flags: dict[str, Any] = {
+            "data": {"dataset": common.path_arg(dataset)},
+            "representation": common.path_arg(representation),
+        }
         if eval_every is not None:
             flags["eval_every"] = eval_every
         if tiny and preset is not None and preset.value != "tiny":

@@ -173,6 +173,13 @@ def job_command(fn: Callable[..., None]) -> Callable[..., None]:
     return _with_options(fn, "job", JobOptions, _JOB_PARAMETERS)
 
 
+def path_arg(path: Path) -> str:
+    """A path option as config.json keeps it: absolute (not resolved: symlinks stay as given), so a
+    resume from another working directory names the same files and its input check compares like with
+    like."""
+    return str(path.absolute())
+
+
 def _name(preset: Enum | None) -> str | None:
     """The value of an optional enum option (None: not given)."""
     return None if preset is None else preset.value
@@ -322,15 +329,15 @@ def _pretrain(
     from training.config import PRESETS, PretrainConfig
     from training.pretrain import run_pretrain
 
-    flags: dict[str, Any] = {"data": {"dataset": str(dataset)}}
+    flags: dict[str, Any] = {"data": {"dataset": path_arg(dataset)}}
     if no_vq:
         flags["model"] = {"use_vq": False}
     if no_disc:
         flags["disc"] = {"enabled": False}
     if other is not None:
-        flags["other_dataset"] = str(other)
+        flags["other_dataset"] = path_arg(other)
     if lpips is not None:
-        flags["loss"] = {"lpips_path": str(lpips)}
+        flags["loss"] = {"lpips_path": path_arg(lpips)}
     run_job(
         run_pretrain, PretrainConfig, preset=_name(preset), presets=PRESETS, out=out, job=job, flags=flags
     )
@@ -353,7 +360,7 @@ class HeadOptions:
         if self.finetune:
             flags["finetune"] = True
         if self.representation is not None:
-            flags["representation"] = str(self.representation)
+            flags["representation"] = path_arg(self.representation)
         if self.eval_every is not None:
             flags["eval_every"] = self.eval_every
         return flags
@@ -402,7 +409,7 @@ def _run_head(
     """Run a head job (pose, classify) on ``dataset``; ``fields``: the job's own config fields."""
     from training.config import HEAD_PRESETS
 
-    flags: dict[str, Any] = {"data": {"dataset": str(dataset)}, **head.flags(), **fields}
+    flags: dict[str, Any] = {"data": {"dataset": path_arg(dataset)}, **head.flags(), **fields}
     run_job(fn, model, preset=_name(preset), presets=HEAD_PRESETS, out=out, job=job, flags=flags)
 
 

@@ -24,10 +24,20 @@ LOCK_NAME = ".unit_collect.lock"
 
 
 class WriterLock:
-    """An exclusive, non-blocking writer lock held until :meth:`release` or process exit."""
+    """An exclusive, non-blocking writer lock held until :meth:`release` or process exit.
 
-    def __init__(self, dataset_dir: Path):
-        self.path = Path(dataset_dir) / LOCK_NAME
+    ``name`` and ``advice`` let other one-writer folders (a training run directory) use the same lock
+    with their own file name and their own words for what to do instead."""
+
+    def __init__(
+        self,
+        dataset_dir: Path,
+        *,
+        name: str = LOCK_NAME,
+        advice: str = "Close that writer, or open the store with mode='r' to read.",
+    ):
+        self.path = Path(dataset_dir) / name
+        self.advice = advice
         self._fd: int | None = None
 
     @property
@@ -47,7 +57,7 @@ class WriterLock:
             os.close(fd)
             raise StoreLockedError(
                 f"{self.path.parent} is being written by another process ({holder}); "
-                "only one writer at a time. Close that writer, or open the store with mode='r' to read."
+                f"only one writer at a time. {self.advice}"
             ) from None
         info = {
             "pid": os.getpid(),

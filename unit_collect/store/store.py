@@ -88,6 +88,9 @@ FORMAT_VERSION = 1
 WRITING_NAME = ".unit_collect_writing.json"
 RESERVED_ATTRS = frozenset({"unit_collect", "conventions", "episodes"})
 FOREIGN_UUID_NAMESPACE = uuid_lib.UUID("5b0c0c3e-8a43-4f1e-9d55-2f6f0c1d7a11")
+#: Keys with frames up to this size (poses, qpos, actions, timestamps) are hashed whole into plain-store
+#: episode uuids; larger ones (images) by their first, middle and last frame (see _content_uuids).
+FULL_HASH_FRAME_BYTES = 4096
 
 Mode = Literal["r", "a"]
 EpisodeId = int | str
@@ -409,26 +412,35 @@ class EpisodeStore:
     def _content_uuids(self, starts: np.ndarray, ends: np.ndarray, first: int) -> list[str]:
         """uuids for episodes ``first..`` of a store without our records, from what they hold.
 
-        An episode's uuid hashes its length, every key's name, dtype and frame shape, and the decoded
-        values of its first and last frame of every key (an empty episode: the frame before it), plus
-        how many earlier episodes of the store hashed the same (so identical episodes in one store stay
-        apart). Not its position: a copy of the store (``cp -r``, another codec or chunking), a store
+        An episode's uuid hashes its length, every key's name, dtype and frame shape, every frame of the
+        small (low-dimensional) keys (poses, qpos, actions, timestamps: cheap to read whole), and the
+        first, middle and last frame of the large ones (images; an empty episode: the frame before it),
+        plus how many earlier episodes of the store hashed the same (so identical episodes in one store
+        stay apart). Not its position: a copy of the store (``cp -r``, another codec or chunking), a store
         holding some of the same episodes in another order, or the store with episodes appended gives
-        the same episode the same uuid, and stores holding different frames never share one. Cost: one
-        read of the chunks holding those frames (about one chunk per episode and key).
+        the same episode the same uuid; episodes that differ in any low-dimensional value, or in those
+        image frames, never share one. Cost: the small arrays once, plus about three image chunks per
+        episode.
         """
+        if first >= len(ends):
+            return []
         rows_of: list[list[int]] = []
         for i in range(first, len(ends)):
             s, e = int(starts[i]), int(ends[i])
-            rows_of.append([s, e - 1] if e > s else ([s - 1] if s > 0 else []))
+            rows_of.append(sorted({s, (s + e - 1) // 2, e - 1}) if e > s else ([s - 1] if s > 0 else []))
         wanted = np.unique(np.asarray([r for rows in rows_of for r in rows], dtype=np.int64))
         digests = [hashlib.sha256(f"{int(ends[i] - starts[i])}|".encode()) for i in range(first, len(ends))]
         for key in sorted(self._arrays):
             arr = self._arrays[key]
-            values = self._sample_rows(arr, wanted)
             head = f"{key}|{np.dtype(arr.dtype).str}|{tuple(arr.frame_shape)}|".encode()
-            for digest, rows in zip(digests, rows_of, strict=True):
+            frame_bytes = int(np.prod(arr.frame_shape, dtype=np.int64)) * np.dtype(arr.dtype).itemsize
+            whole = self._whole_rows(arr, int(ends[-1])) if frame_bytes <= FULL_HASH_FRAME_BYTES else None
+            values = self._sample_rows(arr, wanted) if whole is None else {}
+            for i, (digest, rows) in enumerate(zip(digests, rows_of, strict=True)):
                 digest.update(head)
+                if whole is not None:
+                    digest.update(whole[int(starts[first + i]) : int(ends[first + i])].tobytes())
+                    continue
                 for r in rows:
                     digest.update(values.get(r, b"<missing>"))
         seen: dict[str, int] = {}
@@ -438,6 +450,17 @@ class EpisodeStore:
             seen[h] = seen.get(h, -1) + 1
             uids.append(uuid_lib.uuid5(FOREIGN_UUID_NAMESPACE, f"{h}:{seen[h]}").hex)
         return uids
+
+    @staticmethod
+    def _whole_rows(arr: ArrayHandle, n: int) -> np.ndarray | None:
+        """Rows ``[0, n)`` of a small array, or None when it is short or a chunk does not decode (the
+        uuid then samples rows like a large key's; verify names the damage)."""
+        if arr.shape[0] < n:
+            return None
+        try:
+            return arr.read_range(0, n)
+        except Exception:  # numcodecs and zarr raise many types for a damaged chunk
+            return None
 
     @staticmethod
     def _sample_rows(arr: ArrayHandle, rows: np.ndarray) -> dict[int, bytes]:
