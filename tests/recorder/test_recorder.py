@@ -97,12 +97,14 @@ def test_stop_and_discard_and_minutes_against_target(store: EpisodeStore, scenar
         assert store.n_episodes == 2
         assert rec.status().minutes_recorded == pytest.approx(metas[0].duration_s / 60)
         # Episode 1 is now the store's last, but this recorder did not commit it last: kept.
-        with pytest.raises(RuntimeError, match="not episode 2.*nothing discarded"):
+        with pytest.raises(RuntimeError, match=r"not episode 2.*nothing discarded"):
             rec.discard_last()
         assert store.n_episodes == 2
-    with Recorder(store, FakeSensor(scenario), None) as fresh:
-        with pytest.raises(RuntimeError, match="committed no episode"):
-            fresh.discard_last()  # never removes what another session recorded
+    with (
+        Recorder(store, FakeSensor(scenario), None) as fresh,
+        pytest.raises(RuntimeError, match="committed no"),
+    ):
+        fresh.discard_last()  # never removes what another session recorded
     assert TRUE_POSE6D_KEY in store.keys and POSE6D_KEY not in store.keys  # no mocap: no pose columns
 
 
