@@ -105,6 +105,8 @@ def _train(cfg: PretrainConfig, run: RunDir, resume: bool, lpips: torch.nn.Modul
         len(dataset) if cfg.data.max_frames is None else min(len(dataset), cfg.data.max_frames)
     )
     log.info("pretraining on %d frames of %s (%s)", len(indices), cfg.data.dataset, key)
+    if lpips is None and cfg.loss.perceptual_weight > 0:  # said in train.log: the paper's loss has LPIPS
+        log.info("no LPIPS weights (loss.lpips_path): reconstruction loss is L1 only, perceptual term off")
 
     model = rt.prepare(VQGAN(cfg.model))
     disc = rt.prepare(PatchDiscriminator(cfg.disc, cfg.model.in_channels)) if cfg.disc.enabled else None

@@ -130,7 +130,8 @@ class TactileDataset(PerProcessStore, Dataset):
         split: ``None`` uses the split saved in the store; a :class:`SavedSplit` is used as given; a
             :class:`SplitConfig` is computed on the fly (nothing saved), e.g. for a read-only UniT store.
         horizon: frames per sample; ``None`` gives single frames without the leading time axis.
-        pad_before, pad_after: how far a window may reach before / after an episode (edge frames repeat).
+        pad_before, pad_after: how far a window may reach before / after an episode (edge frames repeat;
+            each capped at ``horizon - 1``, as diffusion_policy's sampler does).
         image_hw: size images are resized to (``None`` keeps the stored size).
         drop_invalid: skip frames in ``invalid_spans`` or with ``pose_valid`` False; ``None`` means "when
             a pose key is loaded".
@@ -244,6 +245,9 @@ class TactileDataset(PerProcessStore, Dataset):
         if drop_invalid and cv.POSE_VALID_KEY in store.keys:
             pose_valid = store.read_range(cv.POSE_VALID_KEY, 0, store.n_frames)
         horizon = self.horizon or 1
+        # As diffusion_policy's sequence sampler: more padding than horizon - 1 would only add windows
+        # made entirely of repeated edge frames.
+        pad_before, pad_after = min(pad_before, horizon - 1), min(pad_after, horizon - 1)
         eps, los, his, firsts = [], [], [], []
         for ep in episodes:
             kept, first = store.episode_slice(ep), store.episode_range(ep).start

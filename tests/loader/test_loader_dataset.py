@@ -79,6 +79,10 @@ def test_horizon_windows_stay_in_one_episode_with_edge_padding(store_path: Path)
         assert len({int(x) // FRAMES for x in labels}) == 1
     with_images = TactileDataset(store_path, side="all", keys=["cam_wrist"], horizon=3)
     assert with_images[0]["cam_wrist"].shape == (3, 3, 128, 160)
+    # Padding beyond horizon - 1 is capped (diffusion_policy's rule): no window of pure padding.
+    capped = TactileDataset(store_path, side="all", keys=["label"], horizon=3, pad_before=5, pad_after=9)
+    assert len(capped) == N_EPISODES * (FRAMES - 3 + 1 + 2 + 2)
+    assert capped[0]["label"].tolist() == [0, 0, 0] and capped[1]["label"].tolist() == [0, 0, 1]
 
 
 def test_trim_invalid_spans_and_pose_valid_are_respected(store_path: Path) -> None:

@@ -6,13 +6,16 @@ episode recorded here (soft delete, undoable); a dataset the rig cannot record i
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
+import threading
 import time
 import urllib.error
 from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
+import httpx
 import numpy as np
 import pytest
 import websockets
@@ -150,6 +153,25 @@ def test_graceful_shutdown_commits_the_episode_in_progress(server) -> None:
     deadline = time.monotonic() + 20
     while proc.get_json("/api/recording")["health"]["episode_frames"] < 2 and time.monotonic() < deadline:
         time.sleep(0.2)
+    # A viewer on the endless MJPEG stream must not hold the shutdown (it did, for minutes).
+    mjpeg_bytes = [0]
+
+    def watch() -> None:
+        token = f"?token={proc.token}" if proc.token else ""
+        with (
+            contextlib.suppress(httpx.HTTPError),
+            httpx.stream("GET", f"{proc.base}/api/live.mjpeg{token}", timeout=60) as response,
+        ):
+            for chunk in response.iter_bytes():
+                mjpeg_bytes[0] += len(chunk)
+
+    viewer = threading.Thread(target=watch, daemon=True)
+    viewer.start()
+    deadline = time.monotonic() + 20
+    while mjpeg_bytes[0] == 0 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert mjpeg_bytes[0] > 0, "the MJPEG stream sent nothing"
+    # SIGINT; a shutdown still waiting after 20 s is SIGKILLed (returncode -9) and fails here.
     assert proc.stop() in (0, 130)  # uvicorn re-raises the SIGINT after its graceful shutdown
     store = EpisodeStore.open(data / "datasets" / "rec", mode="r")
     assert store.n_episodes == 3 and store.episode_meta(2).n_frames >= 2

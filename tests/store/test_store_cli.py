@@ -172,6 +172,7 @@ def test_merge_checks_compatibility_of_all_sources_before_writing(
     new = tmp_path / "m1"
     result = runner.invoke(app, ["store", "merge", str(new), str(dataset), str(rec)])
     assert result.exit_code == 2 and "keys/shapes/dtypes differ at ['label']" in result.output
+    assert f"the sources {dataset} and {rec} cannot go into one store" in result.output
     assert "added" not in result.output and not new.exists()
     # An existing destination is left exactly as it was when a later source does not fit it.
     existing = tmp_path / "existing"

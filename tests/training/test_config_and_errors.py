@@ -36,6 +36,9 @@ def test_describe_paper_matches_the_reference_counts() -> None:
     assert abs(p["pose_head_3d"] / 1e6 - 2.08) < 0.01
     no_vq = json.loads(run_cli("train", "describe", "--no-vq", "--json").output)
     assert no_vq["parameters"]["quantizer"] == 0 and no_vq["parameters"]["encoder"] < p["encoder"]
+    # tiny's pose head is the tiny pose job's (channels [16, 32], MLP [32]: ~26 k), not the paper's.
+    tiny = json.loads(run_cli("train", "describe", "--preset", "tiny", "--json").output)
+    assert 20_000 < tiny["parameters"]["pose_head_3d"] < 40_000
 
 
 def test_every_config_field_has_a_description() -> None:

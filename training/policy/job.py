@@ -313,7 +313,7 @@ def check_inputs(cfg: PolicyConfig) -> PolicyInputs:
             for side in ("train", split.eval_side)
         )
     except LoaderError as exc:  # e.g. episodes shorter than a window
-        raise PolicyDataError(f"{dataset_dir}: {exc} (model.horizon {m.horizon})") from None
+        raise PolicyDataError(f"{exc} (model.horizon {m.horizon})") from None  # exc names the store
     encoder = load_encoder(cfg.representation) if keys.tactile else None
     return PolicyInputs(keys, split, train_frames, held_frames, encoder)
 

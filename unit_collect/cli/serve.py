@@ -62,7 +62,11 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
         shown = f"[{host}]" if ":" in host else host
         typer.echo(f"UniT Collect dashboard: http://{shown}:{actual_port}/{query}", color=False)
     typer.echo(f"data directory: {settings.data_dir.resolve()}")
-    config = uvicorn.Config(create_app(settings), log_level="warning", lifespan="on")
+    # A bounded graceful shutdown: open streams (MJPEG, WebSockets) never hold a Ctrl-C/SIGTERM for
+    # long; the lifespan still stops the recorder (the episode is committed) after it.
+    config = uvicorn.Config(
+        create_app(settings), log_level="warning", lifespan="on", timeout_graceful_shutdown=3
+    )
     server = uvicorn.Server(config)
     server.run(sockets=[sock])
 

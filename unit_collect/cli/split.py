@@ -9,6 +9,8 @@ from typing import Any
 
 import typer
 
+from unit_collect.store.errors import count_noun
+
 
 class Mode(str, Enum):
     """Split modes (see unit_collect.splits)."""
@@ -25,7 +27,9 @@ def _fail(message: str) -> typer.Exit:
 def _summary(split: Any, indices: dict[str, list[int]], saved: bool, dataset: Path) -> str:
     lines = [f"{split.mode} split of {dataset} (seed {split.seed}, group by {split.group_by or 'episode'})"]
     for side in ("train", "val", "test"):
-        lines.append(f"  {side:5s} {len(indices[side]):5d} episodes: {_ranges(indices[side])}")
+        lines.append(
+            f"  {side:5s} {count_noun(len(indices[side]), 'episode'):>14s}: {_ranges(indices[side])}"
+        )
     if split.excluded:
         reasons: dict[str, int] = {}
         for e in split.excluded:

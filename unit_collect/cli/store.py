@@ -99,7 +99,7 @@ def merge(
     Every source is checked against DST and against the other sources before anything is written:
     on any incompatibility DST is neither created nor changed.
     """
-    from unit_collect.store import EpisodeStore, NotAStoreError, count_noun
+    from unit_collect.store import EpisodeStore, NotAStoreError, StoreError, count_noun
 
     with _user_errors(), ExitStack() as stack:
         srcs = [stack.enter_context(EpisodeStore.open(src, mode="r")) for src in sources]
@@ -108,7 +108,12 @@ def merge(
         for j, later in enumerate(srcs):  # sources must agree with each other (DST may be new or empty)
             for earlier in srcs[:j]:
                 if earlier.zarr_path.resolve() != later.zarr_path.resolve():
-                    earlier.check_mergeable(later)
+                    try:
+                        earlier.check_mergeable(later)
+                    except StoreError as exc:  # its text says "into": these are two sources
+                        raise StoreError(
+                            f"the sources {earlier.path} and {later.path} cannot go into one store: {exc}"
+                        ) from None
         try:
             store = stack.enter_context(EpisodeStore.open(dst, mode="a"))
         except NotAStoreError:

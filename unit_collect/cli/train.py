@@ -463,7 +463,7 @@ def _describe(
     """Parameter counts (encoder, decoder, quantizer, discriminator, pose head) and the latent shape."""
     import torch
 
-    from training.config import PRESETS, ConfigError, HeadConfig, PretrainConfig, build_config
+    from training.config import HEAD_PRESETS, PRESETS, ConfigError, HeadConfig, PretrainConfig, build_config
     from training.pose_head import PoseHead, count_trainable
     from training.vqgan import describe
 
@@ -483,7 +483,9 @@ def _describe(
         raise _fail(str(exc)) from None
     info = describe(cfg)
     with torch.device("meta"):
-        head = PoseHead(cfg.model.latent_shape, 4, HeadConfig())
+        # The head a pose job of the same preset trains (tiny has a smaller one).
+        head_cfg = HeadConfig.model_validate(HEAD_PRESETS.get(cfg.preset, {}).get("head", {}))
+        head = PoseHead(cfg.model.latent_shape, 4, head_cfg)
     info["parameters"]["pose_head_3d"] = count_trainable(head)
     info["parameters_millions"]["pose_head_3d"] = round(info["parameters"]["pose_head_3d"] / 1e6, 2)
     if as_json:
