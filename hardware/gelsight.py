@@ -43,7 +43,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from hardware.errors import DeviceDisconnected, DeviceNotFound, HardwareError, ReadTimeout
 from hardware.markers import MarkerTracker
 from hardware.sensor import FrozenDetector, SensorInfo, TactileFrame, TactileSensor
-from unit_collect.conventions import TACTILE_HEIGHT, TACTILE_WIDTH
+from unit_collect.core.conventions import TACTILE_HEIGHT, TACTILE_WIDTH
 
 log = logging.getLogger(__name__)
 

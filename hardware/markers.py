@@ -13,7 +13,7 @@ import logging
 import cv2
 import numpy as np
 
-from unit_collect.conventions import MARKER_GRID, TACTILE_HEIGHT, TACTILE_WIDTH
+from unit_collect.core.conventions import MARKER_GRID, TACTILE_HEIGHT, TACTILE_WIDTH
 
 log = logging.getLogger(__name__)
 

@@ -31,7 +31,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from hardware.errors import DeviceDisconnected, FrozenStream, HardwareError, ReadTimeout
-from unit_collect.conventions import TACTILE_SHAPE
+from unit_collect.core.conventions import TACTILE_SHAPE
 
 log = logging.getLogger(__name__)
 

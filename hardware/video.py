@@ -30,7 +30,7 @@ from hardware.gelsight import (
 )
 from hardware.markers import MarkerTracker
 from hardware.sensor import SensorInfo, TactileFrame, TactileSensor
-from unit_collect.conventions import TACTILE_SHAPE
+from unit_collect.core.conventions import TACTILE_SHAPE
 
 log = logging.getLogger(__name__)
 

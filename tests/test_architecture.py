@@ -1,8 +1,8 @@
-"""The dependency rules of docs/architecture.md, checked on the source (static imports) and at run time."""
+"""The layers of docs/architecture.md: the import-linter contracts of pyproject.toml, and at run time the
+promise that the torch-free modules (the service's forms, run directories, the job queue) never load torch."""
 
 from __future__ import annotations
 
-import ast
 import subprocess
 import sys
 from pathlib import Path
@@ -12,49 +12,25 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _imports(package: str) -> list[tuple[Path, str]]:
-    """Every (file, imported module) pair in a package, including imports inside functions."""
-    found = []
-    for path in sorted((ROOT / package).rglob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
-            if isinstance(node, ast.Import):
-                found += [(path, alias.name) for alias in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                found.append((path, node.module))
-    return found
-
-
-@pytest.mark.parametrize("package", ["hardware", "training"])
-def test_hardware_and_training_never_import_the_service(package: str) -> None:
-    bad = [(p.relative_to(ROOT), m) for p, m in _imports(package) if m.startswith("unit_collect.service")]
-    assert not bad, f"{package} must not import the web service: {bad}"
-
-
-# The torch-free contracts of training that the core and the service may read (forms, run directories).
-TRAINING_CONTRACTS = {"training", "training.config", "training.rundir", "training.policy.config"}
-
-
-def test_core_imports_only_trainings_torch_free_contracts() -> None:
-    core = [
-        (p.relative_to(ROOT), m)
-        for p, m in _imports("unit_collect")
-        if "cli" not in p.parts and m.split(".")[0] == "training" and m not in TRAINING_CONTRACTS
-    ]
-    assert not core, f"the core package may import only {sorted(TRAINING_CONTRACTS)} of training: {core}"
-
-
-def test_service_source_never_imports_torch() -> None:
-    bad = [
-        (p.relative_to(ROOT), m)
-        for p, m in _imports("unit_collect/service")
-        if m.split(".")[0] == "torch" or m in {"unit_collect.loader"}
-    ]
-    assert not bad, f"the service launches training as subprocesses and must not import torch: {bad}"
+def test_import_contracts_are_kept() -> None:
+    lint = Path(sys.executable).with_name("lint-imports")
+    out = subprocess.run(
+        [str(lint), "--no-cache"], capture_output=True, text=True, cwd=ROOT, timeout=240, check=False
+    )
+    assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
+    assert "0 broken" in out.stdout
 
 
 @pytest.mark.parametrize(
     "module",
-    ["training.config", "training.rundir", "training.policy.config", "unit_collect.cli", "unit_collect.jobs"],
+    [
+        "training.config",
+        "training.rundir",
+        "training.policy.config",
+        "unit_collect.app.cli",
+        "unit_collect.app.jobs",
+        "unit_collect.app.service.app",
+    ],
 )
 def test_torch_free_modules_do_not_load_torch(module: str) -> None:
     code = f"import sys, importlib; importlib.import_module({module!r}); print('torch' in sys.modules)"

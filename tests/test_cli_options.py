@@ -1,11 +1,11 @@
-"""Shared option parsers of the `unit-collect` commands (unit_collect.cli.options)."""
+"""Shared option parsers of the `unit-collect` commands (unit_collect.app.cli.options)."""
 
 from __future__ import annotations
 
 import pytest
 import typer
 
-from unit_collect.cli.options import parse_size
+from unit_collect.app.cli.options import parse_size
 
 
 def test_parse_size_reads_height_by_width() -> None:

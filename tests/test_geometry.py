@@ -1,4 +1,4 @@
-"""Property tests for the pose maths every module relies on (unit_collect.geometry)."""
+"""Property tests for the pose maths every module relies on (unit_collect.core.geometry)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from unit_collect import geometry as g
+from unit_collect.core import geometry as g
 
 finite = st.floats(-1.0, 1.0, allow_nan=False, allow_infinity=False)
 quats = arrays(np.float64, 4, elements=finite).filter(lambda q: np.linalg.norm(q) > 0.1)

@@ -9,7 +9,7 @@ For each preset it times full optimiser steps on random (B, 3, H, W) batches alr
   job does with a frozen encoder).
 
 On CUDA each is measured in fp32 and with bf16 autocast + channels_last. The loader's samples/s
-(:func:`unit_collect.loader.bench_loader`, a small synthetic store) is reported beside them, so one can
+(:func:`unit_collect.core.loader.bench_loader`, a small synthetic store) is reported beside them, so one can
 see whether the data path keeps up with the model.
 """
 
@@ -160,7 +160,7 @@ def bench_train(
                 log.info("%s %s amp=%s: %.1f images/s", what, preset, amp, batch / sec)
     result = TrainBench(torch_threads=torch.get_num_threads(), rows=rows)
     if loader:
-        from unit_collect.loader import bench_loader
+        from unit_collect.core.loader import bench_loader
 
         lb = bench_loader(None, workers=(0,), batch_size=16, n_batches=6, synthetic_frames=128)
         result.loader_samples_per_s = lb.rows[0].samples_per_s

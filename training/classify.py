@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from training.config import ClassifyConfig
 from training.data import DataError, episode_metas, key_specs, require_image_key, resolve_image_key
 from training.head_job import HeadTask, run_head_job
-from unit_collect.conventions import LABEL_KEY
+from unit_collect.core.conventions import LABEL_KEY
 
 log = logging.getLogger(__name__)
 
@@ -134,7 +134,7 @@ def _label_key_hint(specs: dict[str, tuple[tuple[int, ...], np.dtype]]) -> str:
 def _read_label_values(cfg: ClassifyConfig, specs: dict[str, tuple[tuple[int, ...], np.dtype]]) -> np.ndarray:
     """Sorted distinct values (int64) of the label key over the whole store; the key must hold one
     integer or bool per frame."""
-    from unit_collect.store import EpisodeStore
+    from unit_collect.core.store import EpisodeStore
 
     shape, dtype = specs[cfg.label_key]
     if not _is_label_spec(shape, dtype):

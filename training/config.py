@@ -23,7 +23,7 @@ from typing import Annotated, Any, ClassVar, Literal, TypeVar
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from unit_collect.conventions import DEFAULT_SPLIT_SEED, LABEL_KEY, MODEL_INPUT_HW, TACTILE_KEY
+from unit_collect.core.conventions import DEFAULT_SPLIT_SEED, LABEL_KEY, MODEL_INPUT_HW, TACTILE_KEY
 
 Preset = Literal["paper", "small", "tiny"]
 Device = Literal["auto", "cpu", "cuda"]

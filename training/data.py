@@ -1,6 +1,6 @@
 """How the training jobs get their frames: the foundation's store, saved split and loader, nothing else.
 
-Thin helpers over :class:`unit_collect.loader.TactileDataset`: open the side a job needs with a clear
+Thin helpers over :class:`unit_collect.core.loader.TactileDataset`: open the side a job needs with a clear
 error when keys are missing, resolve the saved episode-level split (or make the UniT default one when
 the store has none, and say so), and read a few fixed frames for image grids.
 """
@@ -16,11 +16,11 @@ import numpy as np
 import torch
 
 from training.config import DataConfig
-from unit_collect import conventions as cv
-from unit_collect.loader import LoaderError, LoaderSide, TactileDataset
-from unit_collect.splits import NoSavedSplit, SavedSplit, load_split, make_split
-from unit_collect.splits import SplitConfig as StoreSplitConfig
-from unit_collect.store import EpisodeMeta, EpisodeStore, StoreError
+from unit_collect.core import conventions as cv
+from unit_collect.core.loader import LoaderError, LoaderSide, TactileDataset
+from unit_collect.core.splits import NoSavedSplit, SavedSplit, load_split, make_split
+from unit_collect.core.splits import SplitConfig as StoreSplitConfig
+from unit_collect.core.store import EpisodeMeta, EpisodeStore, StoreError
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """`unit-collect train pose`: 3D (rotation) or 6D (position + rotation) pose from tactile frames.
 
-Targets follow unit_collect.conventions: quaternions ``(qx, qy, qz, qw)``, positions in metres.
+Targets follow unit_collect.core.conventions: quaternions ``(qx, qy, qz, qw)``, positions in metres.
 3d reads ``3Dpose`` (N, 4) (or the rotation part of ``6Dpose`` when the store has no ``3Dpose``); 6d
 reads ``6Dpose`` (N, 7). The head predicts 4 (3d) or 7 (6d) numbers; predicted quaternions are
 normalised before scoring.
@@ -31,8 +31,8 @@ from training.data import (
     resolve_image_key,
 )
 from training.head_job import HeadTask, run_head_job
-from unit_collect import conventions as cv
-from unit_collect.geometry import quat_angle, quat_normalize
+from unit_collect.core import conventions as cv
+from unit_collect.core.geometry import quat_angle, quat_normalize
 
 log = logging.getLogger(__name__)
 

@@ -39,7 +39,7 @@ from training.losses import adaptive_weight, generator_loss, hinge_d_loss, load_
 from training.rundir import RunDir, write_bytes_atomic
 from training.trainer import Loop, open_run, run_job, setup_runtime, unwrap
 from training.vqgan import VQGAN, CheckpointError, PatchDiscriminator, describe, load_state_strict
-from unit_collect.loader import TactileDataset
+from unit_collect.core.loader import TactileDataset
 
 log = logging.getLogger(__name__)
 

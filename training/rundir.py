@@ -29,8 +29,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
-from unit_collect.store.errors import StoreLockedError
-from unit_collect.store.lock import WriterLock
+from unit_collect.core.store.errors import StoreLockedError
+from unit_collect.core.store.lock import WriterLock
 
 log = logging.getLogger(__name__)
 

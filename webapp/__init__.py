@@ -1,4 +1,4 @@
-"""The dashboard's static files (plain HTML/JS/CSS, no build step). Served by unit_collect.service."""
+"""The dashboard's static files (plain HTML/JS/CSS, no build step). Served by unit_collect.app.service."""
 
 from pathlib import Path
 

@@ -33,7 +33,7 @@ from hardware.errors import DeviceNotFound, ReadTimeout, UnknownRigidBody
 from hardware.mocap import MocapFrame, MocapSource, MocapStats, RigidBodySample, check_port
 from hardware.natnet import protocol as nn
 from hardware.natnet.clock import ClockSync
-from unit_collect.geometry import y_up_to_z_up
+from unit_collect.core.geometry import y_up_to_z_up
 
 if TYPE_CHECKING:
     from hardware.natnet.sim_motive import SimMotive

@@ -31,7 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from hardware.natnet import protocol as nn
 from hardware.sim.scenario import Motion
-from unit_collect import geometry as geo
+from unit_collect.core import geometry as geo
 
 if TYPE_CHECKING:
     from hardware.sim.scenario import Scenario

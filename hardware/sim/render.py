@@ -37,8 +37,8 @@ import numpy as np
 
 from hardware.markers import MARKER_RADIUS_PX, draw_markers, marker_grid_px
 from hardware.sim.objects import NO_SURFACE, PIXEL_MM, TactileObject
-from unit_collect import geometry as geo
-from unit_collect.conventions import MARKER_GRID, TACTILE_HEIGHT, TACTILE_WIDTH
+from unit_collect.core import geometry as geo
+from unit_collect.core.conventions import MARKER_GRID, TACTILE_HEIGHT, TACTILE_WIDTH
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ Signature (the contract the simulated sensor and the simulated Motive both use):
 ``t`` is in seconds on the same clock as ``start_time`` (the recorder uses host epoch seconds); every
 method is vectorised over ``t`` and deterministic for a seed: the same ``(config, t)`` always gives the
 same poses, in any order and from any process. Poses are ``(x, y, z, qx, qy, qz, qw)``: metres, scalar-
-last quaternions, Z-up world (:mod:`unit_collect.conventions`).
+last quaternions, Z-up world (:mod:`unit_collect.core.conventions`).
 
 Frames. The SENSOR frame has its origin at the centre of the undeformed gel surface, ``x`` along the
 image columns, ``y`` along the image rows and ``z`` out of the gel towards the object (the camera looks
@@ -41,7 +41,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from hardware.sim.objects import OBJECT_NAMES, get_object, object_label
-from unit_collect import geometry as geo
+from unit_collect.core import geometry as geo
 
 Motion = Literal["press", "roll", "slide", "twist", "random", "pose"]
 CYCLE_MOTIONS: tuple[str, ...] = ("press", "slide", "twist", "roll")

@@ -8,10 +8,10 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from unit_collect.conventions import TACTILE_KEY, TIMESTAMP_KEY
-from unit_collect.service.bench import launch_chromium
-from unit_collect.service.launch import ServerProcess, start_server
-from unit_collect.store import EpisodeMeta, EpisodeStore
+from unit_collect.app.service.bench import launch_chromium
+from unit_collect.app.service.launch import ServerProcess, start_server
+from unit_collect.core.conventions import TACTILE_KEY, TIMESTAMP_KEY
+from unit_collect.core.store import EpisodeMeta, EpisodeStore
 
 # Small renders keep the simulated Mini at 10 Hz on a busy machine (frames are still 240x320).
 SERVER_ARGS = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80"]

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from firefox_bidi import Firefox
 
-from unit_collect.conventions import TACTILE_KEY, TACTILE_SHAPE, TIMESTAMP_KEY
-from unit_collect.service.launch import ServerProcess, start_server
-from unit_collect.store import EpisodeMeta, EpisodeStore
+from unit_collect.app.service.launch import ServerProcess, start_server
+from unit_collect.core.conventions import TACTILE_KEY, TACTILE_SHAPE, TIMESTAMP_KEY
+from unit_collect.core.store import EpisodeMeta, EpisodeStore
 
 SERVER_ARGS = ["--sensor", "sim", "--mocap", "none", "--sim-render-size", "60x80", "--no-viewer"]
 

@@ -10,7 +10,7 @@ from pydantic import ValidationError
 
 from hardware.sim import OBJECT_NAMES, Scenario, UnknownObject, get_object
 from hardware.sim.render import height_map
-from unit_collect import geometry as geo
+from unit_collect.core import geometry as geo
 
 T0 = 1_767_225_600.0
 

@@ -13,7 +13,7 @@ from hardware.sensor import open_sensor
 from hardware.sim import Scenario, get_object
 from hardware.sim.render import SimRenderer, get_taxim, height_map, prune_cache
 from hardware.sim.sensor import SimSensor, render_at
-from unit_collect import geometry as geo
+from unit_collect.core import geometry as geo
 
 T0 = 1_767_225_600.0
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from loader_helpers import FRAMES, N_EPISODES
 
-from unit_collect.store import EpisodeMeta, EpisodeStore
+from unit_collect.core.store import EpisodeMeta, EpisodeStore
 
 
 @pytest.fixture(scope="session")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import torch
 
-from unit_collect.loader import TactileDataset, bench_loader, make_dataloader
+from unit_collect.core.loader import TactileDataset, bench_loader, make_dataloader
 
 # Other tests in this process import jax (the simulated sensor), whose threads make fork unsafe.
 _CTX = {"multiprocessing_context": "forkserver"}

@@ -12,9 +12,9 @@ import torch.nn.functional as F
 import zarr
 from loader_helpers import FRAMES, N_EPISODES
 
-from unit_collect.loader import LoaderError, TactileDataset, image_to_tensor
-from unit_collect.splits import NoSavedSplit, SplitConfig, make_split, save_split, split_indices
-from unit_collect.store import CorruptStoreError, EpisodeStore
+from unit_collect.core.loader import LoaderError, TactileDataset, image_to_tensor
+from unit_collect.core.splits import NoSavedSplit, SplitConfig, make_split, save_split, split_indices
+from unit_collect.core.store import CorruptStoreError, EpisodeStore
 
 
 def _frames(ds: TactileDataset) -> list[int]:

@@ -15,7 +15,7 @@ from hardware.mocap import MocapFrame, MocapSpecError, open_mocap
 from hardware.natnet import protocol as nn
 from hardware.natnet.client import NatNetClient, probe_natnet
 from hardware.natnet.sim_motive import SimMotiveConfig
-from unit_collect import geometry as geo
+from unit_collect.core import geometry as geo
 
 
 def _collect(source, seconds: float) -> list[MocapFrame]:

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from hardware.sim.scenario import Scenario
-from unit_collect.store import EpisodeStore
+from unit_collect.core.store import EpisodeStore
 
 
 @pytest.fixture

@@ -17,7 +17,7 @@ from hardware.errors import DeviceDisconnected, DeviceNotFound
 from hardware.mocap import MocapFrame, MocapSource, MocapStats, RigidBodySample
 from hardware.sensor import SensorInfo, TactileFrame, TactileSensor
 from hardware.sim.scenario import Scenario
-from unit_collect.conventions import TACTILE_SHAPE
+from unit_collect.core.conventions import TACTILE_SHAPE
 
 
 class FakeSensor(TactileSensor):

@@ -69,7 +69,7 @@ def test_devices_tests_a_natnet_server_and_sim_motive_stops_on_sigterm(sim_motiv
 def test_devices_names_an_absent_server() -> None:
     from typer.testing import CliRunner
 
-    from unit_collect.cli import app
+    from unit_collect.app.cli import app
 
     port = _free_udp_port()
     result = CliRunner().invoke(app, ["devices", "--natnet", f"127.0.0.1:{port}", "--timeout", "0.5"])
@@ -100,7 +100,7 @@ def test_record_refuses_an_unknown_rigid_body(sim_motive, tmp_path: Path) -> Non
 def test_record_refuses_bad_input_clearly(tmp_path: Path, args: list[str], message: str) -> None:
     from typer.testing import CliRunner
 
-    from unit_collect.cli import app
+    from unit_collect.app.cli import app
 
     base = ["record", str(tmp_path / "d"), "--duration", "1", "--mocap", "none"]
     if "--object" not in args:
@@ -113,7 +113,7 @@ def test_record_refuses_bad_input_clearly(tmp_path: Path, args: list[str], messa
 def _invoke(*args: str):
     from typer.testing import CliRunner
 
-    from unit_collect.cli import app
+    from unit_collect.app.cli import app
 
     return CliRunner().invoke(app, list(args))
 
@@ -199,8 +199,8 @@ def test_record_without_mocap_into_a_dataset_with_poses_is_refused_up_front(tmp_
     """A dataset recorded with mocap has pose keys that a --mocap none rig cannot write: refuse at once."""
     import numpy as np
 
-    from unit_collect import conventions as cv
-    from unit_collect.store import EpisodeStore
+    from unit_collect.core import conventions as cv
+    from unit_collect.core.store import EpisodeStore
 
     dataset = tmp_path / "d"
     n = 2

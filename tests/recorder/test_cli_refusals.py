@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from hardware.natnet.client import probe_natnet
-from unit_collect.conventions import TIMESTAMP_KEY
-from unit_collect.recorder import TAG_MOCAP_SILENT
-from unit_collect.store import EpisodeStore
+from unit_collect.app.recorder import TAG_MOCAP_SILENT
+from unit_collect.core.conventions import TIMESTAMP_KEY
+from unit_collect.core.store import EpisodeStore
 
 CLI = str(Path(sys.executable).with_name("unit-collect"))
 

@@ -13,9 +13,9 @@ import cv2
 import numpy as np
 import pytest
 
-from unit_collect import geometry as g
-from unit_collect.conventions import POSE6D_KEY, POSE_VALID_KEY, TIMESTAMP_KEY, TRUE_POSE6D_KEY
-from unit_collect.store import EpisodeStore
+from unit_collect.core import geometry as g
+from unit_collect.core.conventions import POSE6D_KEY, POSE_VALID_KEY, TIMESTAMP_KEY, TRUE_POSE6D_KEY
+from unit_collect.core.store import EpisodeStore
 
 CLI = str(Path(sys.executable).with_name("unit-collect"))
 # taxim at quarter resolution keeps the simulated Mini at 10 Hz on a shared 2-core machine.

@@ -11,9 +11,7 @@ from pydantic import ValidationError
 from recorder_fakes import FakeMocap, FakeSensor
 
 from hardware.errors import UnknownRigidBody
-from unit_collect import geometry as g
-from unit_collect.conventions import POSE6D_KEY, POSE_VALID_KEY, TIMESTAMP_KEY, TRUE_POSE6D_KEY
-from unit_collect.recorder import (
+from unit_collect.app.recorder import (
     TAG_CLOCK_JUMP,
     TAG_MOCAP_RESTARTED,
     TAG_MOCAP_SILENT,
@@ -23,7 +21,9 @@ from unit_collect.recorder import (
     RecorderConfig,
     RecorderStatus,
 )
-from unit_collect.store import EpisodeMeta, EpisodeStore, FrameError
+from unit_collect.core import geometry as g
+from unit_collect.core.conventions import POSE6D_KEY, POSE_VALID_KEY, TIMESTAMP_KEY, TRUE_POSE6D_KEY
+from unit_collect.core.store import EpisodeMeta, EpisodeStore, FrameError
 
 
 def _record(rec: Recorder, seconds: float, object_name: str = "usb_plug") -> None:

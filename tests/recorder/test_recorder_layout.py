@@ -10,8 +10,7 @@ import pytest
 import zarr
 from recorder_fakes import FakeMocap, FakeSensor
 
-from unit_collect import conventions as cv
-from unit_collect.recorder import (
+from unit_collect.app.recorder import (
     TAG_MOCAP_SILENT,
     Recorder,
     RecorderConfig,
@@ -21,7 +20,8 @@ from unit_collect.recorder import (
     raw_fields,
     rig_layout,
 )
-from unit_collect.store import EpisodeMeta, EpisodeStore, FrameError
+from unit_collect.core import conventions as cv
+from unit_collect.core.store import EpisodeMeta, EpisodeStore, FrameError
 
 SINGLE = RecorderConfig(sensor_body=None, object_body="usb_plug")
 

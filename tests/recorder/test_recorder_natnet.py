@@ -10,10 +10,10 @@ from recorder_fakes import FakeSensor
 
 from hardware.natnet.client import NatNetClient
 from hardware.natnet.sim_motive import SimMotive, SimMotiveConfig
-from unit_collect import geometry as g
-from unit_collect.conventions import POSE6D_KEY, POSE_VALID_KEY, TIMESTAMP_KEY, TRUE_POSE6D_KEY
-from unit_collect.recorder import TAG_MOCAP_SILENT, Recorder, RecorderConfig
-from unit_collect.store import EpisodeMeta, EpisodeStore
+from unit_collect.app.recorder import TAG_MOCAP_SILENT, Recorder, RecorderConfig
+from unit_collect.core import geometry as g
+from unit_collect.core.conventions import POSE6D_KEY, POSE_VALID_KEY, TIMESTAMP_KEY, TRUE_POSE6D_KEY
+from unit_collect.core.store import EpisodeMeta, EpisodeStore
 
 
 def _free_port() -> int:

@@ -1,4 +1,4 @@
-"""Property and unit tests for pose alignment (unit_collect.sync)."""
+"""Property and unit tests for pose alignment (unit_collect.core.sync)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from unit_collect import geometry as g
-from unit_collect.sync import INVALID_POSE, PoseBuffer, align_pose
+from unit_collect.core import geometry as g
+from unit_collect.core.sync import INVALID_POSE, PoseBuffer, align_pose
 
 positions = arrays(np.float64, 3, elements=st.floats(-2.0, 2.0, allow_nan=False))
 quats = arrays(np.float64, 4, elements=st.floats(-1.0, 1.0, allow_nan=False)).filter(

@@ -14,8 +14,8 @@ import pytest
 from fastapi.testclient import TestClient
 from service_helpers import make_dataset
 
-from unit_collect.service.app import create_app
-from unit_collect.service.settings import ServiceSettings
+from unit_collect.app.service.app import create_app
+from unit_collect.app.service.settings import ServiceSettings
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from unit_collect.conventions import POSE3D_KEY, POSE6D_KEY, POSE_VALID_KEY, TACTILE_KEY, TIMESTAMP_KEY
-from unit_collect.store import EpisodeMeta, EpisodeStore
+from unit_collect.core.conventions import POSE3D_KEY, POSE6D_KEY, POSE_VALID_KEY, TACTILE_KEY, TIMESTAMP_KEY
+from unit_collect.core.store import EpisodeMeta, EpisodeStore
 
 N_FRAMES = 12
 

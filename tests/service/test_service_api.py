@@ -9,7 +9,7 @@ import pytest
 from fastapi.testclient import TestClient
 from service_helpers import N_FRAMES
 
-from unit_collect.store import EpisodeStore
+from unit_collect.core.store import EpisodeStore
 
 EP = "/api/datasets/ds/episodes"
 
@@ -142,8 +142,8 @@ def test_job_kinds_carry_schema_and_preset_defaults(client: TestClient) -> None:
 
 def test_service_never_imports_torch() -> None:
     code = (
-        "import sys\nfrom unit_collect.service.app import create_app\n"
-        "from unit_collect.service.settings import ServiceSettings\n"
+        "import sys\nfrom unit_collect.app.service.app import create_app\n"
+        "from unit_collect.app.service.settings import ServiceSettings\n"
         "create_app(ServiceSettings(sensor='none', mocap='none', viewer=False)).openapi()\n"
         "print('torch' in sys.modules)"
     )
@@ -154,9 +154,9 @@ def test_service_never_imports_torch() -> None:
 def test_stores_outside_datasets_dir_get_a_warning_and_a_health_hint(tmp_path, caplog) -> None:
     from service_helpers import make_dataset
 
-    from unit_collect.service.app import create_app
-    from unit_collect.service.datasets import layout_hints
-    from unit_collect.service.settings import ServiceSettings
+    from unit_collect.app.service.app import create_app
+    from unit_collect.app.service.datasets import layout_hints
+    from unit_collect.app.service.settings import ServiceSettings
 
     make_dataset(tmp_path / "stray", ["ball"])  # a new user's mistake: DIR/NAME instead of DIR/datasets/NAME
     make_dataset(tmp_path / "datasets" / "placed", ["ball"])
@@ -269,9 +269,9 @@ def test_review_only_server_says_so(client: TestClient) -> None:
 def test_a_datasets_folder_as_data_dir_is_refused_before_anything_is_created(tmp_path) -> None:
     from service_helpers import make_dataset
 
-    from unit_collect.service.app import create_app
-    from unit_collect.service.datasets import DataDirError
-    from unit_collect.service.settings import ServiceSettings
+    from unit_collect.app.service.app import create_app
+    from unit_collect.app.service.datasets import DataDirError
+    from unit_collect.app.service.settings import ServiceSettings
 
     folder = tmp_path / "datasets"
     make_dataset(folder / "ball_ds", ["ball"])
@@ -280,7 +280,14 @@ def test_a_datasets_folder_as_data_dir_is_refused_before_anything_is_created(tmp
     with pytest.raises(DataDirError, match=f"use --data {tmp_path}$"), TestClient(create_app(settings)):
         pass
     cli = subprocess.run(
-        [sys.executable, "-c", "from unit_collect.cli import main; main()", "serve", "--data", str(folder)],
+        [
+            sys.executable,
+            "-c",
+            "from unit_collect.app.cli import main; main()",
+            "serve",
+            "--data",
+            str(folder),
+        ],
         capture_output=True,
         text=True,
         timeout=120,

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from unit_collect.jobs import JobQueue, JobState, build_job_config
+from unit_collect.app.jobs import JobQueue, JobState, build_job_config
 
 STAND_IN = [sys.executable, str(Path(__file__).with_name("stand_in_trainer.py"))]
 
@@ -143,7 +143,7 @@ def test_history_survives_and_orphans_are_marked_interrupted(tmp_path: Path) -> 
             (
                 "import sys, time\n"
                 "from pathlib import Path\n"
-                "from unit_collect.jobs import JobQueue, build_job_config\n"
+                "from unit_collect.app.jobs import JobQueue, build_job_config\n"
                 f"q = JobQueue(Path({str(db)!r}), Path({str(runs)!r}), command={STAND_IN!r}, poll_s=0.05)\n"
                 f"cfg = build_job_config('pretrain', dataset=Path({str(tmp_path)!r}))\n"
                 f"job = q.submit('pretrain', cfg, dataset=Path({str(tmp_path)!r}))\n"
@@ -187,8 +187,8 @@ def test_job_stream_over_websocket_until_it_ends(data_dir: Path) -> None:
     from fastapi.testclient import TestClient
     from starlette.websockets import WebSocketDisconnect
 
-    from unit_collect.service.app import create_app
-    from unit_collect.service.settings import ServiceSettings
+    from unit_collect.app.service.app import create_app
+    from unit_collect.app.service.settings import ServiceSettings
 
     settings = ServiceSettings(data_dir=data_dir, sensor="none", mocap="none", viewer=False)
     with TestClient(create_app(settings), base_url="http://127.0.0.1") as client:
@@ -219,8 +219,8 @@ def test_a_diverged_run_with_nan_metrics_streams_strict_json(data_dir: Path) -> 
     from fastapi.testclient import TestClient
     from starlette.websockets import WebSocketDisconnect
 
-    from unit_collect.service.app import create_app
-    from unit_collect.service.settings import ServiceSettings
+    from unit_collect.app.service.app import create_app
+    from unit_collect.app.service.settings import ServiceSettings
 
     def strict(text: str) -> dict:  # what the browser's JSON.parse accepts: no NaN / Infinity
         return json.loads(text, parse_constant=lambda name: pytest.fail(f"non-JSON constant {name}"))
@@ -308,8 +308,8 @@ def test_chained_job_ends_when_its_representation_fails_or_is_cancelled(tmp_path
 def test_api_queues_a_head_behind_a_running_pretraining(data_dir: Path, monkeypatch) -> None:
     from fastapi.testclient import TestClient
 
-    from unit_collect.service.app import create_app
-    from unit_collect.service.settings import ServiceSettings
+    from unit_collect.app.service.app import create_app
+    from unit_collect.app.service.settings import ServiceSettings
 
     monkeypatch.setenv("STAND_IN_STEPS", "400")  # long enough to still run while the head is queued
     settings = ServiceSettings(data_dir=data_dir, sensor="none", mocap="none", viewer=False, job_slots=2)
@@ -330,7 +330,7 @@ def test_api_queues_a_head_behind_a_running_pretraining(data_dir: Path, monkeypa
 def test_queue_of_an_older_release_gains_the_dependency_column(tmp_path: Path) -> None:
     import sqlite3
 
-    from unit_collect import jobs
+    from unit_collect.app import jobs
 
     old_schema = jobs._SCHEMA.replace(",\n    depends_on TEXT", "")
     assert "depends_on" not in old_schema

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 
-from unit_collect.service.hub import Viewer, pack_frame, unpack_frame
+from unit_collect.app.service.hub import Viewer, pack_frame, unpack_frame
 
 
 def test_a_slow_viewer_gets_only_the_newest_frame_and_the_fast_one_gets_each() -> None:

@@ -21,9 +21,9 @@ import pytest
 import websockets
 from service_helpers import make_dataset
 
-from unit_collect.service.hub import unpack_frame
-from unit_collect.service.launch import ServerProcess, start_server
-from unit_collect.store import EpisodeStore
+from unit_collect.app.service.hub import unpack_frame
+from unit_collect.app.service.launch import ServerProcess, start_server
+from unit_collect.core.store import EpisodeStore
 
 ARGS = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80", "--no-viewer"]
 

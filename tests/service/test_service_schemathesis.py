@@ -11,8 +11,8 @@ from hypothesis import HealthCheck, settings
 from schemathesis.specs.openapi.checks import response_schema_conformance
 from service_helpers import make_dataset
 
-from unit_collect.service.app import create_app
-from unit_collect.service.settings import ServiceSettings
+from unit_collect.app.service.app import create_app
+from unit_collect.app.service.settings import ServiceSettings
 
 # The schema is loaded at collection time, so the app (and its data) are made at import.
 _DATA = tempfile.TemporaryDirectory(prefix="unit-collect-fuzz-")

@@ -12,10 +12,10 @@ import pytest
 from fastapi.testclient import TestClient
 from starlette.testclient import WebSocketDenialResponse
 
-from unit_collect.service.app import create_app
-from unit_collect.service.launch import start_server
-from unit_collect.service.paths import UnsafePath, safe_child
-from unit_collect.service.settings import ServiceSettings, UnsafeSettings
+from unit_collect.app.service.app import create_app
+from unit_collect.app.service.launch import start_server
+from unit_collect.app.service.paths import UnsafePath, safe_child
+from unit_collect.app.service.settings import ServiceSettings, UnsafeSettings
 
 TOKEN = "t0ken-for-the-tests-0123456789"
 

@@ -24,9 +24,9 @@ from starlette.websockets import WebSocketDisconnect
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
-from unit_collect.service.app import create_app
-from unit_collect.service.launch import ServerProcess, start_server
-from unit_collect.service.settings import ServiceSettings
+from unit_collect.app.service.app import create_app
+from unit_collect.app.service.launch import ServerProcess, start_server
+from unit_collect.app.service.settings import ServiceSettings
 
 TOKEN = "viewer-t0ken-for-the-tests-0123"
 SUBPROTOCOL = f"viser-v{viser.__version__}"  # viser's client sends its version this way

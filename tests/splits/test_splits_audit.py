@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from splits_helpers import gel_frames
 
-from unit_collect.splits import SplitConfig, audit_leakage, make_split, unit_val_mask
-from unit_collect.store import EpisodeStore
+from unit_collect.core.splits import SplitConfig, audit_leakage, make_split, unit_val_mask
+from unit_collect.core.store import EpisodeStore
 
 
 def test_a_rerecorded_episode_on_the_other_side_is_reported(make_store) -> None:

@@ -12,9 +12,9 @@ import pytest
 from splits_helpers import gel_frames
 from typer.testing import CliRunner
 
-from unit_collect.cli import app
-from unit_collect.splits import load_split, unit_val_mask
-from unit_collect.store import EpisodeStore
+from unit_collect.app.cli import app
+from unit_collect.core.splits import load_split, unit_val_mask
+from unit_collect.core.store import EpisodeStore
 
 runner = CliRunner()
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from unit_collect.splits import SplitError, frame_signatures, near_duplicates, thumbnails
+from unit_collect.core.splits import SplitError, frame_signatures, near_duplicates, thumbnails
 
 
 def _gel_frames(n: int, seed: int) -> np.ndarray:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from pydantic import ValidationError
 
-from unit_collect.splits import (
+from unit_collect.core.splits import (
     EpisodeRecord,
     SavedSplit,
     SplitConfig,

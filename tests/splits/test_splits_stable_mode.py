@@ -7,7 +7,7 @@ import uuid as uuidlib
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from unit_collect.splits import EpisodeRecord, SplitConfig, split_records, stable_unit_interval
+from unit_collect.core.splits import EpisodeRecord, SplitConfig, split_records, stable_unit_interval
 
 
 def _records(uuids: list[str]) -> list[EpisodeRecord]:

@@ -12,7 +12,7 @@ import zarr
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from unit_collect.splits import (
+from unit_collect.core.splits import (
     SPLIT_ATTR,
     NoSavedSplit,
     SplitConfig,
@@ -25,7 +25,7 @@ from unit_collect.splits import (
     split_indices,
     unit_val_mask,
 )
-from unit_collect.store import EpisodeMeta, EpisodeStore, ReadOnlyStoreError
+from unit_collect.core.store import EpisodeMeta, EpisodeStore, ReadOnlyStoreError
 
 
 def test_saved_split_round_trips_and_is_plain_json(make_store) -> None:
@@ -173,7 +173,7 @@ def test_frame_range_check_matches_brute_force(items) -> None:
 def test_saving_a_split_into_a_unit_store_adds_only_the_split_key(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
-    from unit_collect.cli import app
+    from unit_collect.app.cli import app
 
     dataset = tmp_path / "unit"
     _write_unit_store(dataset, [3] * 6)

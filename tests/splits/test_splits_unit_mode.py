@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from unit_collect.splits import (
+from unit_collect.core.splits import (
     EpisodeRecord,
     SplitConfig,
     SplitError,

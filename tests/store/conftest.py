@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from store_helpers import episode_arrays
 
-from unit_collect.store import EpisodeMeta, EpisodeStore
+from unit_collect.core.store import EpisodeMeta, EpisodeStore
 
 
 @pytest.fixture

@@ -16,7 +16,7 @@ import sys
 
 import numpy as np
 
-from unit_collect.store import EpisodeMeta, EpisodeStore
+from unit_collect.core.store import EpisodeMeta, EpisodeStore
 
 IMAGE_SHAPE = (64, 64, 3)
 RAW_PER_FRAME = 3

@@ -8,8 +8,8 @@ import numcodecs
 import numpy as np
 import zarr
 
-from unit_collect import conventions as cv
-from unit_collect.store import EpisodeStore
+from unit_collect.core import conventions as cv
+from unit_collect.core.store import EpisodeStore
 
 
 def frame(episode: int, i: int) -> dict[str, np.ndarray | float | bool]:

@@ -14,8 +14,8 @@ import pytest
 import zarr
 from store_helpers import check_episode, episode_arrays, frame
 
-from unit_collect import conventions as cv
-from unit_collect.store import (
+from unit_collect.core import conventions as cv
+from unit_collect.core.store import (
     CorruptStoreError,
     DiskFullError,
     EpisodeStore,
@@ -23,7 +23,7 @@ from unit_collect.store import (
     NotAStoreError,
     StoreLockedError,
 )
-from unit_collect.store import chunks as chunk_io
+from unit_collect.core.store import chunks as chunk_io
 
 
 def test_not_a_store(tmp_path: Path) -> None:
@@ -104,7 +104,7 @@ def _fail_writes_after(monkeypatch: pytest.MonkeyPatch, allowed: int, match: str
         real(path, data, fsync=fsync)
 
     monkeypatch.setattr(chunk_io, "write_file_atomic", write)
-    import unit_collect.store.store as store_module
+    import unit_collect.core.store.store as store_module
 
     monkeypatch.setattr(store_module, "write_file_atomic", write)
 
@@ -153,7 +153,7 @@ def test_second_writer_gets_the_holder_and_readers_are_not_blocked(filled, datas
 def test_lock_of_a_killed_writer_does_not_block(filled, dataset: Path) -> None:
     filled(2).close()
     code = (
-        "import sys, time\nfrom unit_collect.store import EpisodeStore\n"
+        "import sys, time\nfrom unit_collect.core.store import EpisodeStore\n"
         f"s = EpisodeStore.open({str(dataset)!r}, mode='a')\nprint('locked', flush=True)\ntime.sleep(60)\n"
     )
     child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)

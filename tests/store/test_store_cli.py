@@ -16,8 +16,8 @@ import zarr
 from store_helpers import episode_arrays, write_plain_store
 from typer.testing import CliRunner
 
-from unit_collect.cli import app
-from unit_collect.store import EpisodeStore, IncompatibleStoreError, StoreError
+from unit_collect.app.cli import app
+from unit_collect.core.store import EpisodeStore, IncompatibleStoreError, StoreError
 
 runner = CliRunner()
 CLI = Path(sys.executable).with_name("unit-collect")  # the installed console script
@@ -218,7 +218,7 @@ def test_errors_speak_to_cli_users_and_never_show_errno(filled, dataset: Path, t
 
 
 def test_os_errors_are_shown_without_errno_numbers() -> None:
-    from unit_collect.cli.store import _describe_error
+    from unit_collect.app.cli.store import _describe_error
 
     err = FileNotFoundError(2, "No such file or directory", "/x/y")
     assert _describe_error(err) == "/x/y: no such file or directory"

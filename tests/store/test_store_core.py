@@ -11,8 +11,8 @@ import pytest
 import zarr
 from store_helpers import check_episode, episode_arrays, frame
 
-from unit_collect import conventions as cv
-from unit_collect.store import (
+from unit_collect.core import conventions as cv
+from unit_collect.core.store import (
     EpisodeMeta,
     EpisodeNotFoundError,
     EpisodeStore,
@@ -174,7 +174,7 @@ def test_conventions_override_and_codec_choice(dataset: Path) -> None:
 
 
 def test_jpeg_codec_is_lossy_but_close(dataset: Path) -> None:
-    from unit_collect.store.bench import tactile_like_frames
+    from unit_collect.core.store.bench import tactile_like_frames
 
     imgs = tactile_like_frames(3)
     store = EpisodeStore.create(dataset, image_codec="jpeg", jpeg_quality=95, durable=False)
@@ -182,7 +182,7 @@ def test_jpeg_codec_is_lossy_but_close(dataset: Path) -> None:
     got = store.read_frames(cv.TACTILE_KEY, [0, 1, 2])
     err = np.abs(got.astype(int) - imgs.astype(int)).mean()
     assert 0 < err < 3
-    # zarr itself decodes it once the codec is registered (importing unit_collect.store does that).
+    # zarr itself decodes it once the codec is registered (importing unit_collect.core.store does that).
     np.testing.assert_array_equal(
         zarr.open_group(str(store.zarr_path), mode="r")["data/tactile_image"][1], got[1]
     )

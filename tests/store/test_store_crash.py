@@ -17,7 +17,7 @@ import pytest
 import zarr
 from crash_writer import RAW_PER_FRAME, stacked
 
-from unit_collect.store import EpisodeStore
+from unit_collect.core.store import EpisodeStore
 
 HELPER = Path(__file__).with_name("crash_writer.py")
 ROUNDS = 18
@@ -107,7 +107,7 @@ RECOVERY_WRITER = """
 import sys, time
 sys.path.insert(0, {here!r})
 from crash_writer import payload
-from unit_collect.store import EpisodeMeta, EpisodeStore
+from unit_collect.core.store import EpisodeMeta, EpisodeStore
 store = EpisodeStore.open({dataset!r}, mode="a", durable=False)
 ep = store.begin_episode(EpisodeMeta(object="ball", extra={{"round": 7, "seq": 3}}), flush_frames=2)
 for i in range(5):  # two flushes reach the disk (4 frames); the fifth frame is still in memory

@@ -9,8 +9,8 @@ import pytest
 import zarr
 from store_helpers import check_episode, episode_arrays
 
-from unit_collect import conventions as cv
-from unit_collect.store import EpisodeMeta, EpisodeStore, IncompatibleStoreError, NotAStoreError
+from unit_collect.core import conventions as cv
+from unit_collect.core.store import EpisodeMeta, EpisodeStore, IncompatibleStoreError, NotAStoreError
 
 
 def test_discard_last_removes_data_and_record(filled) -> None:

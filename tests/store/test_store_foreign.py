@@ -12,8 +12,8 @@ import pytest
 import zarr
 from store_helpers import episode_arrays, write_plain_store
 
-from unit_collect import conventions as cv
-from unit_collect.store import CorruptStoreError, EpisodeStore, FrameError
+from unit_collect.core import conventions as cv
+from unit_collect.core.store import CorruptStoreError, EpisodeStore, FrameError
 
 
 def _uuids(dataset: Path) -> list[str]:

@@ -10,7 +10,7 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from unit_collect.store import EpisodeMeta, EpisodeStore
+from unit_collect.core.store import EpisodeMeta, EpisodeStore
 
 OPS = st.lists(
     st.one_of(

@@ -17,8 +17,8 @@ from training_helpers import pose_frame, run_cli, train_tiny, write_episodes
 from training.config import PretrainConfig, build_config
 from training.rundir import RunDir
 from training.trainer import run_job
-from unit_collect import conventions as cv
-from unit_collect.store import EpisodeMeta
+from unit_collect.core import conventions as cv
+from unit_collect.core.store import EpisodeMeta
 
 EXE = str(Path(sys.executable).with_name("unit-collect"))
 COMMANDS = ("pretrain", "pose", "classify", "policy", "describe")

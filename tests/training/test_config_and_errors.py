@@ -20,7 +20,7 @@ from training.config import (
 from training.losses import LPIPSWeightsError, load_lpips, ssim
 from training.rundir import RunDir
 from training.trainer import ResumableBatchSampler
-from unit_collect.store import EpisodeMeta
+from unit_collect.core.store import EpisodeMeta
 
 
 def test_describe_paper_matches_the_reference_counts() -> None:

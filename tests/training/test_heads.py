@@ -15,8 +15,8 @@ from training.pose import quaternion_angle_loss
 from training.pose_head import PoseHead, count_trainable
 from training.rundir import RunDir
 from training.vqgan import CheckpointError, load_encoder
-from unit_collect.splits import SplitConfig, make_split, save_split
-from unit_collect.store import EpisodeStore
+from unit_collect.core.splits import SplitConfig, make_split, save_split
+from unit_collect.core.store import EpisodeStore
 
 
 def test_paper_head_has_about_2_08_m_parameters() -> None:

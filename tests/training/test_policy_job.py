@@ -22,7 +22,7 @@ from training.policy.runner import PolicyRunner
 from training.pretrain import run_pretrain
 from training.rundir import RunDir
 from training.trainer import setup_runtime
-from unit_collect.store import EpisodeMeta, EpisodeStore
+from unit_collect.core.store import EpisodeMeta, EpisodeStore
 
 N_EPISODES, N_FRAMES = 6, 32
 

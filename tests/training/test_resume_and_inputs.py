@@ -28,8 +28,8 @@ from training.config import (
 from training.data import DataError
 from training.pretrain import run_pretrain
 from training.rundir import RunDir, RunDirError, write_json_atomic
-from unit_collect import conventions as cv
-from unit_collect.store import EpisodeMeta
+from unit_collect.core import conventions as cv
+from unit_collect.core.store import EpisodeMeta
 
 
 def _files(run: Path) -> dict[str, bytes]:

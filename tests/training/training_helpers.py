@@ -12,9 +12,9 @@ from click.testing import Result
 from typer.testing import CliRunner
 
 from training.rundir import RunDir
-from unit_collect import conventions as cv
-from unit_collect.cli import app
-from unit_collect.store import EpisodeMeta, EpisodeStore
+from unit_collect.app.cli import app
+from unit_collect.core import conventions as cv
+from unit_collect.core.store import EpisodeMeta, EpisodeStore
 
 _RUNNER = CliRunner()
 

@@ -11,5 +11,5 @@ torch-free for the dashboard):
 - :mod:`~training.policy.ema`: ``EMA`` of the trainable weights;
 - :mod:`~training.policy.data`: key discovery, derived actions, the window dataset;
 - :mod:`~training.policy.job`: ``train_policy`` (the `unit-collect train policy` job);
-- :mod:`~training.policy.cli`: ``register(train_app)``.
+- :mod:`~unit_collect.app.cli.policy`: ``register(train_app)``.
 """

@@ -15,7 +15,7 @@ from typing import Any, ClassVar, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from training.config import HeadOptimConfig, SplitConfig, TrainerConfig, Width
-from unit_collect.conventions import POSE6D_KEY
+from unit_collect.core.conventions import POSE6D_KEY
 
 
 class _Section(BaseModel):

@@ -9,7 +9,7 @@ Key discovery (:func:`discover_keys`), unless the config names the keys:
   goes next", and that key at frame t is also a low-dim observation;
 - low-dim keys: ``qpos`` when present, else the fallback key when actions are derived from it.
 
-Windows come from :class:`unit_collect.loader.TactileDataset` (Diffusion Policy's sequence sampler:
+Windows come from :class:`unit_collect.core.loader.TactileDataset` (Diffusion Policy's sequence sampler:
 ``horizon`` consecutive frames of one episode, reaching ``n_obs_steps - 1`` frames before and
 ``n_action_steps - 1`` after it with edge frames repeated; trims, deleted/rejected episodes and invalid
 poses honoured). Observations are the first ``n_obs_steps`` frames of a window, actions all of them.
@@ -29,8 +29,8 @@ from torch.utils.data import Dataset
 
 from training.data import DataError
 from training.policy.config import PolicyDataConfig
-from unit_collect.loader import PerProcessStore, TactileDataset
-from unit_collect.store import EpisodeStore
+from unit_collect.core.loader import PerProcessStore, TactileDataset
+from unit_collect.core.store import EpisodeStore
 
 logger = logging.getLogger(__name__)
 

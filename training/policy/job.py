@@ -44,9 +44,9 @@ from training.policy.obs_encoder import ObsEncoder, TactileLatents
 from training.rundir import RunDir
 from training.trainer import Loop, Runtime, cosine_with_warmup, open_run, run_job, setup_runtime
 from training.vqgan import FrozenEncoder, load_encoder, load_state_strict
-from unit_collect.loader import LoaderError, TactileDataset
-from unit_collect.splits import split_indices
-from unit_collect.store import EpisodeStore
+from unit_collect.core.loader import LoaderError, TactileDataset
+from unit_collect.core.splits import split_indices
+from unit_collect.core.store import EpisodeStore
 
 logger = logging.getLogger(__name__)
 

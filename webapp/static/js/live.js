@@ -1,4 +1,4 @@
-// The live view client of WS /ws/live (format: unit_collect/service/hub.py). Binary messages are
+// The live view client of WS /ws/live (format: unit_collect/app/service/hub.py). Binary messages are
 // [uint32 LE header length][JSON header][JPEG]; text messages are JSON status updates.
 // Each decoded frame's capture-to-display latency (host clock; same machine in the benchmark) is kept
 // in window.unitLive.latencies_ms, which `unit-collect bench dashboard` reads through Playwright.

@@ -1,0 +1,98 @@
+"""`unit-collect sim-dataset`: write a simulated dataset offline; `unit-collect bench sim-render`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+
+def register(app: typer.Typer, bench: typer.Typer) -> None:
+    """Add this module's commands to the root app and the bench group."""
+
+    @app.command("sim-dataset")
+    def sim_dataset(
+        dataset: str = typer.Argument(..., help="Dataset folder (replay_buffer.zarr is made inside)."),
+        objects: str = typer.Option("ball", help="Comma-separated library objects, e.g. ball,usb_plug."),
+        episodes: int = typer.Option(
+            4, min=1, help="Episodes PER OBJECT (an object named twice gets twice)."
+        ),
+        frames: int = typer.Option(12, min=1, help="Frames per episode."),
+        seed: int = typer.Option(
+            0, min=0, help="Seed of all scenarios (each episode's: seed, store index, object)."
+        ),
+        rate: float = typer.Option(10.0, min=0.1, max=60.0, help="Frame rate (Hz) of the timestamps."),
+        motion: str = typer.Option(
+            None, help="press, roll, slide, twist, random or pose (default: pose for usb_plug, else random)."
+        ),
+        pose_noise_mm: float = typer.Option(0.0, min=0.0, help="Simulated mocap noise on 6Dpose (mm)."),
+        pose_noise_deg: float = typer.Option(0.0, min=0.0, help="Simulated mocap noise on 6Dpose (deg)."),
+        markers: bool = typer.Option(True, help="Draw the 7x9 markers and store shear."),
+        append: bool = typer.Option(False, help="Add episodes to an existing dataset."),
+        image_codec: str = typer.Option("lossless", help="lossless, zstd, lz4 or jpeg."),
+    ) -> None:
+        """Render a simulated GelSight Mini dataset offline (taxim, not real time) into DATASET."""
+        from pydantic import ValidationError
+
+        from hardware.sim.objects import OBJECT_NAMES, UnknownObject
+        from unit_collect.app.cli.errors import fail, validation_message
+        from unit_collect.app.sim_dataset import write_sim_dataset
+        from unit_collect.core.store import StoreError, StoreExistsError
+
+        names = [o.strip() for o in objects.split(",") if o.strip()]
+        if not names:
+            raise fail(f"--objects: name at least one object (allowed: {', '.join(OBJECT_NAMES)})")
+        if Path(dataset).is_file():
+            raise fail(f"{dataset} is a file, not a dataset directory")
+        try:
+            summary = write_sim_dataset(
+                dataset,
+                objects=names,
+                episodes=episodes,
+                frames=frames,
+                seed=seed,
+                rate_hz=rate,
+                motion=motion,
+                pose_noise_mm=pose_noise_mm,
+                pose_noise_deg=pose_noise_deg,
+                markers=markers,
+                append=append,
+                image_codec=image_codec,
+            )
+        except ValidationError as exc:
+            raise fail(validation_message(exc, {"rate_hz": "--rate"})) from None
+        except StoreExistsError:
+            raise fail(
+                f"{dataset} already holds a dataset: pass --append to add episodes to it, or choose "
+                "another folder"
+            ) from None
+        except (UnknownObject, StoreError, OSError) as exc:
+            raise fail(str(exc)) from None
+        typer.echo(
+            f"wrote {summary.episodes} episode{'s' * (summary.episodes != 1)}, {summary.frames} "
+            f"frame{'s' * (summary.frames != 1)} of {', '.join(dict.fromkeys(summary.objects))} "
+            f"to {summary.path} in {summary.seconds:.1f} s "
+            f"({summary.taxim_frames} rendered, {summary.cache_hits} from the frame cache)"
+        )
+
+    @bench.command("sim-render")
+    def bench_sim(
+        frames: int = typer.Option(24, min=1, help="Contact frames to render."),
+        size: str = typer.Option("240x320", help="taxim resolution HxW, e.g. 240x320 or 480x640."),
+        batch: int = typer.Option(4, min=1, help="Frames per taxim call."),
+        shadow: bool = typer.Option(False, help="taxim shadows."),
+        live: float = typer.Option(0.0, min=0.0, help="Also run the live 10 Hz sensor this many seconds."),
+    ) -> None:
+        """Frames per second of the simulated GelSight Mini (no frame cache); --live: the live sensor."""
+        from hardware.bench import bench_sim_render, bench_sim_sensor
+
+        try:
+            h, w = (int(v) for v in size.lower().split("x"))
+        except ValueError as exc:
+            typer.echo(f"--size {size!r}: use HxW, e.g. 240x320", err=True)
+            raise typer.Exit(2) from exc
+        result = bench_sim_render(frames, render_size=(h, w), batch_size=batch, with_shadow=shadow)
+        typer.echo(json.dumps(result))
+        if live > 0:
+            typer.echo(json.dumps(bench_sim_sensor(live, render_size=(h, w))))

@@ -1,0 +1,298 @@
+"""`unit-collect bench dashboard`: live-view latency in a real browser, and API latency under load.
+
+1. **Capture to browser.** A real `unit-collect serve` (simulated Mini + simulated Motive) and Debian's
+   Chromium (Playwright, headless) on the Collect page. For each live frame the page computes
+   ``performance.timeOrigin + performance.now()`` once the JPEG is decoded and drawn, minus the frame's
+   capture timestamp from its header (same host clock). Reported: p50/p95/max and the frames per second
+   the page received.
+   The same for a Python client over the WebSocket and over ``GET /api/live.mjpeg`` (WS vs MJPEG).
+2. **API under load.** While an episode records and a tiny pretraining job trains, ``n_viewers``
+   WebSocket clients take and decode every live frame as a browser would, and a client polls the API
+   (health, recording, episodes, jobs). Reported: API p50/p99 and the recording's dropped frames.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import statistics
+import tempfile
+import threading
+import time
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, Field
+
+from unit_collect.app.service.hub import unpack_frame
+from unit_collect.app.service.launch import ServerProcess, start_server
+
+logger = logging.getLogger(__name__)
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+]
+
+
+def launch_chromium(pw: Any, profile: str | Path, **options: Any) -> Any:
+    """Debian's Chromium, headless, on a fresh ``profile`` directory, with no network services of its own.
+
+    ``pw`` is a started ``sync_playwright()``; ``options`` go to ``launch_persistent_context`` (e.g.
+    ``viewport``). Used by this benchmark and by the browser tests, so both drive the same browser.
+    """
+    return pw.chromium.launch_persistent_context(
+        str(profile), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS, **options
+    )
+
+
+API_PATHS = ("/api/health", "/api/recording", "/api/datasets/bench-train/episodes", "/api/jobs")
+
+
+class DashboardBench(BaseModel):
+    """Figures of one run (milliseconds unless named otherwise)."""
+
+    server_args: list[str]
+    live_frames: int = Field(description="Frames the browser decoded during the latency measurement.")
+    live_fps: float
+    latency_p50_ms: float | None
+    latency_p95_ms: float | None
+    latency_max_ms: float | None
+    ws_client_p50_ms: float | None = Field(
+        None, description="Python client: capture -> received + decoded (WS)."
+    )
+    ws_client_p95_ms: float | None = None
+    mjpeg_client_p50_ms: float | None = Field(None, description="Same client over GET /api/live.mjpeg.")
+    mjpeg_client_p95_ms: float | None = None
+    viewers: int
+    viewer_fps: list[float] = Field(description="Frames per second each WebSocket viewer decoded.")
+    api_requests: int
+    api_p50_ms: float | None
+    api_p99_ms: float | None
+    api_max_ms: float | None
+    recorded_frames: int
+    expected_frames: int = Field(description="Episode duration x rate: what a perfect recorder writes.")
+    dropped_frames: int = Field(description="Recorder ticks without a new frame during the episode.")
+    job_state: str
+    notes: list[str] = Field(default_factory=list)
+
+    def report(self) -> str:
+        def ms(v: float | None) -> str:
+            return "n/a" if v is None else f"{v:.1f} ms"
+
+        lines = [
+            f"server: unit-collect serve {' '.join(self.server_args)}",
+            f"live view (Chromium): {self.live_frames} frames at {self.live_fps:.1f} fps; capture->decoded "
+            f"p50 {ms(self.latency_p50_ms)}, p95 {ms(self.latency_p95_ms)}, max {ms(self.latency_max_ms)}",
+            f"WebSocket vs MJPEG (Python client, capture->decoded): WS p50 {ms(self.ws_client_p50_ms)} "
+            f"p95 {ms(self.ws_client_p95_ms)}; MJPEG p50 {ms(self.mjpeg_client_p50_ms)} "
+            f"p95 {ms(self.mjpeg_client_p95_ms)}",
+            f"under load ({self.viewers} viewers at {', '.join(f'{f:.1f}' for f in self.viewer_fps)} fps, "
+            f"recording, pretraining job {self.job_state}): API {self.api_requests} requests, "
+            f"p50 {ms(self.api_p50_ms)}, p99 {ms(self.api_p99_ms)}, max {ms(self.api_max_ms)}",
+            f"recording: {self.recorded_frames} frames of {self.expected_frames} expected, "
+            f"{self.dropped_frames} dropped ticks",
+            *self.notes,
+        ]
+        return "\n".join(lines)
+
+
+def _pct(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def measure_browser_latency(server: ServerProcess, duration_s: float) -> tuple[list[float], float]:
+    """Latencies (ms) of the frames Chromium decoded on the Collect page, and its frame rate."""
+    from playwright.sync_api import sync_playwright
+
+    with tempfile.TemporaryDirectory(prefix="bench-chromium-") as profile, sync_playwright() as pw:
+        context = launch_chromium(pw, profile)
+        page = context.new_page()
+        page.goto(server.url)
+        page.wait_for_function("window.unitLive && window.unitLive.frames >= 3", timeout=60_000)
+        page.evaluate("window.unitLive.latencies_ms = []; window.unitLive.frames = 0")
+        t0 = time.monotonic()
+        time.sleep(duration_s)
+        latencies = page.evaluate("window.unitLive.latencies_ms")
+        fps = page.evaluate("window.unitLive.frames") / (time.monotonic() - t0)
+        context.close()
+    return [float(v) for v in latencies], fps
+
+
+def measure_ws_client(server: ServerProcess, duration_s: float) -> list[float]:
+    """Capture -> received and decoded (ms) for a Python WebSocket client of /ws/live."""
+    from websockets.sync.client import connect
+
+    out: list[float] = []
+    deadline = time.monotonic() + duration_s
+    with connect(server.base.replace("http://", "ws://") + "/ws/live", max_size=2**22) as ws:
+        while time.monotonic() < deadline:
+            message = ws.recv(timeout=5)
+            if isinstance(message, bytes):
+                header, jpeg = unpack_frame(message)
+                cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+                out.append(1e3 * (time.time() - header["t"]))
+    return out
+
+
+def measure_mjpeg_client(server: ServerProcess, duration_s: float) -> list[float]:
+    """Capture -> received and decoded (ms) for a client of GET /api/live.mjpeg."""
+    out: list[float] = []
+    deadline = time.monotonic() + duration_s
+    with urllib.request.urlopen(server.base + "/api/live.mjpeg", timeout=10) as stream:
+        while time.monotonic() < deadline:
+            headers: dict[str, str] = {}
+            line = stream.readline()
+            while line.strip() != b"":  # the boundary line, then the part headers up to a blank line
+                key, _, value = line.decode().partition(":")
+                headers[key.strip().lower()] = value.strip()
+                line = stream.readline()
+            if "content-length" not in headers:
+                continue
+            jpeg = stream.read(int(headers["content-length"]))
+            stream.readline()
+            cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+            out.append(1e3 * (time.time() - float(headers["x-capture-time"])))
+    return out
+
+
+async def _viewer(url: str, stop: asyncio.Event, counts: list[int], k: int) -> None:
+    import websockets
+
+    async with websockets.connect(url, max_size=2**22) as ws:
+        while not stop.is_set():
+            try:
+                message = await asyncio.wait_for(ws.recv(), timeout=0.5)
+            except asyncio.TimeoutError:
+                continue
+            if isinstance(message, bytes):
+                _, jpeg = unpack_frame(message)
+                await asyncio.to_thread(cv2.imdecode, np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+                counts[k] += 1
+
+
+def _run_viewers(url: str, n: int, stop_flag: threading.Event, counts: list[int]) -> None:
+    async def main() -> None:
+        stop = asyncio.Event()
+        tasks = [asyncio.create_task(_viewer(url, stop, counts, k)) for k in range(n)]
+        while not stop_flag.is_set():
+            await asyncio.sleep(0.1)
+        stop.set()
+        await asyncio.gather(*tasks, return_exceptions=True)
+
+    asyncio.run(main())
+
+
+def _poll_api(server: ServerProcess, stop: threading.Event, out: list[float], period_s: float = 0.05) -> None:
+    k = 0
+    while not stop.is_set():
+        path = API_PATHS[k % len(API_PATHS)]
+        k += 1
+        t0 = time.perf_counter()
+        try:
+            with urllib.request.urlopen(server.base + path, timeout=10) as response:
+                response.read()
+        except OSError as exc:
+            logger.warning("API request %s failed: %s", path, exc)
+            continue
+        out.append(1e3 * (time.perf_counter() - t0))
+        time.sleep(period_s)
+
+
+def measure_under_load(server: ServerProcess, duration_s: float, n_viewers: int) -> dict:
+    """API latencies and recording health while recording, training and serving ``n_viewers``."""
+    # A short episode to train on, then the episode that records during the measurement.
+    server.post_json("/api/recording/select", {"dataset": "bench-train", "object": "ball"})
+    server.post_json("/api/recording/start", {"countdown_s": 0, "duration_s": 3.0})
+    deadline = time.monotonic() + 60
+    while server.get_json("/api/recording")["health"]["state"] != "idle" and time.monotonic() < deadline:
+        time.sleep(0.2)
+    job = server.post_json(
+        "/api/jobs",
+        {"kind": "pretrain", "dataset": "bench-train", "preset": "tiny", "name": "bench",
+         "config": {"trainer": {"steps": 1000, "batch_size": 4}}},
+    )  # fmt: skip
+    while server.get_json(f"/api/jobs/{job['id']}")["state"] == "queued" and time.monotonic() < deadline:
+        time.sleep(0.2)
+    server.post_json("/api/recording/select", {"dataset": "bench", "object": "ball"})
+    stop = threading.Event()
+    counts = [0] * n_viewers
+    latencies: list[float] = []
+    ws_url = server.base.replace("http://", "ws://") + "/ws/live"
+    threads = [
+        threading.Thread(target=_run_viewers, args=(ws_url, n_viewers, stop, counts), daemon=True),
+        threading.Thread(target=_poll_api, args=(server, stop, latencies), daemon=True),
+    ]
+    server.post_json("/api/recording/start", {"countdown_s": 0})
+    t0 = time.monotonic()
+    for t in threads:
+        t.start()
+    time.sleep(duration_s)
+    status = server.get_json("/api/recording")["health"]
+    stop.set()
+    for t in threads:
+        t.join(timeout=10)
+    elapsed = time.monotonic() - t0
+    result = server.post_json("/api/recording/stop")["last_result"] or {}
+    job_state = server.get_json(f"/api/jobs/{job['id']}")["state"]
+    if job_state in ("queued", "running"):
+        server.post_json(f"/api/jobs/{job['id']}/cancel")
+    return {
+        "latencies": latencies,
+        "viewer_fps": [c / elapsed for c in counts],
+        "recorded": int(result.get("frames", 0)),
+        "expected": round(float(result.get("duration_s", 0.0)) * status["rate_hz"]),
+        "dropped": int(status["dropped_frames"]),
+        "job_state": job_state,
+    }
+
+
+def run_dashboard_bench(
+    *, duration_s: float = 10.0, n_viewers: int = 5, server_args: list[str] | None = None
+) -> DashboardBench:
+    """Both measurements against one fresh server on a temporary data directory."""
+    args = server_args or ["--sensor", "sim", "--mocap", "sim", "--no-viewer"]
+    with (
+        tempfile.TemporaryDirectory(prefix="bench-dashboard-") as data,
+        start_server(Path(data), args=args) as srv,
+    ):
+        latencies, fps = measure_browser_latency(srv, duration_s)
+        ws_client = measure_ws_client(srv, duration_s / 2)
+        mjpeg_client = measure_mjpeg_client(srv, duration_s / 2)
+        load = measure_under_load(srv, duration_s, n_viewers)
+    api = load["latencies"]
+    notes = []
+    if latencies and statistics.median(latencies) > 1000:
+        notes.append("note: latencies above a second mean the simulated Mini renders late (busy CPU)")
+    return DashboardBench(
+        server_args=args,
+        live_frames=len(latencies),
+        live_fps=fps,
+        latency_p50_ms=_pct(latencies, 50),
+        latency_p95_ms=_pct(latencies, 95),
+        latency_max_ms=max(latencies) if latencies else None,
+        ws_client_p50_ms=_pct(ws_client, 50),
+        ws_client_p95_ms=_pct(ws_client, 95),
+        mjpeg_client_p50_ms=_pct(mjpeg_client, 50),
+        mjpeg_client_p95_ms=_pct(mjpeg_client, 95),
+        viewers=n_viewers,
+        viewer_fps=load["viewer_fps"],
+        api_requests=len(api),
+        api_p50_ms=_pct(api, 50),
+        api_p99_ms=_pct(api, 99),
+        api_max_ms=max(api) if api else None,
+        recorded_frames=load["recorded"],
+        expected_frames=load["expected"],
+        dropped_frames=load["dropped"],
+        job_state=load["job_state"],
+        notes=notes,
+    )

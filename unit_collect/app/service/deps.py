@@ -1,0 +1,58 @@
+"""Shared route dependencies as ``Annotated`` aliases (``def route(jobs: JobsDep): ...``)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends
+from starlette.requests import HTTPConnection
+
+from unit_collect.app.jobs import JobQueue
+from unit_collect.app.service.context import ServiceContext
+from unit_collect.app.service.datasets import DatasetRegistry
+from unit_collect.app.service.errors import Unavailable
+from unit_collect.app.service.hub import LiveHub
+from unit_collect.app.service.rig import Rig
+from unit_collect.app.service.scene import LiveScene
+from unit_collect.app.service.settings import ServiceSettings
+
+
+def get_context(conn: HTTPConnection) -> ServiceContext:
+    """The app's :class:`ServiceContext` (HTTP requests and WebSockets alike)."""
+    return conn.app.state.ctx
+
+
+def get_settings(conn: HTTPConnection) -> ServiceSettings:
+    return conn.app.state.settings
+
+
+def get_jobs(conn: HTTPConnection) -> JobQueue:
+    return get_context(conn).jobs
+
+
+def get_datasets(conn: HTTPConnection) -> DatasetRegistry:
+    return get_context(conn).datasets
+
+
+def get_rig(conn: HTTPConnection) -> Rig:
+    return get_context(conn).rig
+
+
+def get_live(conn: HTTPConnection) -> LiveHub:
+    return get_context(conn).live
+
+
+def get_scene(conn: HTTPConnection) -> LiveScene:
+    scene = get_context(conn).scene
+    if scene is None:
+        raise Unavailable("the 3D viewer is off (the server was started with --no-viewer)")
+    return scene
+
+
+ContextDep = Annotated[ServiceContext, Depends(get_context)]
+SettingsDep = Annotated[ServiceSettings, Depends(get_settings)]
+JobsDep = Annotated[JobQueue, Depends(get_jobs)]
+DatasetsDep = Annotated[DatasetRegistry, Depends(get_datasets)]
+RigDep = Annotated[Rig, Depends(get_rig)]
+LiveDep = Annotated[LiveHub, Depends(get_live)]
+SceneDep = Annotated[LiveScene, Depends(get_scene)]

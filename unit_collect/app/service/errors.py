@@ -1,0 +1,187 @@
+"""Every error the API returns is JSON ``{"detail": "...", "errors": [...]}`` with a 4xx status.
+
+Library exceptions (store, splits, jobs, devices, training configs) are mapped to status codes here, in
+one table, so routes simply let them propagate. Anything unforeseen becomes a logged 500 whose body
+names the error class but carries no traceback.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, Field, ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from hardware.errors import DeviceNotFound, HardwareError
+from training.config import ConfigError
+from unit_collect.app.jobs import JobError, UnknownJob
+from unit_collect.app.service.paths import UnsafePath
+
+logger = logging.getLogger(__name__)
+
+#: FastAPI's detail for a body it cannot parse (it raises HTTPException(400) with this text).
+BODY_PARSE_DETAIL = "There was an error parsing the body"
+
+
+class ErrorResponse(BaseModel):
+    """Body of every error response."""
+
+    detail: str = Field(description="What went wrong, in words.")
+    errors: list[dict[str, Any]] = Field(default_factory=list, description="Per-field problems (loc, msg).")
+
+
+class ServiceError(RuntimeError):
+    """An operation the service refuses in its current state; ``status`` is the HTTP code.
+
+    ``errors`` are per-field problems (``{"loc", "msg"}``) when the refusal is about named fields.
+    """
+
+    status = 409
+
+    def __init__(self, detail: str, errors: list[dict[str, Any]] | None = None) -> None:
+        super().__init__(detail)
+        self.errors = list(errors or [])
+
+
+class NotFound(ServiceError, LookupError):
+    status = 404
+
+
+class Conflict(ServiceError):
+    status = 409
+
+
+class Invalid(ServiceError, ValueError):
+    """A request that is well-formed but not possible for this data (e.g. trim past the end)."""
+
+    status = 422
+
+
+class Unavailable(ServiceError):
+    """A device the request needs is not connected."""
+
+    status = 503
+
+
+def _status_table() -> list[tuple[type[BaseException], int]]:
+    """Exception class -> HTTP status; the first match wins, so subclasses come first."""
+    table: list[tuple[type[BaseException], int]] = [
+        (UnsafePath, 400),
+        (UnknownJob, 404),
+        (JobError, 409),
+        (ConfigError, 422),
+        (DeviceNotFound, 503),
+        (HardwareError, 503),
+    ]
+    from unit_collect.core.store import errors as store_errors
+
+    table += [
+        (store_errors.NotAStoreError, 404),
+        (store_errors.EpisodeNotFoundError, 404),
+        (store_errors.StoreExistsError, 409),
+        (store_errors.StoreLockedError, 409),
+        (store_errors.ReadOnlyStoreError, 409),
+        (store_errors.FrameError, 422),
+        (store_errors.IncompatibleStoreError, 422),
+        (store_errors.DiskFullError, 507),
+        (store_errors.StoreError, 409),
+    ]
+    from unit_collect.core.splits import NoSavedSplit, SplitError
+
+    table += [(NoSavedSplit, 404), (SplitError, 422)]
+    return table
+
+
+def _loc(loc: tuple[Any, ...] | list[Any]) -> str:
+    return ".".join(str(p) for p in loc)
+
+
+def _problem(error: dict[str, Any], prefix: tuple[Any, ...] = ()) -> dict[str, str]:
+    """One ``{"loc", "msg"}`` of a pydantic error. Malformed JSON reports ``(body, offset)``: the offset
+    is a character position in the body, not a field, so it goes into the message."""
+    loc = tuple(error.get("loc", ()))
+    msg = str(error.get("msg", ""))
+    if error.get("type") == "json_invalid" and len(loc) == 2 and isinstance(loc[1], int):
+        reason = (error.get("ctx") or {}).get("error")
+        return {
+            "loc": _loc(loc[:1]),
+            "msg": f"malformed JSON at position {loc[1]}" + (f": {reason}" if reason else ""),
+        }
+    return {"loc": _loc(prefix + loc), "msg": msg}
+
+
+def _summary(problems: list[dict[str, str]]) -> str:
+    return "; ".join(f"{p['loc']}: {p['msg']}" for p in problems[:5]) or "invalid request"
+
+
+def validation_body(exc: RequestValidationError) -> dict[str, Any]:
+    """A readable 422 body: one line per bad field, e.g. ``body.config.trainer.steps: ...``."""
+    problems = [_problem(e) for e in exc.errors()]
+    return {"detail": f"invalid request: {_summary(problems)}", "errors": problems}
+
+
+def invalid_fields(exc: ValidationError, prefix: tuple[Any, ...] = ("body",)) -> Invalid:
+    """A 422 :class:`Invalid` for a pydantic error raised past the request parsing (e.g. by the store's
+    metadata model): the same ``errors`` list as a request body error, never pydantic's raw dump."""
+    problems = [_problem(dict(e), prefix) for e in exc.errors()]
+    return Invalid(f"invalid request: {_summary(problems)}", errors=problems)
+
+
+def invalid_config(exc: ConfigError, prefix: str = "body.config") -> Invalid:
+    """A 422 :class:`Invalid` for a training config error. ``validate_config`` lists one bad field a line
+    (``  trainer.steps: Input should be ...``) under an ``invalid Model:`` header; other config errors
+    (unknown preset, a path override) are one message about the whole config."""
+    text = str(exc)
+    head, _, rest = text.partition("\n")
+    problems = []
+    if head.startswith("invalid ") and rest:
+        for line in rest.splitlines():
+            loc, sep, msg = line.strip().partition(": ")
+            if sep:
+                problems.append({"loc": f"{prefix}.{loc}" if loc != "<root>" else prefix, "msg": msg})
+    if not problems:
+        problems = [{"loc": prefix, "msg": text}]
+    return Invalid(f"invalid job config: {_summary(problems)}", errors=problems)
+
+
+def install(app: FastAPI) -> None:
+    """Register the JSON error handlers on ``app``."""
+    table = _status_table()
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        return JSONResponse(status_code=422, content=validation_body(exc))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        detail = str(exc.detail)
+        errors: list[dict[str, Any]] = []
+        if exc.status_code == 400 and detail == BODY_PARSE_DETAIL:
+            # FastAPI's answer to a body it could not decode at all (e.g. JSON nested too deep).
+            detail = "the request body could not be read as JSON (nested too deep, or not JSON)"
+            errors = [{"loc": "body", "msg": detail}]
+        return JSONResponse(
+            status_code=exc.status_code, content={"detail": detail, "errors": errors}, headers=exc.headers
+        )
+
+    async def _mapped(request: Request, exc: Exception) -> JSONResponse:
+        status = (
+            exc.status if isinstance(exc, ServiceError) else next(c for k, c in table if isinstance(exc, k))
+        )
+        errors = exc.errors if isinstance(exc, ServiceError) else []
+        return JSONResponse(status_code=status, content={"detail": str(exc), "errors": errors})
+
+    # One handler per class (not one for Exception): these are answered without a logged traceback.
+    for cls in [ServiceError, *(k for k, _ in table)]:
+        app.add_exception_handler(cls, _mapped)
+
+    @app.exception_handler(Exception)
+    async def _any(request: Request, exc: Exception) -> JSONResponse:
+        logger.exception("unhandled error on %s %s", request.method, request.url.path)
+        return JSONResponse(
+            status_code=500, content={"detail": f"internal error ({type(exc).__name__})", "errors": []}
+        )

@@ -1,0 +1,194 @@
+"""Training jobs: kinds and their form schemas, launch, list, cancel, resume, logs, metrics, images."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import re
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
+from fastapi.responses import FileResponse
+
+from training.config import ConfigError
+from training.rundir import RunDir
+from unit_collect.app.jobs import JOB_KINDS, TERMINAL, JobKind, JobQueue, JobState, build_job_config
+from unit_collect.app.service.deps import DatasetsDep, JobsDep
+from unit_collect.app.service.errors import Conflict, NotFound, invalid_config
+from unit_collect.app.service.models import JobCreate, JobKindInfo, JobOut, LogChunk, MetricsChunk
+from unit_collect.app.service.paths import NAME_PATTERN, JobId, safe_child
+
+logger = logging.getLogger(__name__)
+
+router = APIRouter(tags=["jobs"])
+
+Offset = Annotated[int, Query(ge=0, le=2**53, description="Byte offset returned by the previous call.")]
+ImageName = Annotated[str, Query(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}\.png$")]
+STREAM_PERIOD_S = 0.5
+_PENDING = frozenset({JobState.QUEUED, JobState.RUNNING})
+
+
+def job_out(jobs: JobQueue, job_id: str) -> JobOut:
+    """A job with what its run directory says (progress, summary, image names)."""
+    record = jobs.get(job_id)
+    run = RunDir(record.run_dir)
+    progress = jobs.read_progress(job_id)
+    summary = jobs.read_summary(job_id)
+    images = sorted(p.name for p in run.images_dir.glob("*.png")) if run.images_dir.is_dir() else []
+    return JobOut(
+        **record.model_dump(),
+        progress=progress.model_dump(mode="json") if progress else None,
+        summary=summary,
+        images=images,
+    )
+
+
+@router.get("/api/jobs/kinds", response_model=list[JobKindInfo], response_model_by_alias=True)
+def job_kinds() -> list[JobKindInfo]:
+    """The training commands with the JSON schema of their configs (forms are built from these)."""
+    return [
+        JobKindInfo(
+            kind=k.name,
+            title=k.title,
+            schema=k.model.model_json_schema(),
+            defaults={p: _preset_defaults(k, p) for p in k.presets},
+            needs_representation=k.needs_representation,
+        )
+        for k in JOB_KINDS.values()
+    ]
+
+
+@router.get("/api/jobs", response_model=list[JobOut])
+def list_jobs(jobs: JobsDep) -> list[JobOut]:
+    """Every job, newest first, with progress."""
+    return [job_out(jobs, j.id) for j in jobs.list()]
+
+
+@router.post("/api/jobs", response_model=JobOut, status_code=201)
+def create_job(body: JobCreate, jobs: JobsDep, datasets: DatasetsDep) -> JobOut:
+    """Validate the config against the training config model, write it to the run dir and queue the job."""
+    dataset = datasets.existing_path(body.dataset)
+    representation = after = None
+    if body.representation is not None:
+        representation, after = _representation(jobs, body.representation)
+    try:
+        config = build_job_config(
+            body.kind,
+            dataset=dataset.resolve(),
+            preset=body.preset,
+            overrides=body.config,
+            representation=representation,
+        )
+    except ConfigError as exc:
+        raise invalid_config(exc) from exc
+    record = jobs.submit(body.kind, config, dataset=dataset.resolve(), name=body.name, depends_on=after)
+    return job_out(jobs, record.id)
+
+
+@router.get("/api/jobs/{job_id}", response_model=JobOut)
+def get_job(job_id: JobId, jobs: JobsDep) -> JobOut:
+    return job_out(jobs, job_id)
+
+
+@router.post("/api/jobs/{job_id}/cancel", response_model=JobOut)
+def cancel_job(job_id: JobId, jobs: JobsDep) -> JobOut:
+    """Cancel a queued job, or SIGTERM a running one (it checkpoints and exits)."""
+    jobs.cancel(job_id)
+    return job_out(jobs, job_id)
+
+
+@router.post("/api/jobs/{job_id}/resume", response_model=JobOut)
+def resume_job(job_id: JobId, jobs: JobsDep) -> JobOut:
+    """Requeue a cancelled, failed or interrupted job; it continues from its last checkpoint."""
+    jobs.resume(job_id)
+    return job_out(jobs, job_id)
+
+
+@router.get("/api/jobs/{job_id}/log", response_model=LogChunk)
+def job_log(job_id: JobId, jobs: JobsDep, offset: Offset = 0) -> LogChunk:
+    """The job's stdout/stderr from byte ``offset`` (at most 256 KiB per call)."""
+    text, end = jobs.read_log(job_id, offset)
+    return LogChunk(text=text, offset=end)
+
+
+@router.get("/api/jobs/{job_id}/metrics", response_model=MetricsChunk)
+def job_metrics(job_id: JobId, jobs: JobsDep, offset: Offset = 0) -> MetricsChunk:
+    """Complete ``metrics.jsonl`` records from byte ``offset``."""
+    records, end = jobs.read_metrics(job_id, offset)
+    return MetricsChunk(records=records, offset=end)
+
+
+@router.get("/api/jobs/{job_id}/image", response_class=FileResponse)
+def job_image(job_id: JobId, name: ImageName, jobs: JobsDep) -> FileResponse:
+    """One PNG of the run's images/ directory (reconstruction grids, latent images)."""
+    images = RunDir(jobs.get(job_id).run_dir).images_dir
+    path = safe_child(images, name.removesuffix(".png"), suffix=".png")
+    if not path.is_file():
+        raise NotFound(f"job {job_id} has no image {name!r}")
+    return FileResponse(path, media_type="image/png")
+
+
+@router.websocket("/ws/jobs/{job_id}")
+async def stream_job(websocket: WebSocket, job_id: str, jobs: JobsDep) -> None:
+    """Pushes ``{"job", "log", "metrics"}`` every 0.5 s: the record, new log text and new metric records.
+
+    Ends (close code 1000) after the message that reports a finished job; unknown ids close with 4404.
+    """
+    await websocket.accept()
+    if not _valid_id(job_id) or not _exists(jobs, job_id):
+        await websocket.close(code=4404, reason=f"no job {job_id!r}")
+        return
+    log_at = metrics_at = 0
+    try:
+        while True:
+            # One worker-thread hop per tick for the record, the log and the metrics.
+            job, (text, log_at), (records, metrics_at) = await asyncio.to_thread(
+                _stream_tick, jobs, job_id, log_at, metrics_at
+            )
+            await websocket.send_json({"job": job.model_dump(mode="json"), "log": text, "metrics": records})
+            if job.state in TERMINAL and not text and not records:
+                await websocket.close(code=1000)
+                return
+            await asyncio.sleep(STREAM_PERIOD_S)
+    except WebSocketDisconnect:
+        return
+
+
+def _stream_tick(
+    jobs: JobQueue, job_id: str, log_at: int, metrics_at: int
+) -> tuple[JobOut, tuple[str, int], tuple[list[dict[str, Any]], int]]:
+    return job_out(jobs, job_id), jobs.read_log(job_id, log_at), jobs.read_metrics(job_id, metrics_at)
+
+
+def _preset_defaults(kind: JobKind, preset: str) -> dict[str, Any]:
+    placeholder = Path("/") if kind.needs_representation else None
+    config = build_job_config(kind.name, dataset=Path("/"), preset=preset, representation=placeholder)
+    return config.model_dump(mode="json")
+
+
+def _valid_id(job_id: str) -> bool:
+    return re.fullmatch(NAME_PATTERN, job_id) is not None
+
+
+def _exists(jobs: JobQueue, job_id: str) -> bool:
+    try:
+        jobs.get(job_id)
+    except KeyError:
+        return False
+    return True
+
+
+def _representation(jobs: JobQueue, job_id: str) -> tuple[Path, str | None]:
+    """The run directory of a pretraining job (what heads and policies load) and the job to wait for.
+
+    A pretraining job still queued or running is accepted: the new job is queued behind it.
+    """
+    job = jobs.get(job_id)
+    if job.kind != "pretrain":
+        raise NotFound(f"job {job_id} is a {job.kind} job; the representation must come from a pretrain job")
+    if job.state != JobState.SUCCEEDED and job.state not in _PENDING:
+        raise Conflict(
+            f"pretraining job {job_id} is {job.state.value}; resume it first or pick another representation"
+        )
+    return Path(job.run_dir).resolve(), (job.id if job.state in _PENDING else None)
