@@ -25,3 +25,15 @@ class FrozenStream(HardwareError):
 
 class UnknownRigidBody(HardwareError, KeyError):
     """A rigid body name is not in Motive's model definitions (the message lists the names)."""
+
+
+class SpecError(ValueError):
+    """A device spec string that names no known source, or whose address or options are malformed."""
+
+
+class SensorSpecError(SpecError):
+    """A sensor spec string that names no known source."""
+
+
+class MocapSpecError(SpecError):
+    """A mocap spec or address that cannot name a source (bad port, no host, unknown option)."""

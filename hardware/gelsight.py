@@ -42,7 +42,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from hardware.errors import DeviceDisconnected, DeviceNotFound, HardwareError, ReadTimeout
 from hardware.markers import MarkerTracker
-from hardware.sensor import FrozenDetector, SensorInfo, TactileFrame, TactileSensor
+from hardware.sensor import DeviceRoots, FrozenDetector, SensorInfo, TactileFrame, TactileSensor
 from unit_collect.core.conventions import TACTILE_HEIGHT, TACTILE_WIDTH
 
 log = logging.getLogger(__name__)
@@ -545,3 +545,15 @@ class GelSightMini(TactileSensor):
             shear = self._tracker.update(image) if self._tracker is not None else None
             return TactileFrame(image, timestamp, 0, shear, None)
         raise FrameDecodeError(f"{cam.describe()}: three corrupt frames in a row")
+
+
+def open_spec(spec: str, **options: Any) -> GelSightMini:
+    """The registry's factory for ``gelsight`` and ``gelsight:SERIAL`` (options: :class:`GelSightMini`'s)."""
+    serial = spec.partition(":")[2].strip()
+    return GelSightMini(serial=serial or None, **options)
+
+
+def find(roots: DeviceRoots) -> list[SensorInfo]:
+    """The registry's finder: the GelSight Minis attached (video nodes named ``GelSight Mini ...``)."""
+    cameras = find_gelsight_cameras(sysfs_root=roots.sysfs, by_id_root=roots.by_id, dev_root=roots.dev)
+    return [cam.to_info() for cam in cameras if cam.is_gelsight]

@@ -11,24 +11,16 @@ from __future__ import annotations
 
 import abc
 import contextlib
-import ipaddress
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
-from urllib.parse import parse_qs, urlsplit
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-if TYPE_CHECKING:
-    from hardware.natnet.client import NatNetClient
-    from hardware.natnet.sim_motive import SimMotiveConfig
-    from hardware.sim.scenario import Scenario
-
-
-class MocapSpecError(ValueError):
-    """A mocap spec or address that cannot name a source (bad port, no host, unknown option)."""
+from hardware.errors import MocapSpecError
+from hardware.registry import MOCAP, resolve
 
 
 @dataclass(frozen=True, slots=True)
@@ -139,126 +131,42 @@ class MocapSource(abc.ABC):
         self.disconnect()
 
 
-def open_mocap(
-    spec: str,
-    *,
-    bodies: list[str] | None = None,
-    sim: SimMotiveConfig | None = None,
-    scenario: Scenario | None = None,
-    connect_timeout_s: float = 2.0,
-) -> MocapSource | None:
-    """The mocap source named by ``spec`` (not yet connected), or ``None`` for ``"none"``.
+def open_mocap(spec: str, **options: Any) -> MocapSource | None:
+    """The mocap source named by ``spec`` (not yet connected), or ``None`` for ``"none"``, from the backend
+    registry (:data:`hardware.registry.MOCAP`).
 
     - ``"natnet://HOST[:PORT]"``: a Motive server (command port 1510 by default). Query options:
       ``multicast=1`` (default unicast), ``up=y`` (Motive's default; ``z`` if Motive streams Z up),
       ``local=IP`` (this host's interface for multicast).
-    - ``"sim"``: a simulated Motive on loopback (ephemeral ports) configured by ``sim``, started and
-      stopped with the returned client, which talks to it over real UDP. Pass the ``scenario`` that
-      the simulated sensor follows so both share one truth (else one is built from ``sim``).
+    - ``"sim"``: a simulated Motive on loopback (ephemeral ports) configured by ``sim=SimMotiveConfig``,
+      started and stopped with the returned client, which talks to it over real UDP. Pass the
+      ``scenario=`` that the simulated sensor follows so both share one truth.
 
-    ``bodies`` are rigid body names that must exist: ``connect`` raises ``UnknownRigidBody`` if not.
+    ``bodies=`` names rigid bodies that must exist (``connect`` raises ``UnknownRigidBody`` if not);
+    ``connect_timeout_s=`` bounds the handshake. Raises ``MocapSpecError`` naming the forms.
     """
-    from hardware.natnet.client import NatNetClient
-
-    kind = spec.strip().lower()
-    if kind == "none":
-        return None
-    if kind == "sim":
-        from hardware.natnet.sim_motive import SimMotive, SimMotiveConfig
-
-        config = (sim or SimMotiveConfig()).model_copy(update={"command_port": 0, "data_port": 0})
-        server = SimMotive(config, scenario=scenario)
-        return NatNetClient.for_server(server, bodies=bodies, connect_timeout_s=connect_timeout_s)
-    if kind.startswith("natnet://"):
-        return natnet_client(spec, bodies=bodies, connect_timeout_s=connect_timeout_s)
-    raise MocapSpecError(f"unknown mocap spec {spec!r}: use none, sim or natnet://HOST[:PORT]")
+    source = MOCAP.open(spec, **options)
+    if source is not None and not isinstance(source, MocapSource):
+        raise TypeError(f"the {spec!r} backend made a {type(source).__name__}, not a MocapSource")
+    return source
 
 
-def natnet_client(spec: str, **kwargs: Any) -> NatNetClient:
-    """A (not yet connected) client for ``natnet://HOST[:PORT][?multicast=1&up=y|z&local=IP]`` (or the
-    same without ``natnet://``), with every option of the spec applied: ``record``'s ``--mocap`` and
-    ``devices --natnet`` both come here. ``kwargs`` go to :class:`NatNetClient` (``bodies=``, ...)."""
-    from hardware.natnet.client import NatNetClient
-
-    host, port, query = parse_natnet_spec(spec)
-    up = query.get("up", "y").lower()
-    if up not in ("y", "z"):
-        raise MocapSpecError(f"mocap spec {spec!r}: up must be y or z, got {up!r}")
-    multicast = query.get("multicast", "0").lower()
-    if multicast not in _FLAGS:
-        raise MocapSpecError(f"mocap spec {spec!r}: multicast must be 1 or 0, got {multicast!r}")
-    return NatNetClient(
-        host,
-        port,
-        multicast=_FLAGS[multicast],
-        local_ip=query.get("local", "0.0.0.0"),
-        up_axis=up,  # type: ignore[arg-type]  (checked above)
-        **kwargs,
-    )
-
-
-_FLAGS = {
-    "1": True,
-    "true": True,
-    "yes": True,
-    "on": True,
-    "0": False,
-    "false": False,
-    "no": False,
-    "off": False,
-}
-
-
-def check_port(port: int | str, where: str) -> int:
-    """``port`` as an int in 1-65535, else ``MocapSpecError`` naming ``where`` (the spec or option)."""
-    try:
-        value = int(port)
-    except (TypeError, ValueError):
-        raise MocapSpecError(f"{where}: port {port!r} is not a number (use 1-65535)") from None
-    if not 1 <= value <= 65535:
-        raise MocapSpecError(f"{where}: port {value} is out of range (use 1-65535)")
-    return value
+# Old spellings: NatNet's own address parsing lives in hardware.natnet.spec now (the contract knows no
+# backend); these reach it through the registry's resolver, so the contract still imports none.
+def natnet_client(spec: str, **kwargs: Any) -> MocapSource:
+    """A (not yet connected) NatNet client for ``natnet://HOST[:PORT][?...]`` or ``HOST[:PORT][?...]``
+    (``record --mocap`` and ``devices --natnet``); see :func:`hardware.natnet.backend.open_natnet`."""
+    return MOCAP.open_as("natnet", spec, **kwargs)
 
 
 def parse_natnet_spec(spec: str) -> tuple[str, int, dict[str, str]]:
-    """``natnet://HOST[:PORT][?opt=v&...]`` (or plain ``HOST[:PORT]``) -> ``(host, port, options)``.
+    """See :func:`hardware.natnet.spec.parse_natnet_spec`."""
+    return resolve("hardware.natnet.spec:parse_natnet_spec")(spec)
 
-    The port defaults to Motive's command port 1510; options are checked against the known ones
-    (``multicast``, ``up``, ``local``). Raises ``MocapSpecError`` saying what is wrong.
-    """
-    from hardware.natnet.protocol import DEFAULT_COMMAND_PORT
 
-    text = spec.strip()
-    url = urlsplit(text if "://" in text else "natnet://" + text)  # the scheme comes out lower case
-    if url.scheme != "natnet":
-        raise MocapSpecError(f"mocap spec {spec!r}: use natnet://HOST[:PORT]")
-    if not url.hostname:
-        raise MocapSpecError(f"mocap spec {spec!r} names no host; use natnet://HOST[:PORT]")
-    if ":" in url.hostname:
-        raise MocapSpecError(
-            f"mocap spec {spec!r}: {url.hostname} is an IPv6 address, which NatNet does not support (Motive "
-            "streams over IPv4): give Motive's IPv4 address or host name"
-        )
-    local = {k: v[-1] for k, v in parse_qs(url.query).items()}.get("local")
-    if local is not None:
-        try:
-            ipaddress.IPv4Address(local)
-        except ValueError:
-            raise MocapSpecError(
-                f"mocap spec {spec!r}: local={local!r} is not an IPv4 address (give this host's interface "
-                "address facing Motive)"
-            ) from None
-    # The port as typed (urlsplit's .port rejects bad ones with a message that names no spec).
-    after_host = url.netloc.rpartition("]")[2] if url.netloc.startswith("[") else url.netloc
-    _, colon, port_text = after_host.rpartition(":")
-    port = check_port(port_text, f"mocap spec {spec!r}") if colon else DEFAULT_COMMAND_PORT
-    query = {k: v[-1] for k, v in parse_qs(url.query).items()}
-    unknown = set(query) - {"multicast", "up", "local"}
-    if unknown:
-        raise MocapSpecError(
-            f"mocap spec {spec!r}: unknown option(s) {sorted(unknown)}; known: multicast, up, local"
-        )
-    return url.hostname, port, query
+def check_port(port: int | str, where: str) -> int:
+    """See :func:`hardware.natnet.spec.check_port`."""
+    return resolve("hardware.natnet.spec:check_port")(port, where)
 
 
 __all__ = [

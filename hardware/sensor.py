@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import abc
 import asyncio
+import collections
 import logging
 import threading
 import time
@@ -30,17 +31,15 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, Field
 
-from hardware.errors import DeviceDisconnected, FrozenStream, HardwareError, ReadTimeout
+from hardware.errors import DeviceDisconnected, FrozenStream, HardwareError, ReadTimeout, SensorSpecError
+from hardware.registry import SENSORS, resolve
 from unit_collect.core.conventions import TACTILE_SHAPE
 
 log = logging.getLogger(__name__)
 
 SensorKind = Literal["gelsight", "video", "sim"]
-SPEC_FORMS = "sim, sim:OBJECT, gelsight, gelsight:SERIAL, video:PATH"
-
-
-class SensorSpecError(ValueError):
-    """A sensor spec string that names no known source."""
+#: The sensor spec forms, from the backend registry (``hardware.registry.SENSORS``).
+SPEC_FORMS = SENSORS.forms
 
 
 @dataclass(frozen=True, eq=False)
@@ -90,12 +89,15 @@ class TactileSensor(abc.ABC):
     """
 
     FAILURE_WINDOW_S = 30.0
+    #: Frames kept for :meth:`read_since` (a tick that ran late takes the frames it missed from here).
+    HISTORY = 32
 
     def __init__(self, *, reconnect_attempts: int = 3, reconnect_delay_s: float = 0.5) -> None:
         self.reconnect_attempts = reconnect_attempts
         self.reconnect_delay_s = reconnect_delay_s
         self._cond = threading.Condition()
         self._latest: TactileFrame | None = None
+        self._history: collections.deque[TactileFrame] = collections.deque(maxlen=self.HISTORY)
         self._last_read_index = -1
         self._error: HardwareError | None = None
         self._stop = threading.Event()
@@ -185,6 +187,13 @@ class TactileSensor(abc.ABC):
             )
         return frame
 
+    def read_since(self, after_index: int) -> list[TactileFrame]:
+        """The frames captured after frame ``after_index`` that are still held (oldest first, no wait;
+        at most :attr:`HISTORY`); raises like :meth:`read_latest` when the device failed."""
+        with self._cond:
+            self._raise_if_failed()
+            return [f for f in self._history if f.index > after_index]
+
     def stats(self) -> SensorStats:
         """Capture counters (frames, measured rate, reconnects, errors)."""
         with self._cond:
@@ -232,6 +241,7 @@ class TactileSensor(abc.ABC):
             index += 1
             with self._cond:
                 self._latest = frame
+                self._history.append(frame)
                 self._stats.frames += 1
                 self._recent.append(frame.timestamp)
                 cut = frame.timestamp - 2.0
@@ -313,30 +323,27 @@ class FrozenDetector:
 
 
 def open_sensor(spec: str, **options: Any) -> TactileSensor:
-    """The sensor named by ``spec`` (not yet connected).
+    """The sensor named by ``spec`` (not yet connected), from the backend registry.
 
     Specs: ``sim`` (ball), ``sim:OBJECT`` (an object of :data:`hardware.sim.OBJECT_NAMES`),
     ``gelsight`` (the only Mini attached), ``gelsight:SERIAL``, ``video:PATH`` (video file or image
-    folder). ``options`` go to the source's constructor, e.g. ``scenario=`` or ``rate_hz=`` for the
-    simulator, ``rate_hz=``/``loop=`` for video, ``exposure=``/``crop=`` for the GelSight Mini.
+    folder), and any scheme registered in :data:`hardware.registry.SENSORS`. ``options`` go to the
+    source's constructor, e.g. ``scenario=`` or ``rate_hz=`` for the simulator, ``rate_hz=``/``loop=`` for
+    video, ``exposure=``/``crop=`` for the GelSight Mini. Raises ``SensorSpecError`` naming the forms.
     """
-    kind, _, arg = spec.partition(":")
-    kind = kind.strip().lower()
-    if kind == "sim":
-        from hardware.sim.sensor import SimSensor
+    sensor = SENSORS.open(spec, **options)
+    if not isinstance(sensor, TactileSensor):
+        raise TypeError(f"the {spec!r} backend made a {type(sensor).__name__}, not a TactileSensor")
+    return sensor
 
-        return SimSensor.from_spec(arg or None, **options)
-    if kind == "gelsight":
-        from hardware.gelsight import GelSightMini
 
-        return GelSightMini(serial=arg or None, **options)
-    if kind == "video":
-        if not arg:
-            raise SensorSpecError("video: needs a path, e.g. video:/data/press.avi or video:/data/frames/")
-        from hardware.video import VideoSensor
+@dataclass(frozen=True)
+class DeviceRoots:
+    """Where this machine lists its video devices (injectable, so tests use a fake tree)."""
 
-        return VideoSensor(arg, **options)
-    raise SensorSpecError(f"unknown sensor spec {spec!r}; use one of: {SPEC_FORMS}")
+    sysfs: str = "/sys/class/video4linux"
+    by_id: str = "/dev/v4l/by-id"
+    dev: str = "/dev"
 
 
 def find_sensors(
@@ -346,13 +353,26 @@ def find_sensors(
     by_id_root: str = "/dev/v4l/by-id",
     dev_root: str = "/dev",
 ) -> list[SensorInfo]:
-    """The GelSight Minis attached to this machine (and the simulator, which is always there)."""
-    from hardware.gelsight import find_gelsight_cameras
+    """The sensors attached to this machine, from every registered backend's finder (GelSight Minis,
+    and the simulator, which is always there unless ``include_sim`` is false)."""
+    roots = DeviceRoots(sysfs_root, by_id_root, dev_root)
+    found: list[SensorInfo] = []
+    for backend in SENSORS.backends():
+        if backend.find is not None and (include_sim or backend.scheme != "sim"):
+            found += resolve(backend.find)(roots)
+    return sorted(found, key=lambda info: info.kind == "sim")  # real devices first
 
-    cameras = find_gelsight_cameras(sysfs_root=sysfs_root, by_id_root=by_id_root, dev_root=dev_root)
-    found = [cam.to_info() for cam in cameras if cam.is_gelsight]
-    if include_sim:
-        from hardware.sim.sensor import sim_info
 
-        found.append(sim_info())
-    return found
+__all__ = [
+    "SPEC_FORMS",
+    "DeviceRoots",
+    "FrozenDetector",
+    "SensorInfo",
+    "SensorKind",
+    "SensorSpecError",
+    "SensorStats",
+    "TactileFrame",
+    "TactileSensor",
+    "find_sensors",
+    "open_sensor",
+]

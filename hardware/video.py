@@ -19,7 +19,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from hardware.errors import DeviceDisconnected, DeviceNotFound
+from hardware.errors import DeviceDisconnected, DeviceNotFound, SensorSpecError
 from hardware.gelsight import (
     NOMINAL_FPS,
     FrameDecodeError,
@@ -210,3 +210,11 @@ class VideoSensor(TactileSensor):
         self._next_time = max(self._next_time + 1.0 / self._rate, timestamp - 1.0 / self._rate)
         shear = self._tracker.update(image) if self._tracker is not None else None
         return TactileFrame(image, timestamp, 0, shear, None)
+
+
+def open_spec(spec: str, **options: Any) -> VideoSensor:
+    """The registry's factory for ``video:PATH`` (``options``: :class:`VideoSensor`'s)."""
+    path = spec.partition(":")[2]
+    if not path.strip():
+        raise SensorSpecError("video: needs a path, e.g. video:/data/press.avi or video:/data/frames/")
+    return VideoSensor(path, **options)

@@ -30,9 +30,10 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from hardware.errors import DeviceNotFound, ReadTimeout, UnknownRigidBody
-from hardware.mocap import MocapFrame, MocapSource, MocapStats, RigidBodySample, check_port
+from hardware.mocap import MocapFrame, MocapSource, MocapStats, RigidBodySample
 from hardware.natnet import protocol as nn
 from hardware.natnet.clock import ClockSync
+from hardware.natnet.spec import check_port
 from unit_collect.core.geometry import y_up_to_z_up
 
 if TYPE_CHECKING:

@@ -24,7 +24,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from hardware.errors import ReadTimeout
-from hardware.sensor import SensorInfo, TactileFrame, TactileSensor
+from hardware.sensor import DeviceRoots, SensorInfo, TactileFrame, TactileSensor
 from hardware.sim.render import SimRenderer
 from hardware.sim.scenario import Motion, Scenario
 
@@ -47,6 +47,13 @@ class SimSensorConfig(BaseModel):
     adaptive: bool = Field(
         True, description="if taxim cannot keep up with rate_hz, halve the render size once (logged)"
     )
+
+
+def default_motion(object_name: str) -> Motion:
+    """The motion an object makes unless told otherwise, in every front end (``record``, the dashboard,
+    ``sim-dataset``): ``pose`` for the USB plug (held at varying angles in a gripper, for pose learning),
+    ``random`` (press, slide, twist, roll) for the others."""
+    return "pose" if object_name == "usb_plug" else "random"
 
 
 def sim_info(
@@ -122,16 +129,18 @@ class SimSensor(TactileSensor):
         *,
         scenario: Scenario | None = None,
         seed: int = 0,
-        motion: Motion = "random",
+        motion: Motion | None = None,
         start_time: float | None = None,
         **options: object,
     ) -> SimSensor:
-        """The sensor of ``sim[:OBJECT]``: a new scenario unless ``scenario`` is given."""
+        """The sensor of ``sim[:OBJECT]``: a new scenario unless ``scenario`` is given (``motion``
+        defaults to :func:`default_motion` of the object)."""
         if scenario is None:
+            name = object_name or "ball"
             scenario = Scenario(
-                object_name or "ball",
+                name,
                 seed=seed,
-                motion=motion,
+                motion=motion or default_motion(name),
                 start_time=time.time() if start_time is None else start_time,
             )
         elif object_name and object_name != scenario.config.object_name:
@@ -295,3 +304,14 @@ class SimSensor(TactileSensor):
             self._next_k = k + 1
             self._ready.notify_all()
         return frame
+
+
+def open_spec(spec: str, **options: object) -> SimSensor:
+    """The registry's factory for ``sim`` and ``sim:OBJECT`` (``options``: :meth:`SimSensor.from_spec`'s)."""
+    object_name = spec.partition(":")[2].strip()
+    return SimSensor.from_spec(object_name or None, **options)  # type: ignore[arg-type]
+
+
+def find(roots: DeviceRoots) -> list[SensorInfo]:
+    """The registry's finder: the simulator is always there (``roots`` are not looked at)."""
+    return [sim_info()]

@@ -241,7 +241,7 @@ def test_open_mocap_specs() -> None:
         "10.0.0.2",
     )
     assert open_mocap("natnet://motive.local").command_port == 1510
-    with pytest.raises(ValueError, match="use none, sim or natnet"):
+    with pytest.raises(ValueError, match=r"use one of: none, sim, natnet://HOST"):
         open_mocap("optitrack")
     with pytest.raises(ValueError, match="unknown option"):
         open_mocap("natnet://host?colour=red")
