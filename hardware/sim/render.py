@@ -253,9 +253,11 @@ class SimRenderer:
         return self._background
 
     def warm_up(self) -> None:
-        """Start taxim and compile the batch program (seconds) before frames are due."""
+        """Start taxim and compile both programs :meth:`render` uses, one frame and a full batch
+        (seconds), before frames are due: a shape first met mid-stream would stall it while it compiles."""
         self.background()
         flat = np.full(self.render_size, NO_SURFACE, np.float32)
+        self._taxim([flat])  # the background may come from the disk cache: compile this shape anyway
         self._taxim([flat] * self.batch_size)
 
     # --- internals --------------------------------------------------------------------------------

@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from hardware.errors import ReadTimeout
 from hardware.sensor import DeviceRoots, SensorInfo, TactileFrame, TactileSensor
 from hardware.sim.render import SimRenderer
-from hardware.sim.scenario import Motion, Scenario
+from hardware.sim.scenario import Motion, Scenario, ScenarioConfig
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +41,12 @@ class SimSensorConfig(BaseModel):
     with_shadow: bool = Field(False, description="taxim shadows (3-5x slower)")
     markers: bool = Field(True, description="draw the 7x9 marker grid and report shear")
     lookahead_s: float = Field(1.0, ge=0.0, le=30.0, description="how far ahead of the clock to render")
+    late_s: float = Field(
+        0.5,
+        gt=0.0,
+        le=10.0,
+        description="a frame due less than this long ago is still delivered (stamped with its own time)",
+    )
     batch_size: int = Field(4, ge=1, le=32, description="frames per taxim call")
     cache_dir: str | None = Field(None, description="cache folder (default ~/.cache/unit_collect)")
     disk_cache: bool = Field(True, description="keep rendered frames on disk")
@@ -114,6 +120,8 @@ class SimSensor(TactileSensor):
             disk_cache=c.disk_cache,
         )
         self.dropped = 0  # frames skipped because they were late
+        self._fallback: SimRenderer | None = None  # the half-size renderer the adaptive mode switches to
+        self._fallback_warm: threading.Thread | None = None
         self._frames: dict[int, TactileFrame] = {}
         self._ready = threading.Condition()
         self._render_stop = threading.Event()
@@ -128,13 +136,17 @@ class SimSensor(TactileSensor):
         object_name: str | None = None,
         *,
         scenario: Scenario | None = None,
+        scenario_config: ScenarioConfig | None = None,
         seed: int = 0,
         motion: Motion | None = None,
         start_time: float | None = None,
         **options: object,
     ) -> SimSensor:
-        """The sensor of ``sim[:OBJECT]``: a new scenario unless ``scenario`` is given (``motion``
-        defaults to :func:`default_motion` of the object)."""
+        """The sensor of ``sim[:OBJECT]``: a new scenario unless ``scenario`` (or its ``scenario_config``,
+        which is what crosses into a capture process) is given; ``motion`` defaults to
+        :func:`default_motion` of the object."""
+        if scenario is None and scenario_config is not None:
+            scenario = Scenario.from_config(scenario_config)
         if scenario is None:
             name = object_name or "ball"
             scenario = Scenario(
@@ -175,7 +187,15 @@ class SimSensor(TactileSensor):
 
     # --- device -----------------------------------------------------------------------------------
     def _open(self) -> None:
-        self.renderer.warm_up()  # taxim start-up and jit happen here, not while frames are due
+        # taxim start-up and every jit happen before frames are due, also for the half size that the
+        # adaptive fallback switches to, so that switch never stalls the stream either.
+        self.renderer.warm_up()
+        self._fallback = self._half_renderer() if self.config.adaptive else None
+        if self._fallback is not None:  # compiled beside the stream (the first frames need not wait)
+            self._fallback_warm = threading.Thread(
+                target=self._fallback.warm_up, name="sim-warm", daemon=True
+            )
+            self._fallback_warm.start()
         # The first frames lie on the scenario's grid (so frames repeat across runs), far enough ahead
         # that the first batch, rendered here, is ready before they are due.
         t0 = time.perf_counter()
@@ -241,13 +261,13 @@ class SimSensor(TactileSensor):
                     del self._frames[old]
                 self._ready.notify_all()
 
-    def _degrade(self, frame_s: float) -> None:
-        """Render at half the size from now on (down to 120x160), because the CPU cannot hold the rate."""
-        h, w = self.renderer.render_size
-        if h <= 120:
-            return
+    def _half_renderer(self) -> SimRenderer | None:
+        """A renderer at half the size (the adaptive fallback), ``None`` at 120x160 or below."""
         old = self.renderer
-        self.renderer = SimRenderer(
+        h, w = old.render_size
+        if h <= 120:
+            return None
+        return SimRenderer(
             render_size=(h // 2, w // 2),
             with_shadow=old.with_shadow,
             markers=old.markers,
@@ -255,6 +275,16 @@ class SimSensor(TactileSensor):
             cache_dir=old.cache_root,
             disk_cache=old.disk_cache,
         )
+
+    def _degrade(self, frame_s: float) -> None:
+        """Render at half the size from now on (down to 120x160), because the CPU cannot hold the rate."""
+        h, w = self.renderer.render_size
+        fallback, self._fallback = self._fallback or self._half_renderer(), None
+        if fallback is None:
+            return
+        if self._fallback_warm is not None:
+            self._fallback_warm.join()  # compiled since connect: the switch costs no compile mid-stream
+        self.renderer = fallback
         log.warning(
             "sim: %.0f ms per frame cannot hold %.0f Hz on this CPU: rendering at %dx%d instead of %dx%d",
             1000 * frame_s,
@@ -283,13 +313,19 @@ class SimSensor(TactileSensor):
                 if self._render_error is not None:
                     raise ReadTimeout(f"sim: the renderer stopped: {self._render_error!r}")
                 k = self._next_k
-                due = self._due_k()
-                if k < due:  # late already: skip to the frame due now
-                    self.dropped += due - k
-                    log.debug("sim: skipped %d late frames", due - k)
-                    for old in range(k, due):
+                # Frames due more than late_s ago are skipped (so are frames the renderer skipped);
+                # later ones are delivered even if late, stamped with their own time.
+                oldest = math.ceil(
+                    (time.time() - self.config.late_s - self.scenario.config.start_time) / self.period_s
+                )
+                if k not in self._frames and self._frames and min(self._frames) > k:
+                    oldest = max(oldest, min(self._frames))
+                if k < oldest:
+                    self.dropped += oldest - k
+                    log.debug("sim: skipped %d late frames", oldest - k)
+                    for old in range(k, oldest):
                         self._frames.pop(old, None)
-                    self._next_k = k = due
+                    self._next_k = k = oldest
                 frame = self._frames.get(k)
                 if frame is not None:
                     break
