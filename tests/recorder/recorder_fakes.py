@@ -23,7 +23,10 @@ from unit_collect.core.conventions import TACTILE_SHAPE
 class FakeSensor(TactileSensor):
     """A sensor grabbing at ``fps`` on the real base class's capture thread, with the scenario's truth.
 
-    ``unplug()`` makes the device vanish: the grab fails and reopening fails, as with a pulled cable.
+    Frames are stamped on the sensor's own frame clock (``t0 + k / fps``, as a camera's exposure), and
+    the truth is computed a second of frames at a time (the scenario is vectorised; one call per frame
+    would cost a loaded host more than the frame period). ``unplug()`` makes the device vanish: the grab
+    fails and reopening fails, as with a pulled cable.
     """
 
     def __init__(self, scenario: Scenario, fps: float = 25.0) -> None:
@@ -31,7 +34,9 @@ class FakeSensor(TactileSensor):
         self.scenario = scenario
         self.fps = fps
         self._unplugged = threading.Event()
-        self._next = 0.0
+        self._truth = _Truth(scenario.relative_pose, fps)
+        self._k = 0
+        self._t0 = 0.0
 
     @property
     def info(self) -> SensorInfo:
@@ -43,19 +48,40 @@ class FakeSensor(TactileSensor):
     def _open(self) -> None:
         if self._unplugged.is_set():
             raise DeviceNotFound("fake Mini: no such device")
-        self._next = time.monotonic()
+        self._t0, self._k = time.time(), 0
 
     def _close(self) -> None:
         pass
 
     def _grab(self) -> TactileFrame:
-        self._next += 1.0 / self.fps
-        time.sleep(max(0.0, self._next - time.monotonic()))
+        self._k += 1
+        t = self._t0 + self._k / self.fps
+        time.sleep(max(0.0, t - time.time()))
         if self._unplugged.is_set():
             raise DeviceDisconnected("fake Mini: device unplugged")
-        t = time.time()
         image = np.full(TACTILE_SHAPE, int(t * 100) % 256, dtype=np.uint8)
-        return TactileFrame(image, t, 0, None, self.scenario.relative_pose(t))
+        return TactileFrame(image, t, 0, None, self._truth(self._t0, self._k))
+
+
+class _Truth:
+    """``fn(t0 + k / rate)`` for k = 0, 1, 2, ..., computed a second of ``k`` at a time."""
+
+    def __init__(self, fn, rate: float) -> None:
+        self.fn = fn
+        self.rate = rate
+        self._first = 0
+        self._values: np.ndarray | tuple[np.ndarray, ...] | None = None
+        self._t0: float | None = None
+
+    def __call__(self, t0: float, k: int):
+        n = max(1, round(self.rate))
+        if self._t0 != t0 or self._values is None or not self._first <= k < self._first + n:
+            self._t0, self._first = t0, k
+            self._values = self.fn(t0 + (k + np.arange(n)) / self.rate)
+        i = k - self._first
+        if isinstance(self._values, tuple):
+            return tuple(v[i] for v in self._values)
+        return self._values[i]
 
 
 class FakeMocap(MocapSource):
@@ -117,13 +143,14 @@ class FakeMocap(MocapSource):
     def _run(self) -> None:
         k = 0
         t0, wall0 = time.monotonic(), time.time()
+        truth = _Truth(self.scenario.world_poses, self.rate_hz)
         while not self._stop.wait(max(0.0, t0 + k / self.rate_hz - time.monotonic())):
             # Cameras expose on their own schedule even when this thread runs late (a loaded host).
             t = wall0 + k / self.rate_hz - 0.002
+            world_sensor, world_object = truth(wall0 - 0.002, k)
             k += 1
             if self.silent:
                 continue
-            world_sensor, world_object = self.scenario.world_poses(t)
             poses = {"sensor": world_sensor, "usb_plug": world_object}
             bodies = {
                 name: RigidBodySample(np.full(7, np.nan), False)

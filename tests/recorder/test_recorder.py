@@ -279,29 +279,95 @@ def test_status_is_a_pydantic_health_line(store: EpisodeStore, scenario) -> None
 
 
 class _StallingSensor(FakeSensor):
-    """A sensor whose next ``read_latest`` blocks the tick thread once (a host stall, a slow USB call)."""
+    """A sensor whose next ``read_since`` blocks the tick thread once (a host stall, a slow USB call);
+    ``history`` frames are kept for late readers (the base class keeps 32)."""
 
-    def __init__(self, scenario, stall_s: float) -> None:
+    def __init__(self, scenario, stall_s: float, history: int = 32) -> None:
+        self.HISTORY = history
         super().__init__(scenario)
         self.stall_s = stall_s
         self.stall = threading.Event()
+        self.stalled_at: float | None = None
 
-    def read_latest(self, *args, **kwargs):
+    def read_since(self, *args, **kwargs):
         if self.stall.is_set():
             self.stall.clear()
+            self.stalled_at = time.time()
             time.sleep(self.stall_s)
-        return super().read_latest(*args, **kwargs)
+        return super().read_since(*args, **kwargs)
 
 
-def test_a_stalled_tick_counts_late_and_dropped_ticks(store: EpisodeStore, scenario) -> None:
+def test_a_stalled_tick_thread_takes_the_frames_it_missed(store: EpisodeStore, scenario) -> None:
+    """The tick thread blocks for 0.45 s (4 ticks): those ticks take their frames from the sensor's
+    history afterwards instead of being counted lost."""
     sensor = _StallingSensor(scenario, stall_s=0.45)
     with Recorder(store, sensor, None, RecorderConfig()) as rec:
         rec.start_episode(EpisodeMeta(object="ball"), duration_s=1.5)
         time.sleep(0.5)
         sensor.stall.set()
         assert rec.wait(6.5)
-    stats = store.episode_meta(0).extra["recording"]
-    # The ticks the stall covered are skipped and counted, not caught up with a burst of reads.
-    assert stats["late_ticks"] >= 1 and stats["dropped_frames"] >= 3
+    meta = store.episode_meta(0)
+    stats = meta.extra["recording"]
+    assert stats["late_ticks"] >= 1
     assert stats["frames"] + stats["dropped_frames"] == 15
-    assert len(store.episode(0)) == stats["frames"]
+    assert stats["frames_lost"]["recorder"] == 0  # 32 frames of history cover a 0.45 s stall
+    t = store.episode(0)[TIMESTAMP_KEY]
+    assert sensor.stalled_at is not None
+    during = (t > sensor.stalled_at + 0.1) & (t < sensor.stalled_at + 0.35)
+    assert during.sum() >= 1, "frames captured while the tick thread was blocked were recorded"
+    assert len(store.episode(0)) == stats["frames"] and np.all(np.diff(t) > 0)
+
+
+def test_frames_overwritten_before_they_were_read_are_lost_to_the_recorder(
+    store: EpisodeStore, scenario
+) -> None:
+    """With 3 frames of history a 1 s stall loses the frames in between: the recorder's fault."""
+    sensor = _StallingSensor(scenario, stall_s=1.0, history=3)
+    with Recorder(store, sensor, None, RecorderConfig()) as rec:
+        rec.start_episode(EpisodeMeta(object="ball"), duration_s=2.0)
+        time.sleep(0.4)
+        sensor.stall.set()
+        assert rec.wait(8.0)
+        status = rec.status()
+    stats = store.episode_meta(0).extra["recording"]
+    lost = stats["frames_lost"]
+    assert lost["recorder"] >= 3 and stats["dropped_frames"] == sum(lost.values())
+    assert stats["frames"] + stats["dropped_frames"] == 20
+    assert (
+        status.last_episode_frames_lost is not None
+        and status.last_episode_frames_lost.recorder == lost["recorder"]
+    )
+
+
+class _PausingSensor(FakeSensor):
+    """A camera that delivers nothing while ``paused`` is set (a frozen stream that recovers)."""
+
+    def __init__(self, scenario) -> None:
+        super().__init__(scenario)
+        self.paused = threading.Event()
+
+    def _grab(self):
+        while True:
+            frame = super()._grab()
+            if not self.paused.is_set():
+                return frame
+
+
+def test_ticks_without_a_captured_frame_are_lost_to_the_sensor(store: EpisodeStore, scenario) -> None:
+    sensor = _PausingSensor(scenario)
+    with Recorder(store, sensor, None, RecorderConfig()) as rec:
+        rec.start_episode(EpisodeMeta(object="ball"), duration_s=2.0)
+        time.sleep(0.5)
+        sensor.paused.set()
+        time.sleep(0.6)
+        sensor.paused.clear()
+        assert rec.wait(8.0)
+        line = rec.status().line()
+    result = rec.last_result
+    stats = store.episode_meta(0).extra["recording"]
+    lost = stats["frames_lost"]
+    assert lost["sensor"] >= 4 and lost["recorder"] == 0 and lost["disk"] == 0
+    assert stats["frames"] + stats["dropped_frames"] == 20
+    assert result is not None and result.frames_lost.sensor == lost["sensor"]
+    assert f"lost {lost['sensor']} (sensor {lost['sensor']}" in result.line()
+    assert "lost 0" in line  # idle again: the health line shows the running episode's losses

@@ -8,6 +8,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import subprocess
+import sys
 import threading
 import time
 import urllib.error
@@ -145,6 +147,49 @@ def test_one_recording_across_clients_survives_a_viewer_dropping(server) -> None
     proc.post_json("/api/recording/discard-last")
     store = EpisodeStore.open(data / "datasets" / "rec", mode="r")
     assert store.n_episodes == 2 and store.episode_meta(1).deleted and not store.episode_meta(0).deleted
+
+
+def test_the_dashboard_and_the_cli_keep_the_same_provenance(server, tmp_path: Path) -> None:
+    """One metadata builder for both front ends: an episode recorded from the dashboard carries every
+    field an episode of `unit-collect record` with the same rig carries, with the same values where
+    they describe the rig (specs, sensor, capture, recorder settings, scenario fields)."""
+    proc, data = server
+    proc.post_json(
+        "/api/recording/start",
+        {"dataset": "prov", "object": "ball", "countdown_s": 0, "duration_s": 0.5, "operator": "ana",
+         "session": "s1", "notes": "n"},
+    )  # fmt: skip
+    assert _wait_idle(proc)["last_result"]["index"] == 0
+    cli = Path(sys.executable).with_name("unit-collect")
+    run = subprocess.run(
+        [str(cli), "record", str(tmp_path / "prov"), "--object", "ball", "--duration", "0.5",
+         "--operator", "ana", "--session", "s1", "--notes", "n", *ARGS[:-1]],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    ours = EpisodeStore.open(data / "datasets" / "prov", mode="r").episode_meta(0)
+    theirs = EpisodeStore.open(tmp_path / "prov", mode="r").episode_meta(0)
+
+    def filled(meta) -> set[str]:
+        return {k for k, v in meta.model_dump().items() if v not in (None, "", [], {})}
+
+    assert filled(ours) == filled(theirs)
+    assert set(ours.extra) == set(theirs.extra) >= {"sensor", "mocap", "capture", "recorder", "scenario"}
+    for key in ("sensor", "mocap", "capture", "pose_frame"):
+        assert ours.extra[key] == theirs.extra[key], key
+    assert set(ours.extra["recorder"]) == set(theirs.extra["recorder"])
+    assert {k: ours.extra["recorder"][k] for k in ("sensor_body", "object_body", "max_gap_s")} == {
+        k: theirs.extra["recorder"][k] for k in ("sensor_body", "object_body", "max_gap_s")
+    }
+    same = ("object_name", "seed", "motion")
+    assert {k: ours.extra["scenario"][k] for k in same} == {k: theirs.extra["scenario"][k] for k in same}
+    assert set(ours.extra["recording"]) == set(theirs.extra["recording"]) >= {"frames_lost"}
+    assert (ours.sensor_serial, ours.crop_profile, ours.session) == (
+        theirs.sensor_serial,
+        theirs.crop_profile,
+        "s1",
+    )
+    assert set(ours.camera) == set(theirs.camera)
 
 
 def test_graceful_shutdown_commits_the_episode_in_progress(server) -> None:

@@ -31,7 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from hardware.sim.objects import object_label
 from hardware.sim.render import SimRenderer
 from hardware.sim.scenario import Motion, Scenario
-from hardware.sim.sensor import render_at, sim_info
+from hardware.sim.sensor import default_motion, render_at, sim_info
 from unit_collect.core import conventions as cv
 from unit_collect.core import geometry as geo
 from unit_collect.core.store.codecs import ImageCodecName
@@ -85,7 +85,7 @@ def episode_scenario(config: SimDatasetConfig, object_name: str, index: int) -> 
     seed, that index and the object, so episodes added by ``append`` (same seed) or an object named twice
     differ from the ones already there; its timeline starts 10 000 s after the previous index's."""
     seed = int(np.random.SeedSequence([config.seed, index, object_label(object_name)]).generate_state(1)[0])
-    motion = config.motion or ("pose" if object_name == "usb_plug" else "random")
+    motion = config.motion or default_motion(object_name)
     return Scenario(object_name, seed=seed, motion=motion, start_time=START_EPOCH + 10_000.0 * index)
 
 

@@ -68,6 +68,9 @@ _RIG_OPTIONS = {
     "motion": "--motion",
     "seed": "--seed",
     "render_size": "--sim-render-size",
+    "sim_render_size": "--sim-render-size",
+    "capture": "--capture",
+    "mocap_rate_hz": "--mocap-rate",
 }
 
 
@@ -88,10 +91,17 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         rate: float = typer.Option(10.0, min=0.1, help="Recording rate (Hz), at most the sensor's."),
         countdown: float = typer.Option(0.0, min=0.0, help="Seconds of countdown before recording."),
         seed: int = typer.Option(0, min=0, help="Seed of the simulated scenario (sim only)."),
-        motion: str = typer.Option("pose", help="Simulated motion: press|roll|slide|twist|random|pose."),
+        motion: str | None = typer.Option(
+            None,
+            help="press|roll|slide|twist|random|pose (default: pose for usb_plug, random for the others).",
+        ),
         mocap_rate: float = typer.Option(120.0, help="Camera rate of the simulated Motive (Hz)."),
         sim_render_size: str | None = typer.Option(
             None, help="Simulated Mini: taxim resolution HxW, e.g. 120x160 (cheaper; output stays 240x320)."
+        ),
+        capture: str = typer.Option(
+            "process",
+            help="process: the sensor captures in a process of its own; thread: in this one (old path).",
         ),
         latency_offset: float = typer.Option(0.0, help="Added to frame times before the pose lookup (s)."),
         max_gap: float = typer.Option(0.05, help="Longest mocap gap that is interpolated (s)."),
@@ -109,13 +119,15 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         from unit_collect.app.recorder import (
             Recorder,
             RecorderConfig,
+            RigSpec,
             check_duration,
             check_rate,
             check_store_layout,
+            episode_meta,
             open_rig,
             rig_layout,
         )
-        from unit_collect.core.store import EpisodeMeta, EpisodeStore, NotAStoreError, StoreError
+        from unit_collect.core.store import EpisodeStore, NotAStoreError, StoreError
 
         try:
             render_size = parse_size(sim_render_size)
@@ -137,17 +149,19 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         except ValueError as e:
             raise fail(str(e)) from None
         try:
-            rig = open_rig(
-                sensor,
-                mocap,
+            spec = RigSpec(
+                sensor=sensor,
+                mocap=mocap,
                 object_name=object_name,
                 sensor_body=config.sensor_body,
                 object_body=object_body,
                 seed=seed,
                 motion=motion,
                 mocap_rate_hz=mocap_rate,
-                sensor_options={"render_size": render_size} if render_size else None,
+                sim_render_size=render_size,
+                capture=capture,
             )
+            rig = open_rig(spec)
             check_rate(config, rig.sensor.info)
             # An existing dataset must take this rig's keys, raw fields and pose frame: say so now, not
             # after the episode.
@@ -164,12 +178,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         with interrupt.installed(), contextlib.ExitStack() as devices:
             # Devices first, the dataset after: a sensor or server that is not there leaves nothing behind.
             try:
-                for device in (rig.mocap, rig.sensor):
-                    if device is not None:
-                        device.connect()
-                        devices.callback(device.disconnect)
+                rig.connect()
             except (ValueError, HardwareError) as e:
                 raise fail(str(e)) from None
+            devices.callback(rig.disconnect)
             if interrupt.event.is_set():  # Ctrl-C while the devices were starting
                 typer.echo("interrupted before recording: no episode")
                 raise typer.Exit(1)
@@ -184,17 +196,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 except (ValueError, HardwareError) as e:
                     raise fail(str(e)) from None
                 with recorder:
-                    info = rig.sensor.info
-                    meta = EpisodeMeta(
-                        object=object_name,
-                        sensor_serial=info.serial,
-                        crop_profile=info.crop,
-                        operator=operator,
-                        session=session,
-                        notes=notes,
-                        camera=info.settings,
-                        extra={"sensor": sensor, "mocap": mocap, "recorder": config.model_dump(mode="json")}
-                        | ({"scenario": rig.scenario.config.model_dump(mode="json")} if rig.scenario else {}),
+                    meta = episode_meta(
+                        rig, config, object_name=object_name, operator=operator, session=session, notes=notes
                     )
                     recorder.start_episode(meta, duration_s=duration)
                     typer.echo(
@@ -210,13 +213,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                             next_line += health_every
                     result = recorder.last_result
         if result is None or result.index is None:
-            typer.echo("no episode was committed")
+            typer.echo(result.line() if result is not None else "no episode was committed")
             raise typer.Exit(1)
-        tags = f", tags {', '.join(result.tags)}" if result.tags else ""
-        typer.echo(
-            f"episode {result.index} committed: {result.frames} frames, {result.duration_s:.1f} s "
-            f"({result.reason}{tags})"
-        )
+        typer.echo(result.line())
 
     @app.command("devices")
     def devices(

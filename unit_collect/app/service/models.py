@@ -7,7 +7,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from unit_collect.app.jobs import JobRecord
-from unit_collect.app.recorder import RecorderStatus
+from unit_collect.app.recorder import FrameLosses, RecorderStatus
 from unit_collect.app.service.paths import SafeName
 
 Text = str  # free text; the page always shows it escaped (textContent), never as HTML
@@ -185,6 +185,7 @@ class RecordingStart(_Body):
     countdown_s: float = Field(3.0, ge=0, le=30)
     duration_s: float | None = Field(None, gt=0, le=3600, description="Stop by itself after this long.")
     operator: Text | None = Field(None, max_length=200)
+    session: Text | None = Field(None, max_length=200, description="Recording session id (episode metadata).")
     notes: Text = Field("", max_length=10_000)
     tags: list[Tag] = Field(default_factory=list, max_length=50)
 
@@ -196,6 +197,10 @@ class EpisodeEnd(BaseModel):
     duration_s: float
     tags: list[str]
     reason: str
+    frames_lost: FrameLosses = Field(
+        default_factory=FrameLosses,
+        description="Ticks that wrote no frame, by cause (sensor, recorder, disk).",
+    )
 
 
 class RecordingStatus(BaseModel):

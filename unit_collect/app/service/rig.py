@@ -18,10 +18,13 @@ from collections.abc import Callable
 from typing import Any
 
 from unit_collect.app.recorder import (
+    DeviceRig,
     LiveFrame,
     Recorder,
     RecorderConfig,
     check_store_layout,
+    episode_meta,
+    open_rig,
     rig_layout,
 )
 from unit_collect.app.service import devices
@@ -29,7 +32,7 @@ from unit_collect.app.service.datasets import ZARR_NAME, DatasetRegistry
 from unit_collect.app.service.errors import Conflict, Unavailable
 from unit_collect.app.service.models import EpisodeEnd, RecordingStart, RecordingStatus
 from unit_collect.app.service.settings import ServiceSettings
-from unit_collect.core.store import EpisodeMeta, EpisodeStore, StoreError
+from unit_collect.core.store import EpisodeStore, StoreError
 
 logger = logging.getLogger(__name__)
 
@@ -42,6 +45,7 @@ class Rig:
     def __init__(self, settings: ServiceSettings, datasets: DatasetRegistry) -> None:
         self.settings = settings
         self.datasets = datasets
+        self.devices: DeviceRig | None = None
         self.sensor: Any | None = None
         self.mocap: Any | None = None
         self.sensor_error: str | None = None
@@ -60,13 +64,11 @@ class Rig:
         """Connect the devices and bind the recorder to the most recent dataset (or ``default``)."""
         if self.settings.sensor == "none":
             self.sensor_error = "no sensor (started with --sensor none)"
-        else:
-            self.sensor, self.mocap, self.sensor_error, self.mocap_error = devices.open_devices(
-                self.settings.sensor,
-                self.settings.mocap,
-                self.recorder_config(),
-                sim_render_size=self.settings.sim_render_size,
-            )
+        else:  # the same rig spec and open_rig as `unit-collect record`; a failed device is reported
+            rig = open_rig(devices.rig_spec(self.settings), keep_going=True).connect(keep_going=True)
+            self.devices = rig
+            self.sensor, self.mocap = rig.sensor, rig.mocap
+            self.sensor_error, self.mocap_error = rig.sensor_error, rig.mocap_error
         if self.sensor is not None:
             name = self._first_fitting_dataset()
             try:
@@ -78,13 +80,9 @@ class Rig:
         """Stop any episode (committed), close the recorder, disconnect the devices. Safe twice."""
         with self._lock:
             self._close_recorder()
-            for device in (self.sensor, self.mocap):
-                if device is not None:
-                    try:
-                        device.disconnect()
-                    except Exception:
-                        logger.exception("disconnecting %r failed", device)
-            self.sensor = self.mocap = None
+            if self.devices is not None:
+                self.devices.disconnect()
+            self.sensor = self.mocap = self.devices = None
 
     def _first_fitting_dataset(self) -> str:
         """The most recently modified dataset this rig can record into; else the most recent one (the
@@ -113,13 +111,10 @@ class Rig:
         return None
 
     def recorder_config(self) -> RecorderConfig:
-        """Recording settings; with both simulators the object's rigid body is named after the object."""
-        config = RecorderConfig(
+        """Recording settings, with the rig spec's rigid body names (as `unit-collect record`'s)."""
+        return devices.rig_spec(self.settings).recorder_config(
             target_minutes=self.settings.target_minutes, rate_hz=self.settings.live_rate_hz
         )
-        if devices.is_sim_pair(self.settings.sensor, self.settings.mocap):
-            config = config.model_copy(update={"object_body": devices.default_object(self.settings.sensor)})
-        return config
 
     # --- recording ------------------------------------------------------------------------------------------
 
@@ -158,17 +153,17 @@ class Rig:
                 raise Conflict(f"already {recorder.state}: one recording at a time across all browsers")
             if not self.object_name:
                 raise Conflict("choose the object before recording")
-            info = getattr(self.sensor, "info", None)
-            meta = EpisodeMeta(
-                object=self.object_name,
-                operator=request.operator,
-                notes=request.notes,
-                tags=list(request.tags),
-                sensor_serial=getattr(info, "serial", None),
-                camera=dict(getattr(info, "settings", {}) or {}),
-            )
             # The countdown is chosen per episode on the page; the recorder reads it when the episode starts.
             recorder.config = recorder.config.model_copy(update={"countdown_s": request.countdown_s})
+            meta = episode_meta(  # the provenance `unit-collect record` keeps, field for field
+                self.devices,  # type: ignore[arg-type]  (set whenever there is a recorder)
+                recorder.config,
+                object_name=self.object_name,
+                operator=request.operator,
+                session=request.session,
+                notes=request.notes,
+                tags=list(request.tags),
+            )
             if self.problem:
                 raise Conflict(f"{self.problem}; choose another dataset, or make a new one")
             try:
@@ -261,6 +256,7 @@ class Rig:
                 duration_s=result.duration_s,
                 tags=list(result.tags),
                 reason=result.reason,
+                frames_lost=result.frames_lost,
             )
             if result is not None
             else None,

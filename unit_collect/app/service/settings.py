@@ -9,6 +9,7 @@ from __future__ import annotations
 import ipaddress
 import logging
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -64,6 +65,9 @@ class ServiceSettings(BaseSettings):
     )
     sim_render_size: tuple[int, int] | None = Field(
         None, description="Render the simulated Mini at (H, W) instead of 240x320 (faster; sim only)."
+    )
+    capture: Literal["process", "thread"] = Field(
+        "process", description="Where the sensor captures: a process of its own, or a thread of the server."
     )
     live_rate_hz: float = Field(10.0, gt=0, le=60, description="Rate of the live view (frames per second).")
     live_jpeg_quality: int = Field(80, ge=10, le=100, description="JPEG quality of live frames.")
