@@ -47,6 +47,11 @@ _REORDER_WINDOW = 8  # a frame this many numbers behind the newest is a reordere
 # (its NatNet version) is wrong, not that the network flipped bits: ask for the server info again.
 _MALFORMED_RUN = 10
 _REQUERY_INTERVAL_S = 1.0
+# Frames from the server's address but another port than its data port (or the command port) are
+# believed only as a run this long, consecutive, while the known stream is silent: Motive's data socket
+# moved (a restart). Replayed or forged frames beside a live stream never get in.
+_ADOPT_RUN = 24
+_MAX_RUNS = 16  # other ports tracked at once
 # Messages that only the server's command port sends; anything else from elsewhere is a stray packet.
 _COMMAND_MESSAGES = frozenset(
     {
@@ -145,6 +150,9 @@ class NatNetClient(MocapSource):
         self._malformed_run = 0  # frames in a row that did not parse
         self._foreign = 0
         self._last_foreign: tuple[str, int] | None = None  # the last stray sender, for the messages
+        self._adopted_port: int | None = None  # a data port taken from a sustained run (see _ADOPT_RUN)
+        self._runs: dict[int, list[float]] = {}  # other port -> [frames in a row, last number]
+        self._last_stream_mono = -np.inf  # when a frame last came from the stream's own port
         self._requeries = 0
         self._last_requery = 0.0
         self._reconnects = 0
@@ -400,19 +408,16 @@ class NatNetClient(MocapSource):
             message_id, payload = nn.parse_header(packet)
         except nn.MalformedPacket as exc:
             header_error = exc
-        if source is not None and not self._from_server(message_id, source):
-            with self._cond:
-                self._foreign += 1
-                self._last_foreign = (source[0], source[1])
-            self._foreign_log.warning(
-                "ignored a NatNet packet (message %s) from %s:%d: not the server %s",
-                message_id,
-                source[0],
-                source[1],
-                self.address,
-            )
-            return
         now = time.monotonic()
+        if source is not None and not self._from_server(message_id, source):
+            self._count_foreign(source, f"message {message_id}", f"not the server {self.address}")
+            return
+        if (
+            source is not None
+            and message_id == nn.MessageId.FRAME_OF_DATA
+            and not self._from_stream(source, payload, now)
+        ):
+            return
         gap, self._last_packet_mono = now - self._last_packet_mono, now
         try:
             if header_error is not None:
@@ -438,7 +443,60 @@ class NatNetClient(MocapSource):
         except nn.MalformedPacket as exc:
             with self._cond:
                 self._malformed += 1
-            self._malformed_log.warning("dropped a malformed NatNet packet from %s: %s", self.address, exc)
+            sender = f"{source[0]}:{source[1]}" if source is not None else f"the server {self.address}"
+            self._malformed_log.warning("dropped a malformed NatNet packet from %s: %s", sender, exc)
+
+    def _count_foreign(self, source: tuple[str, int], what: str, why: str) -> None:
+        with self._cond:
+            self._foreign += 1
+            self._last_foreign = (source[0], source[1])
+        self._foreign_log.warning(
+            "ignored a NatNet packet (%s) from %s:%d: %s", what, source[0], source[1], why
+        )
+
+    def _from_stream(self, source: tuple[str, int], payload: memoryview, now: float) -> bool:
+        """Whether a frame from the server's address comes from its stream: from the data port of its
+        server info, the command port, or a port adopted from a sustained run of consecutive frames
+        while the stream was silent (Motive restarted on another port). Frames from any other port (a
+        replay, a forgery, a second sender on the Motive PC) are dropped, so they can never pass for a
+        restart or make a good stream look silent."""
+        port = source[1]
+        info = self._info
+        if (
+            port == self.command_port
+            or port == self._adopted_port
+            or (info is not None and port == info.data_port)
+        ):
+            self._last_stream_mono = now
+            self._runs.pop(port, None)
+            return True
+        number = nn.frame_number(payload)
+        run = self._runs.get(port)
+        if run is not None and number is not None and 0 < number - run[1] <= _REORDER_WINDOW:
+            run[0] += 1
+            run[1] = number
+        else:
+            if len(self._runs) >= _MAX_RUNS:
+                self._runs.clear()
+            run = self._runs[port] = [1.0, float(number if number is not None else -1)]
+        if run[0] >= _ADOPT_RUN and now - self._last_stream_mono > self.silence_s:
+            old = self._adopted_port if self._adopted_port is not None else (info.data_port if info else None)
+            logger.warning(
+                "NatNet frames now come from %s:%d (the stream from port %s fell silent and %d consecutive "
+                "frames came from here): following them",
+                source[0],
+                port,
+                old,
+                int(run[0]),
+            )
+            self._adopted_port = port
+            self._runs.clear()
+            self._last_stream_mono = now
+            return True
+        self._count_foreign(
+            source, "frame", "the server's address but not its data port (a replay or another sender?)"
+        )
+        return False
 
     def _malformed_frame(self, now: float) -> None:
         """A frame did not parse: after a run of them, ask the server for its server info again (the
@@ -468,6 +526,8 @@ class NatNetClient(MocapSource):
                 self._clock = ClockSync(info.clock_frequency_hz, window_s=self._clock_window_s)
             elif old != info or (gap_s > self.silence_s and self._frames > 0):
                 why = "new server info" if old != info else f"server info after {gap_s:.1f} s of silence"
+                if old != info:
+                    self._adopted_port = None  # the new server info names the data port
                 self._restarted(why, info.clock_frequency_hz)
             elif gap_s > self.silence_s:  # the answer to our ping: the server is there, its frames are not
                 self._error_log.warning(

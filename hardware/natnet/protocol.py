@@ -328,6 +328,9 @@ def _check_version(version: Version) -> None:
         )
 
 
+_FRAME_NUMBER = struct.Struct("<i")
+
+
 def parse_header(packet: bytes | memoryview) -> tuple[int, memoryview]:
     """``(message id, payload)`` of one datagram; trailing bytes past the declared size are ignored."""
     if len(packet) < _HEADER.size:
@@ -338,6 +341,11 @@ def parse_header(packet: bytes | memoryview) -> tuple[int, memoryview]:
             f"message {message_id} declares {size} payload bytes but only {len(packet) - 4} arrived"
         )
     return message_id, memoryview(packet)[_HEADER.size : _HEADER.size + size]
+
+
+def frame_number(payload: bytes | memoryview) -> int | None:
+    """The frame number of a frame-of-data payload (its first field), ``None`` if it is too short."""
+    return _FRAME_NUMBER.unpack_from(payload, 0)[0] if len(payload) >= _FRAME_NUMBER.size else None
 
 
 def parse_server_info(payload: bytes | memoryview) -> ServerInfo:

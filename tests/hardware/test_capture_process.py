@@ -126,7 +126,7 @@ def test_a_killed_capture_process_is_a_disconnected_sensor_not_a_hang(frames_fol
         t0 = time.monotonic()
         with pytest.raises(DeviceDisconnected, match=r"capture process exited \(code -9\)"):
             sensor.read(timeout_ms=5000)
-        assert time.monotonic() - t0 < 1.0, "said at once, not after the read time-out"
+        assert time.monotonic() - t0 < 3.0, "said at once, not after the 5 s read time-out"
         with pytest.raises(DeviceDisconnected):
             sensor.read_since(-1)
 

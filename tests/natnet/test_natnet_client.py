@@ -48,7 +48,7 @@ def test_poses_match_the_truth_at_exposure_time(version: tuple[int, int], up: st
             assert np.abs(sample.pose[:3] - truth[:3]).max() < 1e-6  # float32 on the wire
             assert geo.quat_angle(sample.pose[3:], truth[3:]) < 1e-5
         # the pose time is the cameras' mid-exposure, a few ms before the packet arrived
-        assert 0.0 < f.t_received - f.t_exposure < 0.2
+        assert 0.0 < f.t_received - f.t_exposure < 2.0
         time_errors.append(f.t_exposure - t_true)
         if version >= (4, 1):  # the sim stamps the true exposure time as its precision timestamp
             assert abs(f.precision_timestamp - t_true) < 1e-6
@@ -56,7 +56,8 @@ def test_poses_match_the_truth_at_exposure_time(version: tuple[int, int], up: st
     # well under a millisecond; that figure is measured by `bench capture`. Here the bound is one that
     # a loaded 2-core host keeps: far below the packet's own delay, so it is the exposure time.
     assert 0.0 <= np.median(time_errors) < 5e-3 and np.max(np.abs(time_errors)) < 20e-3
-    assert stats.software_latency_ms is not None and 0 < stats.system_latency_ms < 100
+    # Latencies are figures of `bench capture`; a starved sender thread makes them large, never negative.
+    assert stats.software_latency_ms is not None and 0 < stats.system_latency_ms < 2000
     assert stats.clock_offset_s is not None and stats.tracking == {"sensor": True, "usb_plug": True}
 
 

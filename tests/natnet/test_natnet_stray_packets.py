@@ -114,3 +114,79 @@ def test_an_answer_from_another_port_is_named_when_the_connect_fails() -> None:
         thread.join(3.0)
         asked.close()
         other.close()
+
+
+def test_old_frames_replayed_from_the_servers_address_never_silence_the_stream(
+    start_motive, connect_client, caplog
+) -> None:
+    """Genuine frames recorded earlier, replayed at 60/s from the server's own IP but another port,
+    while the real stream runs: no restart is believed, the stream never looks silent, each replayed
+    frame is counted foreign and the log names the replay's real sender."""
+    motive = start_motive()
+    client = connect_client(motive, silence_s=0.3)
+    client.wait_frame(2.0)
+    n0, restarts0 = client.stats().frames, client.stats().reconnects
+    replay = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    silent_seen = []
+    try:
+        replay.bind((motive.host, 0))  # the server's address, another port
+        port = replay.getsockname()[1]
+        old = [motive.frame_packet(k) for k in range(1, 41)]  # frame numbers far behind the live ones
+        t_end = time.monotonic() + 1.5
+        k = 0
+        while time.monotonic() < t_end:
+            replay.sendto(old[k % len(old)], client.local_address)
+            k += 1
+            silent_seen.append(client.stats().silent)
+            time.sleep(1 / 60)
+        sent = k
+        assert until(lambda: client.stats().foreign >= sent * 0.9, 2.0)
+    finally:
+        replay.close()
+    st = client.stats()
+    assert st.reconnects == restarts0, "a replay from another port is no evidence of a restart"
+    assert not any(silent_seen) and not st.silent
+    assert st.frames - n0 > 60, "the live stream went on (120 Hz over 1.5 s)"
+    assert client.latest.frame_number > 40  # a live frame, not one of the replayed 1-40
+    assert f"from {motive.host}:{port}" in caplog.text
+    assert "restarted" not in caplog.text
+
+
+def test_a_sustained_run_from_a_new_port_is_followed_once_the_stream_stops(
+    start_motive, connect_client
+) -> None:
+    """Motive's data socket moving (a restart that keeps the address) is believed from a run of
+    consecutive frames, but only while the known stream is silent."""
+    motive = start_motive()
+    client = connect_client(motive, silence_s=0.3)
+    client.wait_frame(2.0)
+    packets = [motive.frame_packet(k) for k in range(10**6, 10**6 + 200)]
+    motive.stop()  # the known stream falls silent
+    assert until(lambda: client.stats().silent, 2.0)
+    mover = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        mover.bind((motive.host, 0))
+        for packet in packets:
+            mover.sendto(packet, client.local_address)
+            time.sleep(1 / 240)
+        assert until(lambda: client.latest.frame_number >= 10**6 + 100, 2.0), "the new port was followed"
+    finally:
+        mover.close()
+    assert client.stats().foreign >= 20  # the first frames of the run were held back
+
+
+def test_a_malformed_packet_from_a_stray_sender_is_logged_with_that_sender(
+    start_motive, connect_client, caplog
+) -> None:
+    motive = start_motive()
+    client = connect_client(motive)
+    client.wait_frame(2.0)
+    stray = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        stray.bind((motive.host, 0))
+        stray.sendto(b"\x07\x00\xff\xff" + b"x" * 20, client.local_address)  # truncated: a bad header
+        assert until(lambda: client.stats().malformed >= 1, 2.0)
+        port = stray.getsockname()[1]
+    finally:
+        stray.close()
+    assert f"malformed NatNet packet from {motive.host}:{port}" in caplog.text

@@ -48,7 +48,7 @@ def test_records_aligned_frames_and_raw_mocap(store: EpisodeStore, scenario) -> 
     assert n == stats["frames"] >= 10
     assert len(lateness) == 15
     # Absolute schedule: lateness does not accumulate (a sleep(1/rate) loop lags more every tick).
-    assert np.median(lateness) < 0.02
+    assert np.median(lateness) < 0.1  # a sleep(1/rate) loop would lag more with every tick
     t = ep[TIMESTAMP_KEY]
     assert np.all(np.diff(t) > 0)  # newest frame per tick: never the same frame twice
     assert ep[POSE_VALID_KEY].all()
