@@ -85,6 +85,25 @@ def test_a_file_is_not_a_dataset(tmp_path: Path, command: str) -> None:
     assert afile.read_text() == ""
 
 
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["record", "--object", "ball", "--duration", "1", "--mocap", "none"],
+        ["sim-dataset"],
+        ["sim-dataset", "--append"],
+    ],
+    ids=["record", "sim-dataset", "sim-dataset-append"],
+)
+def test_a_dataset_under_a_file_is_refused_without_a_wrong_hint(tmp_path: Path, args: list[str]) -> None:
+    """It used to say "pass --append" even with --append."""
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    target = afile / "ds"
+    line = _one_error_line(_run(args[0], str(target), *args[1:]), "error: ")
+    assert line == f"error: {target} cannot be a dataset directory: {afile} is a file, not a directory"
+    assert "--append" not in line and afile.read_text() == ""
+
+
 def test_sim_motive_refusals_are_one_line() -> None:
     taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     taken.bind(("127.0.0.1", 0))

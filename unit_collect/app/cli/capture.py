@@ -21,7 +21,7 @@ from typing import Any
 
 import typer
 
-from unit_collect.app.cli.options import parse_size
+from unit_collect.app.cli.options import dataset_dir_problem, parse_size
 
 
 def _body(name: str) -> str | None:
@@ -166,8 +166,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             # An existing dataset must take this rig's keys, raw fields and pose frame: say so now, not
             # after the episode.
             layout = rig_layout(rig.sensor.info, config, with_mocap=rig.mocap is not None)
-            if dataset.is_file():
-                raise NotADirectoryError(f"{dataset} is a file, not a dataset directory")
+            problem = dataset_dir_problem(dataset)
+            if problem:
+                raise NotADirectoryError(problem)
             with contextlib.suppress(NotAStoreError), EpisodeStore.open(dataset, mode="r") as existing:
                 check_store_layout(existing, layout)
         except ValidationError as e:

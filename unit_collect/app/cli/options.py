@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 
 #: Bounds of a HEIGHTxWIDTH option (the simulated Mini's taxim resolution). The output is 240x320 whatever
@@ -26,3 +28,13 @@ def parse_size(text: str | None) -> tuple[int, int] | None:
             f"{text!r} is too large: at most {MAX_SIZE_HW[0]}x{MAX_SIZE_HW[1]} (the output is 240x320 anyway)"
         )
     return height, width
+
+
+def dataset_dir_problem(path: Path) -> str | None:
+    """Why ``path`` cannot be a dataset directory (it, or a directory above it, is a file), or ``None``."""
+    if path.is_file():
+        return f"{path} is a file, not a dataset directory"
+    for folder in path.parents:
+        if folder.is_file():
+            return f"{path} cannot be a dataset directory: {folder} is a file, not a directory"
+    return None

@@ -37,14 +37,16 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         from hardware.sim.objects import OBJECT_NAMES, UnknownObject
         from unit_collect.app.cli.errors import fail, validation_message
+        from unit_collect.app.cli.options import dataset_dir_problem
         from unit_collect.app.sim_dataset import write_sim_dataset
         from unit_collect.core.store import StoreError, StoreExistsError
 
         names = [o.strip() for o in objects.split(",") if o.strip()]
         if not names:
             raise fail(f"--objects: name at least one object (allowed: {', '.join(OBJECT_NAMES)})")
-        if Path(dataset).is_file():
-            raise fail(f"{dataset} is a file, not a dataset directory")
+        problem = dataset_dir_problem(Path(dataset))
+        if problem:
+            raise fail(problem)
         try:
             summary = write_sim_dataset(
                 dataset,
@@ -62,7 +64,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             )
         except ValidationError as exc:
             raise fail(validation_message(exc, {"rate_hz": "--rate"})) from None
-        except StoreExistsError:
+        except StoreExistsError as exc:
+            if append:  # it exists and still could not be appended to: the store says why
+                raise fail(str(exc)) from None
             raise fail(
                 f"{dataset} already holds a dataset: pass --append to add episodes to it, or choose "
                 "another folder"
