@@ -93,17 +93,20 @@ def main(fd: int) -> None:
         state = _publish(ring, sensor)
         _send(conn, ("ready", state))
         next_info = time.monotonic() + _INFO_EVERY_S
+        written = -1  # index of the last frame put in the ring
         while not stop.is_set():
             try:
-                frame = sensor.read(timeout_ms=250)
+                sensor.read(timeout_ms=250)  # wait for a new frame, then take every one since the last
+                frames = sensor.read_since(written)
             except ReadTimeout:
-                frame = None
+                frames = []
             except DeviceDisconnected as exc:
                 ring.set_error(str(exc))
                 code = 3
                 break
-            if frame is not None:
+            for frame in frames:
                 ring.write(frame)
+                written = frame.index
             if time.monotonic() >= next_info:
                 next_info = time.monotonic() + _INFO_EVERY_S
                 _publish(ring, sensor)

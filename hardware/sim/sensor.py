@@ -30,6 +30,8 @@ from hardware.sim.scenario import Motion, Scenario, ScenarioConfig
 
 log = logging.getLogger(__name__)
 
+_ADAPT_MARGIN = 0.8  # a frame costing more than this share of the frame period cannot hold the rate
+
 
 class SimSensorConfig(BaseModel):
     """Options of the simulated sensor."""
@@ -196,12 +198,15 @@ class SimSensor(TactileSensor):
                 target=self._fallback.warm_up, name="sim-warm", daemon=True
             )
             self._fallback_warm.start()
+        # What a contact frame costs on this CPU now (without the disk cache, which would flatter it):
+        # a renderer that cannot hold the rate starts at the fallback size instead of skipping frames.
+        frame_s = self._frame_cost()
+        if self.config.adaptive and frame_s > _ADAPT_MARGIN * self.period_s:
+            self._degrade(frame_s)
+            frame_s /= 2
+        batch_s = max(0.3, frame_s * self.config.batch_size)
         # The first frames lie on the scenario's grid (so frames repeat across runs), far enough ahead
         # that the first batch, rendered here, is ready before they are due.
-        t0 = time.perf_counter()
-        in_contact = self.scenario.relative_pose(np.mean(self.scenario.contact_window(0)))
-        self.renderer.render(self.scenario.object, in_contact[None])
-        batch_s = max(0.3, (time.perf_counter() - t0) * self.config.batch_size)
         k0 = math.ceil((time.time() + batch_s + 0.1 - self.scenario.config.start_time) / self.period_s)
         ks = np.arange(k0, k0 + self.config.batch_size)
         first = self._render_batch(ks)
@@ -213,6 +218,22 @@ class SimSensor(TactileSensor):
         self._render_stop.clear()
         self._render_thread = threading.Thread(target=self._render_loop, name="sim-render", daemon=True)
         self._render_thread.start()
+
+    def _frame_cost(self) -> float:
+        """Seconds one contact frame takes to render here now (a batch of them, no disk cache)."""
+        r = self.renderer
+        probe = SimRenderer(
+            render_size=r.render_size,
+            with_shadow=r.with_shadow,
+            markers=r.markers,
+            batch_size=r.batch_size,
+            disk_cache=False,
+        )
+        t_touch, t_release = self.scenario.contact_window(0)
+        poses = self.scenario.relative_pose(np.linspace(t_touch, t_release, r.batch_size + 2)[1:-1])
+        t0 = time.perf_counter()
+        probe.render(self.scenario.object, poses)
+        return (time.perf_counter() - t0) / len(poses)
 
     def _close(self) -> None:
         self._render_stop.set()
@@ -244,7 +265,7 @@ class SimSensor(TactileSensor):
                 t0 = time.perf_counter()
                 rendered = self._render_batch(ks)
                 batch_s = time.perf_counter() - t0
-                slow = slow + 1 if batch_s > 0.9 * batch * self.period_s else 0
+                slow = slow + 1 if batch_s > _ADAPT_MARGIN * batch * self.period_s else 0
                 if slow >= 3 and self.config.adaptive:
                     slow = 0
                     self._degrade(batch_s / batch)

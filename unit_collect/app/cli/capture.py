@@ -345,6 +345,12 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         decode: bool = typer.Option(True, help="Run the decode benchmark."),
         record: bool = typer.Option(True, help="Run the simulated recording."),
         parse: bool = typer.Option(True, help="Run the NatNet parse benchmark."),
+        capture: str = typer.Option(
+            "process", help="process, thread (the in-process capture of before), or both: one recording each."
+        ),
+        hogs: int = typer.Option(0, min=0, help="Busy-loop processes running during the recordings."),
+        train: bool = typer.Option(False, help="Run a tiny pretraining job during the recordings."),
+        warmup: float = typer.Option(10.0, min=0.0, help="Seconds the rig runs live before each recording."),
         json_out: Path | None = typer.Option(
             None, "--json-out", "--json", help="Also write the figures as JSON here (--json: old spelling)."
         ),
@@ -361,6 +367,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         if not (decode or record or parse):
             raise fail("nothing to run: --no-decode, --no-record and --no-parse leave no benchmark")
+        modes = {"process": ["process"], "thread": ["thread"], "both": ["process", "thread"]}.get(
+            capture.lower()
+        )
+        if modes is None:
+            raise fail(f"--capture: {capture!r} is not one of process, thread, both")
         # Every option is checked before the benchmarks run (minutes), not when its part starts.
         try:
             render_size = parse_size(sim_render_size)
@@ -398,20 +409,30 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 f"{d['speedup']:.1f}x"
             )
         if record:
-            try:
-                r = figures["recording"] = _bench_recording(
-                    minutes=minutes,
-                    rate_hz=rate,
-                    mocap_rate_hz=mocap_rate,
-                    seed=seed,
-                    motion=motion,
-                    render_size=render_size,
-                )
-            except RuntimeError as e:
-                typer.echo(f"recording benchmark failed: {e}", err=True)
-                raise typer.Exit(1) from e
-            for line in _recording_lines(r):
-                typer.echo(line)
+            from unit_collect.app.recorder.bench import BackgroundLoad, bench_recording, recording_lines
+
+            with BackgroundLoad(hogs=hogs, train=train) as load:
+                typer.echo(f"background load: {load.describe()}")
+                for mode in modes:
+                    try:
+                        r = bench_recording(
+                            minutes=minutes,
+                            rate_hz=rate,
+                            mocap_rate_hz=mocap_rate,
+                            seed=seed,
+                            motion=motion,
+                            render_size=render_size,
+                            capture=mode,  # type: ignore[arg-type]  (checked above)
+                            warmup_s=warmup,
+                        )
+                    except RuntimeError as e:
+                        typer.echo(f"recording benchmark failed: {e}", err=True)
+                        raise typer.Exit(1) from e
+                    r["load"] = {"hogs": hogs, "train": train, "job": load.job_state}
+                    figures.setdefault("recordings", []).append(r)
+                    figures["recording"] = figures["recordings"][0]  # the first one, as before
+                    for line in recording_lines(r):
+                        typer.echo(line)
         if parse:
             from hardware.natnet.bench import bench_parse
 
@@ -424,132 +445,3 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             )
         if json_out is not None:
             json_out.write_text(json.dumps(figures, indent=1))
-
-
-def _percentiles(values: Any, scale: float = 1.0) -> dict[str, float | None]:
-    import numpy as np
-
-    v = np.asarray(values, dtype=np.float64) * scale
-    if v.size == 0:
-        return {"p50": None, "p99": None, "max": None}
-    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}
-
-
-#: Frames whose true relative speed is below this are left out of the time error (it divides by speed).
-_MIN_SPEED_M_S = 0.002
-
-
-def _bench_recording(
-    *,
-    minutes: float,
-    rate_hz: float,
-    mocap_rate_hz: float,
-    seed: int,
-    motion: str,
-    render_size: tuple[int, int] | None,
-) -> dict[str, Any]:
-    """Record ``minutes`` with the simulated Mini and the simulated Motive (real UDP, real client, real
-    store in a temporary folder) and measure it against the simulator's truth.
-
-    Alignment error per frame: position ``|p - p_true|`` (mm) and rotation angle (rad) of ``6Dpose``
-    against ``true_6Dpose``; as a time error, the position error projected on the true relative velocity
-    divided by the speed (``e . v / |v|^2``: how far in time the recorded pose is from the true one along
-    the motion), over frames moving faster than 2 mm/s. CPU: this process's CPU time (recorder, store,
-    simulated Mini renderer, simulated Motive and NatNet client: everything) over the wall time.
-    """
-    import tempfile
-
-    import numpy as np
-
-    from unit_collect.app.recorder import Recorder, RecorderConfig, open_rig
-    from unit_collect.core import geometry as geo
-    from unit_collect.core.conventions import POSE6D_KEY, POSE_VALID_KEY, TIMESTAMP_KEY, TRUE_POSE6D_KEY
-    from unit_collect.core.store import EpisodeMeta, EpisodeStore
-
-    rig = open_rig(
-        "sim",
-        "sim",
-        object_name="usb_plug",
-        seed=seed,
-        motion=motion,
-        mocap_rate_hz=mocap_rate_hz,
-        sensor_options={"render_size": render_size} if render_size else None,
-    )
-    duration_s = minutes * 60.0
-    with (
-        tempfile.TemporaryDirectory(prefix="unit-collect-bench-") as tmp,
-        EpisodeStore.create(Path(tmp) / "bench") as store,
-    ):
-        with Recorder(store, rig.sensor, rig.mocap, RecorderConfig(rate_hz=rate_hz)) as rec:
-            cpu0, wall0 = time.process_time(), time.monotonic()
-            rec.start_episode(EpisodeMeta(object="usb_plug"), duration_s=duration_s)
-            rec.wait(duration_s + 60.0)
-            cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
-            lateness = rec.tick_lateness_s
-        sim_dropped = int(rig.sensor.info.settings.get("dropped", 0))
-        result = rec.last_result
-        if store.n_episodes == 0:
-            raise RuntimeError(
-                f"the simulated recording committed no episode ({result.reason if result else '?'})"
-            )
-        ep, meta = store.episode(0), store.episode_meta(0)
-        numbers = store.raw("mocap", 0)["frame_number"]
-        t = ep[TIMESTAMP_KEY]
-        valid = ep[POSE_VALID_KEY]
-        pose = ep[POSE6D_KEY].astype(np.float64)
-        truth = ep[TRUE_POSE6D_KEY].astype(np.float64)
-    stats = meta.extra["recording"]
-    pos_err = np.linalg.norm(pose[:, :3] - truth[:, :3], axis=1)[valid]
-    rot_err = geo.quat_angle(pose[:, 3:], truth[:, 3:])[valid]
-    # True relative velocity by central differences of the scenario (1 ms apart).
-    h = 1e-3
-    vel = (rig.scenario.relative_pose(t + h)[:, :3] - rig.scenario.relative_pose(t - h)[:, :3]) / (2 * h)
-    speed = np.linalg.norm(vel, axis=1)
-    moving = valid & (speed > _MIN_SPEED_M_S)
-    err = pose[:, :3] - truth[:, :3]
-    time_err = np.einsum("ij,ij->i", err[moving], vel[moving]) / speed[moving] ** 2
-    return {
-        "minutes": minutes,
-        "rate_hz": rate_hz,
-        "mocap_rate_hz": mocap_rate_hz,
-        "motion": motion,
-        "render_size": list(render_size or (240, 320)),
-        "ticks": stats["frames"] + stats["dropped_frames"],
-        "frames": stats["frames"],
-        "frames_lost": stats["dropped_frames"],
-        "late_ticks": stats["late_ticks"],
-        "sim_sensor_late_frames": sim_dropped,
-        "tick_jitter_ms": _percentiles(lateness, 1e3),
-        "pose_valid_fraction": float(valid.mean()) if len(valid) else 0.0,
-        "position_error_mm": _percentiles(pos_err, 1e3),
-        "rotation_error_rad": _percentiles(rot_err),
-        "time_error_ms": _percentiles(np.abs(time_err), 1e3),
-        "time_error_frames": int(moving.sum()),
-        "median_time_shift_ms": float(np.median(time_err) * 1e3) if moving.any() else None,
-        "time_error_over_1ms": int((np.abs(time_err) > 1e-3).sum()),
-        "cpu_fraction_of_one_core": cpu / wall,
-        "mocap_frames": len(numbers),
-        "mocap_frames_missing": int(np.clip(np.diff(numbers) - 1, 0, None).sum()),
-    }
-
-
-def _recording_lines(r: dict[str, Any]) -> list[str]:
-    def pc(d: dict[str, float | None], unit: str, fmt: str = ".2f") -> str:
-        if d["p50"] is None:
-            return "n/a"
-        return f"p50 {d['p50']:{fmt}} {unit}, p99 {d['p99']:{fmt}} {unit} (max {d['max']:{fmt}})"
-
-    size = "x".join(map(str, r["render_size"]))
-    return [
-        f"recording: sim Mini {size} + sim Motive {r['mocap_rate_hz']:g} Hz over UDP, {r['rate_hz']:g} Hz "
-        f"for {r['minutes']:g} min ({r['motion']})",
-        f"  ticks {r['ticks']}, frames {r['frames']}, lost {r['frames_lost']} (sim renderer late "
-        f"{r['sim_sensor_late_frames']}), late ticks {r['late_ticks']}; "
-        f"tick jitter {pc(r['tick_jitter_ms'], 'ms')}",
-        f"  alignment vs truth ({100 * r['pose_valid_fraction']:.1f}% valid): position "
-        f"{pc(r['position_error_mm'], 'mm', '.4f')}; rotation {pc(r['rotation_error_rad'], 'rad', '.5f')}",
-        f"  as time: {pc(r['time_error_ms'], 'ms', '.3f')} over {r['time_error_frames']} moving frames "
-        f"(median shift {r['median_time_shift_ms'] or 0:+.3f} ms, {r['time_error_over_1ms']} over 1 ms)",
-        f"  CPU {100 * r['cpu_fraction_of_one_core']:.0f}% of one core (everything in this process); "
-        f"mocap frames {r['mocap_frames']}, missing {r['mocap_frames_missing']}",
-    ]
