@@ -16,18 +16,16 @@ is killed (see the worker), so it never outlives the recorder.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import os
-import socket
 import subprocess
-import sys
 import threading
 import time
 from multiprocessing.connection import Connection
 from typing import Any
 
+from hardware.capture.child import DEVICE_NICE, await_message, start_child, stop_child
 from hardware.capture.ring import FrameRing
 from hardware.errors import DeviceDisconnected, ReadTimeout
 from hardware.sensor import SensorInfo, SensorStats, TactileFrame, TactileSensor, open_sensor
@@ -42,7 +40,9 @@ class ProcessSensor(TactileSensor):
 
     ``options`` must pickle (they cross into the process). ``ring_s`` is how many seconds of frames the
     ring holds at the sensor's nominal rate (at least 16 frames); ``start_timeout_s`` bounds the start
-    (the simulator compiles its renderer first: seconds, a minute on a loaded machine).
+    (the simulator compiles its renderer first: seconds, a minute on a loaded machine); ``nice`` is the
+    CPU priority the process asks for (see :func:`hardware.capture.child.raise_priority`; ``None``:
+    normal).
     """
 
     def __init__(
@@ -52,6 +52,7 @@ class ProcessSensor(TactileSensor):
         ring_s: float = 5.0,
         start_timeout_s: float = 180.0,
         hang_s: float = 10.0,
+        nice: int | None = DEVICE_NICE,
         **options: Any,
     ) -> None:
         super().__init__(reconnect_attempts=0)
@@ -60,6 +61,7 @@ class ProcessSensor(TactileSensor):
         self.ring_s = ring_s
         self.start_timeout_s = start_timeout_s
         self.hang_s = hang_s
+        self.nice = nice
         self._probe = open_sensor(spec, **options)  # checks spec and options here; its info until connected
         self._ring: FrameRing | None = None
         self._proc: subprocess.Popen | None = None
@@ -73,6 +75,12 @@ class ProcessSensor(TactileSensor):
     def pid(self) -> int | None:
         """The capture process's pid while it runs."""
         return self._proc.pid if self._proc is not None else None
+
+    @property
+    def niceness(self) -> int | None:
+        """The CPU niceness the capture process runs at (``None`` before it started)."""
+        state = self._read_state()
+        return state.get("nice") if state else None
 
     # --- TactileSensor ------------------------------------------------------------------------------
     @property
@@ -139,73 +147,33 @@ class ProcessSensor(TactileSensor):
     def _open(self) -> None:
         rate = self._probe.info.rate_hz or 30.0
         ring = FrameRing.create(max(16, math.ceil(self.ring_s * rate)))
-        ours, theirs = socket.socketpair()
-        conn = Connection(ours.detach())
         try:
-            # A fresh interpreter, never a fork (jax and our threads must not be forked), and not
-            # multiprocessing's spawn, which re-runs the caller's main script.
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "hardware.capture.worker", str(theirs.fileno())],
-                pass_fds=(theirs.fileno(),),
-                stdin=subprocess.DEVNULL,
-            )
+            proc, conn = start_child("hardware.capture.worker")
         except BaseException:
-            conn.close()
             ring.unlink()
             ring.close()
             raise
-        finally:
-            theirs.close()  # only the child holds that end now: its death closes the pipe
         try:
-            conn.send((self.spec, self.options, str(ring.path), os.getpid()))
-            message = self._await_start(proc, conn)
+            conn.send((self.spec, self.options, str(ring.path), os.getpid(), self.nice))
+            state = await_message(proc, conn, f"{self.spec} (capture)", self.start_timeout_s)
         except BaseException:
-            conn.close()
-            _stop(proc)
+            stop_child(proc, conn)
             ring.unlink()
             ring.close()
             raise
         ring.unlink()
         with self._lock:
             self._ring, self._proc, self._conn = ring, proc, conn
-            self._state, self._failure = message, None
+            self._state, self._failure = state, None
             self._last_read_index = -1
-
-    def _await_start(self, proc: subprocess.Popen, conn: Connection) -> dict[str, Any]:
-        deadline = time.monotonic() + self.start_timeout_s
-        while not conn.poll(0.05):
-            if proc.poll() is not None:
-                raise DeviceDisconnected(
-                    f"{self.spec}: the capture process exited at start (code {proc.returncode})"
-                )
-            if time.monotonic() > deadline:
-                raise ReadTimeout(
-                    f"{self.spec}: the capture process did not start within {self.start_timeout_s:g} s"
-                )
-        try:
-            kind, payload = conn.recv()
-        except EOFError:
-            proc.wait(2.0)
-            raise DeviceDisconnected(
-                f"{self.spec}: the capture process exited at start (code {proc.returncode})"
-            ) from None
-        if kind == "error":
-            proc.wait(5.0)
-            raise payload
-        return payload
 
     def _close(self) -> None:
         with self._lock:
             ring, proc, conn = self._ring, self._proc, self._conn
             self._ring = self._proc = self._conn = None
             self._state = None
-        if conn is not None:
-            with contextlib.suppress(OSError):
-                conn.send("stop")
         if proc is not None:
-            _stop(proc)
-        if conn is not None:
-            conn.close()
+            stop_child(proc, conn)
         if ring is not None:
             ring.close()
 
@@ -263,15 +231,3 @@ class ProcessSensor(TactileSensor):
             if state is not None and version != self._state_version:
                 self._state, self._state_version = state, version
             return self._state
-
-
-def _stop(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
-    """End ``proc``: it was told to stop; then SIGTERM, then SIGKILL."""
-    for signal_it in (None, proc.terminate, proc.kill):
-        if signal_it is not None:
-            signal_it()
-        try:
-            proc.wait(timeout_s if signal_it is None else 2.0)
-            return
-        except subprocess.TimeoutExpired:
-            continue

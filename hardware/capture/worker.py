@@ -1,16 +1,12 @@
 """The capture process: opens one sensor by its spec, captures, and writes every frame into the ring.
 
-Started by :class:`hardware.capture.process.ProcessSensor` as ``python -m hardware.capture.worker FD``:
-a fresh interpreter (jax and the camera driver never inherit the parent's threads, and unlike
-multiprocessing's ``spawn`` it never re-runs the parent's main script). ``FD`` is this end of a socket
-pair; its first message says what to capture. The process outlives nothing:
-
-- a watchdog thread blocks on the control pipe; the parent closing it (or dying: the kernel closes it
-  then) ends the process, and so does the parent's pid changing (re-parented after the parent died);
-- a heartbeat thread stamps the ring twice a second, so the parent tells a hung process from a quiet one.
-
-Messages to the parent: ``("ready", info)`` once connected, ``("error", exception)`` when connecting
-fails. Later faults (the sensor gives up) are written into the ring's error field before exiting.
+Started by :class:`hardware.capture.process.ProcessSensor` as ``python -m hardware.capture.worker FD``
+(see :mod:`hardware.capture.child`: a fresh interpreter that never outlives its parent). Its first
+message says what to capture; it asks for the device priority, opens and connects the sensor, and answers
+``("ready", state)`` or ``("error", exception)``. Then it copies every frame into the ring and
+republishes the sensor's info and stats twice a second; the heartbeat thread stamps the ring, so the
+parent tells a hung process from a quiet one. A sensor that gives up has its reason written into the
+ring before the process exits.
 """
 
 from __future__ import annotations
@@ -23,75 +19,51 @@ import time
 from multiprocessing.connection import Connection
 from typing import Any
 
+from hardware.capture.child import raise_priority, send, watch_parent
 from hardware.capture.ring import FrameRing
-from hardware.errors import DeviceDisconnected, HardwareError, ReadTimeout
+from hardware.errors import DeviceDisconnected, ReadTimeout
 
 log = logging.getLogger(__name__)
 
-HEARTBEAT_S = 0.5
 _INFO_EVERY_S = 0.5
 
 
-def _publish(ring: FrameRing, sensor: Any) -> dict[str, Any]:
-    state = {"info": sensor.info.model_dump(mode="json"), "stats": sensor.stats().model_dump(mode="json")}
+def _publish(ring: FrameRing, sensor: Any, nice: int) -> dict[str, Any]:
+    state = {
+        "info": sensor.info.model_dump(mode="json"),
+        "stats": sensor.stats().model_dump(mode="json"),
+        "nice": nice,
+    }
     ring.set_info(state)
     return state
 
 
-def _watchdog(conn: Connection, parent_pid: int, stop: threading.Event, ring: FrameRing) -> None:
-    """Set ``stop`` when the parent says so, closes the pipe or dies; beat the heartbeat meanwhile."""
-
-    def listen() -> None:
-        try:
-            while conn.recv() != "stop":
-                pass
-        except (EOFError, OSError):
-            pass
-        stop.set()
-
-    threading.Thread(target=listen, name="capture-control", daemon=True).start()
-    while not stop.is_set():
-        ring.beat(time.time(), os.getpid())
-        if os.getppid() != parent_pid:
-            stop.set()
-        stop.wait(HEARTBEAT_S)
-
-
-def _send(conn: Connection, message: tuple[str, Any]) -> None:
-    try:
-        conn.send(message)
-    except Exception:  # an exception that does not pickle: send its text
-        kind, payload = message
-        conn.send((kind, HardwareError(f"{type(payload).__name__}: {payload}")))
-
-
 def main(fd: int) -> None:
-    """Read ``(spec, options, ring_path, parent_pid)`` from the socket ``fd``, then capture from ``spec``
-    (opened with ``options``) into the ring at ``ring_path`` until told to stop."""
+    """Read ``(spec, options, ring_path, parent_pid, nice)`` from the socket ``fd``, then capture from
+    ``spec`` (opened with ``options``) into the ring at ``ring_path`` until told to stop."""
     conn = Connection(fd)
-    spec, options, ring_path, parent_pid = conn.recv()
+    spec, options, ring_path, parent_pid, nice = conn.recv()
     logging.basicConfig(
         level=logging.WARNING, format=f"%(asctime)s capture[{spec}] %(levelname)s %(message)s"
     )
+    logging.getLogger("hardware").setLevel(logging.INFO)
     from hardware.sensor import open_sensor
 
     ring = FrameRing.attach(ring_path)
     ring.unlink()  # both mappings exist now: nothing can leak the file any more
     stop = threading.Event()
-    threading.Thread(
-        target=_watchdog, args=(conn, parent_pid, stop, ring), name="capture-heartbeat", daemon=True
-    ).start()
+    watch_parent(conn, parent_pid, stop, beat=lambda: ring.beat(time.time(), os.getpid()))
+    nice = raise_priority(nice)
     try:
         sensor = open_sensor(spec, **options)
         sensor.connect()
     except BaseException as exc:
-        _send(conn, ("error", exc))
+        send(conn, ("error", exc))
         ring.set_error(f"{type(exc).__name__}: {exc}")
         sys.exit(1)
     code = 0
     try:
-        state = _publish(ring, sensor)
-        _send(conn, ("ready", state))
+        send(conn, ("ready", _publish(ring, sensor, nice)))
         next_info = time.monotonic() + _INFO_EVERY_S
         written = -1  # index of the last frame put in the ring
         while not stop.is_set():
@@ -109,7 +81,7 @@ def main(fd: int) -> None:
                 written = frame.index
             if time.monotonic() >= next_info:
                 next_info = time.monotonic() + _INFO_EVERY_S
-                _publish(ring, sensor)
+                _publish(ring, sensor, nice)
     finally:
         try:
             sensor.disconnect()

@@ -24,12 +24,20 @@ def open_sim(
     *,
     sim: SimMotiveConfig | None = None,
     scenario: Scenario | None = None,
+    process: bool = False,
     **kwargs: Any,
 ) -> NatNetClient:
     """A simulated Motive on loopback (ephemeral ports) configured by ``sim``, started and stopped with the
     returned client, which talks to it over real UDP. Pass the ``scenario`` that the simulated sensor
-    follows so both share one truth (else one is built from ``sim``). ``kwargs`` go to the client."""
+    follows so both share one truth (else one is built from ``sim``); with ``process`` the server runs
+    in a process of its own (:class:`~hardware.natnet.sim_process.SimMotiveProcess`), which builds the
+    scenario from ``sim`` (give it the sensor's object, seed, motion and start time). ``kwargs`` go to
+    the client."""
     config = (sim or SimMotiveConfig()).model_copy(update={"command_port": 0, "data_port": 0})
+    if process:
+        from hardware.natnet.sim_process import SimMotiveProcess
+
+        return NatNetClient.for_server(SimMotiveProcess(config), **kwargs)  # type: ignore[arg-type]
     return NatNetClient.for_server(SimMotive(config, scenario=scenario), **kwargs)
 
 

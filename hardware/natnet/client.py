@@ -20,9 +20,12 @@ restarts the clock estimate and logs it.
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import select
 import socket
+import struct
+import sys
 import threading
 import time
 from typing import TYPE_CHECKING, Literal
@@ -333,6 +336,7 @@ class NatNetClient(MocapSource):
         except OSError as exc:
             s.close()
             raise DeviceNotFound(f"cannot open a UDP socket on {bind[0]}:{bind[1]}: {exc}; {_HINT}") from exc
+        stamp_arrivals(s)
         s.setblocking(False)
         return s
 
@@ -344,6 +348,7 @@ class NatNetClient(MocapSource):
             s.bind(("", info.data_port))
             membership = socket.inet_aton(info.multicast_group) + socket.inet_aton(self.local_ip)
             s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, membership)
+            stamp_arrivals(s)
         except OSError as exc:
             s.close()
             raise DeviceNotFound(
@@ -380,12 +385,12 @@ class NatNetClient(MocapSource):
     def _drain(self, s: socket.socket) -> None:
         while True:
             try:
-                packet, addr = s.recvfrom(nn.MAX_PACKET_BYTES)
+                packet, ancillary, _, addr = s.recvmsg(nn.MAX_PACKET_BYTES, _STAMP_SPACE)
             except (BlockingIOError, InterruptedError):
                 return
             except ConnectionRefusedError:
                 continue  # ICMP port unreachable from an earlier send: the server is down
-            self.handle_packet(packet, time.time(), source=addr)
+            self.handle_packet(packet, arrival_time(ancillary), source=addr)
 
     def _from_server(self, message_id: int | None, source: tuple[str, int]) -> bool:
         """Whether a packet with ``message_id`` (``None``: no valid header) from ``source`` may be the
@@ -669,6 +674,33 @@ class NatNetClient(MocapSource):
         if self._ids is None and now - self._last_model_request > 0.25:
             self._last_model_request = now
             self._send(nn.pack_request(nn.MessageId.REQUEST_MODEL_DEF))
+
+
+# The kernel stamps each datagram when it arrives (Linux SO_TIMESTAMPNS, a struct timespec): a receive
+# thread that runs late (a busy process, a starved core) then still knows when each packet came, so the
+# clock estimate and t_received are not shifted by the stall. Elsewhere: the time it is read.
+_SO_TIMESTAMPNS = 35 if sys.platform.startswith("linux") else None
+_TIMESPEC = struct.Struct("@ll")
+_STAMP_SPACE = socket.CMSG_SPACE(_TIMESPEC.size)
+
+
+def stamp_arrivals(s: socket.socket) -> None:
+    """Ask the kernel to stamp each datagram of ``s`` on arrival (no-op where it cannot)."""
+    if _SO_TIMESTAMPNS is not None:
+        with contextlib.suppress(OSError):
+            s.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+
+
+def arrival_time(ancillary: list[tuple[int, int, bytes]]) -> float:
+    """Host epoch time a datagram arrived (the kernel's stamp from ``recvmsg``'s ancillary data), or now."""
+    now = time.time()
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            stamp = sec + nsec * 1e-9
+            if now - 60.0 < stamp <= now + 1e-3:  # sane, or not a stamp we understand
+                return stamp
+    return now
 
 
 def resolve_host(host: str) -> str:

@@ -338,3 +338,27 @@ def test_specs_are_case_insensitive_and_refuse_ipv6_and_bad_options() -> None:
             open_mocap(spec)
     with pytest.raises(DeviceNotFound, match="IPv6"):
         probe_natnet("::1")
+
+
+def test_packets_are_stamped_when_they_arrive_not_when_they_are_read() -> None:
+    """A receive thread that runs late (a stalled process) still knows when each datagram came: the
+    kernel's stamp, so neither the clock estimate nor t_received shift by the stall."""
+    from hardware.natnet.client import _STAMP_SPACE, arrival_time, stamp_arrivals
+
+    rx, tx = (
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM),
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM),
+    )
+    try:
+        rx.bind(("127.0.0.1", 0))
+        stamp_arrivals(rx)
+        sent = time.time()
+        tx.sendto(b"x", rx.getsockname())
+        time.sleep(0.5)  # the reader is late
+        _, ancillary, _, _ = rx.recvmsg(64, _STAMP_SPACE)
+        read = time.time()
+        stamp = arrival_time(ancillary)
+    finally:
+        rx.close()
+        tx.close()
+    assert sent - 0.01 <= stamp < read - 0.4, "the arrival time, half a second before the read"

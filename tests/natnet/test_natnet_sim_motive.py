@@ -21,7 +21,7 @@ from hardware.natnet.sim_motive import SimMotiveConfig, run_sim_motive
 def _ask(motive, message_id: int, text: str = "") -> tuple[int, memoryview]:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        s.settimeout(1.0)
+        s.settimeout(10.0)  # answered at once on a quiet host
         s.sendto(nn.pack_request(message_id, text), (motive.host, motive.command_port))
         return nn.parse_header(s.recv(65536))
     finally:
@@ -55,9 +55,9 @@ def test_frames_follow_the_camera_clock_at_360_hz(start_motive, connect_client) 
     n = np.array([f.frame_number for f in frames], float)
     t = np.array([f.t_exposure for f in frames])
     assert np.all(np.diff(n) > 0)
-    # exposure times are on the camera's schedule: exactly 1/360 s per frame number
-    slope = np.polyfit(n, t, 1)[0]
-    assert slope == pytest.approx(1 / 360, rel=1e-3)
+    # exposure times are on the camera's schedule: exactly 1/360 s per frame number (the median step:
+    # the clock estimate may improve a few times in the window, on a loaded host more often)
+    assert np.median(np.diff(t) / np.diff(n)) == pytest.approx(1 / 360, rel=1e-3)
     truth = np.array([motive.exposure_time(int(k)) for k in n])
     assert np.median(np.abs(t - truth)) < 1e-3
 
@@ -69,7 +69,9 @@ def test_faults_are_deterministic_for_a_seed(start_motive, connect_client) -> No
         client = connect_client(motive)
         frames: list[MocapFrame] = []
         client.add_listener(frames.append)
-        time.sleep(0.35)
+        deadline = time.monotonic() + 10.0  # ~0.35 s on a quiet host; a loaded one delivers slower
+        while len(frames) < 100 and time.monotonic() < deadline:
+            time.sleep(0.05)
         client.disconnect()
         motive.stop()
         received.append({f.frame_number: f.bodies["sensor"].valid for f in frames})

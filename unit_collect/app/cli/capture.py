@@ -21,7 +21,7 @@ from typing import Any
 
 import typer
 
-from unit_collect.app.cli.options import dataset_dir_problem, parse_size
+from unit_collect.app.cli.options import capture_modes, dataset_dir_problem, parse_size
 
 
 def _body(name: str) -> str | None:
@@ -224,15 +224,15 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         timeout: float = typer.Option(2.0, min=0.1, help="Seconds to wait for the NatNet server."),
     ) -> None:
         """List the tactile sensors found here and (with --natnet) test a Motive server."""
-        from hardware.errors import HardwareError
-        from hardware.mocap import MocapSpecError, natnet_client
+        from hardware.errors import HardwareError, MocapSpecError
+        from hardware.natnet.backend import open_natnet
         from hardware.natnet.client import probe_natnet
         from hardware.sensor import find_sensors
         from unit_collect.app.cli.errors import fail
 
         if natnet is not None:  # a bad address is a usage error: say so before anything else
             try:  # the parser `record --mocap natnet://...` uses: every option of the spec applies
-                source = natnet_client(natnet, connect_timeout_s=timeout)
+                source = open_natnet(natnet, connect_timeout_s=timeout)
             except MocapSpecError as e:
                 raise fail(f"--natnet: {e}") from None
             host, port = source.host, source.command_port
@@ -367,11 +367,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         if not (decode or record or parse):
             raise fail("nothing to run: --no-decode, --no-record and --no-parse leave no benchmark")
-        modes = {"process": ["process"], "thread": ["thread"], "both": ["process", "thread"]}.get(
-            capture.lower()
-        )
-        if modes is None:
-            raise fail(f"--capture: {capture!r} is not one of process, thread, both")
+        try:
+            modes = capture_modes(capture)
+        except typer.BadParameter as e:
+            raise fail(f"--capture: {e.message}") from None
         # Every option is checked before the benchmarks run (minutes), not when its part starts.
         try:
             render_size = parse_size(sim_render_size)

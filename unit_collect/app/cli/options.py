@@ -38,3 +38,12 @@ def dataset_dir_problem(path: Path) -> str | None:
         if folder.is_file():
             return f"{path} cannot be a dataset directory: {folder} is a file, not a directory"
     return None
+
+
+def capture_modes(text: str) -> list[str]:
+    """``--capture`` of the benchmarks: ``process``, ``thread`` or ``both`` (process first); raises
+    ``typer.BadParameter`` saying what is accepted."""
+    modes = {"process": ["process"], "thread": ["thread"], "both": ["process", "thread"]}.get(text.strip())
+    if modes is None:
+        raise typer.BadParameter(f"{text!r} is not one of process, thread, both")
+    return modes

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import secrets
 from pathlib import Path
 from typing import Any
@@ -133,9 +134,37 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         viewers: int = typer.Option(5, min=0, help="Browser-like WebSocket viewers during the load test."),
         out: Path | None = typer.Option(None, help="Write the figures as JSON here."),
         sim_render_size: str | None = typer.Option(None, help="Simulated Mini render size HxW (see serve)."),
+        record_minutes: float = typer.Option(
+            0.0, min=0.0, help="Instead: record this long with Chromium on Collect (3D view) and a tiny job."
+        ),
+        capture: str = typer.Option("process", help="With --record-minutes: process, thread or both."),
+        hogs: int = typer.Option(0, min=0, help="With --record-minutes: busy-loop processes meanwhile."),
+        train: bool = typer.Option(True, help="With --record-minutes: run a tiny pretraining job meanwhile."),
     ) -> None:
-        """Live-view latency in Chromium, and API p99 while recording + training with N viewers."""
-        from unit_collect.app.service.bench import run_dashboard_bench
+        """Live-view latency in Chromium, and API p99 while recording + training with N viewers; or (with
+        --record-minutes) the frames a long dashboard recording loses under that load."""
+        from unit_collect.app.service.bench import run_capture_under_load, run_dashboard_bench
+
+        if record_minutes > 0:
+            modes = {"process": ["process"], "thread": ["thread"], "both": ["process", "thread"]}.get(capture)
+            if modes is None:
+                raise typer.BadParameter(
+                    f"{capture!r} is not one of process, thread, both", param_hint="--capture"
+                )
+            args = ["--sensor", "sim", "--mocap", "sim"]
+            if sim_render_size:
+                parse_size(sim_render_size)
+                args += ["--sim-render-size", sim_render_size]
+            runs = []
+            for mode in modes:
+                run = run_capture_under_load(
+                    minutes=record_minutes, capture=mode, hogs=hogs, train=train, server_args=args
+                )
+                typer.echo(run.report())
+                runs.append(run.model_dump())
+            if out is not None:
+                out.write_text(json.dumps(runs, indent=2))
+            return
 
         args = ["--sensor", "sim", "--mocap", "sim", "--no-viewer"]
         if sim_render_size:

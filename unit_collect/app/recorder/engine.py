@@ -109,7 +109,7 @@ class Recorder:
         self._committed_minutes = 0.0
         # Tick thread only: the ticks waiting for their frame, the frames waiting for their poses.
         self._sampler = FrameSampler(sensor, self.config, wall_clock)
-        self._aligner = PoseAligner(self._monitor, wall_clock)
+        self._aligner = PoseAligner(self._monitor)
         self._frame_times: collections.deque[float] = collections.deque(
             maxlen=int(2 * self.config.rate_hz) + 1
         )

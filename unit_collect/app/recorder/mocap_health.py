@@ -12,7 +12,7 @@ import collections
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -160,16 +160,17 @@ class MocapMonitor:
 
 class PoseAligner:
     """Frames waiting for their poses: the mocap sample after a frame's capture time has usually not
-    arrived when the frame is taken, so it waits until every body has one, or ``align_wait_s``."""
+    arrived when the frame is taken, so it waits until every body has one, or ``align_wait_s`` after it
+    was taken (not after it was captured: frames taken late after a stall of this process get their
+    wait too, while the mocap receive thread catches up on the packets that queued meanwhile)."""
 
-    def __init__(self, monitor: MocapMonitor, wall_clock: Callable[[], float]) -> None:
+    def __init__(self, monitor: MocapMonitor) -> None:
         self.monitor = monitor
-        self._wall = wall_clock
-        self._pending: collections.deque[tuple[TactileFrame, bool]] = collections.deque()
+        self._pending: collections.deque[tuple[TactileFrame, bool, float]] = collections.deque()
 
     def push(self, frame: TactileFrame, recording: bool) -> None:
         """Queue ``frame`` (``recording``: it belongs to the episode)."""
-        self._pending.append((frame, recording))
+        self._pending.append((frame, recording, time.monotonic()))
 
     def pop_ready(
         self, *, force: bool = False, wait_s: float = 0.0
@@ -180,10 +181,10 @@ class PoseAligner:
         deadline = time.monotonic() + wait_s
         align_wait = self.monitor.config.align_wait_s
         while self._pending:
-            frame, recording = self._pending[0]
+            frame, recording, taken = self._pending[0]
             t = float(frame.timestamp)
             if self.monitor.enabled and not self.monitor.ready(t):
-                waited_out = self._wall() - t > align_wait
+                waited_out = time.monotonic() - taken > align_wait
                 if not (waited_out or (force and time.monotonic() >= deadline)):
                     if force:
                         time.sleep(0.005)

@@ -8,7 +8,8 @@ the simulated scenario) does not depend on which front end recorded it.
 In simulation one :class:`hardware.sim.Scenario` (object, seed, motion, start time) drives both the
 simulated Mini and the simulated Motive (over real UDP on loopback), so recorded poses can be checked
 against the truth. With ``capture="process"`` (the default) the sensor captures in a process of its
-own (:class:`hardware.capture.ProcessSensor`); ``"thread"`` keeps the in-process capture thread.
+own (:class:`hardware.capture.ProcessSensor`), and a simulated Motive serves from one
+(:class:`hardware.natnet.sim_process.SimMotiveProcess`); ``"thread"`` keeps both in this process.
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ class RigSpec(BaseModel):
         None, description="Simulated Mini: taxim resolution (H, W); output stays 240x320."
     )
     capture: CaptureMode = Field(
-        "process", description="process: capture in a process of its own; thread: in this one."
+        "process", description="process: the devices run in processes of their own; thread: in this one."
     )
 
     @property
@@ -123,6 +124,12 @@ class DeviceRig:
                 setattr(self, name, None)
                 setattr(self, f"{name}_error", f"{type(exc).__name__}: {exc}")
         return self
+
+    def __enter__(self) -> DeviceRig:
+        return self.connect()
+
+    def __exit__(self, *exc: object) -> None:
+        self.disconnect()
 
     def disconnect(self) -> None:
         """Disconnect both devices (safe to call twice)."""
@@ -230,6 +237,8 @@ def _open_mocap(spec: RigSpec, scenario: Scenario | None) -> MocapSource | None:
         motion=sc.motion,
         start_time=sc.start_time,
     )
+    if spec.capture == "process":  # the simulated Motive in a process of its own, as on a Motive PC
+        return open_mocap("sim", bodies=spec.bodies, sim=sim, process=True)
     return open_mocap("sim", bodies=spec.bodies, sim=sim, scenario=scenario)
 
 

@@ -296,3 +296,110 @@ def run_dashboard_bench(
         job_state=load["job_state"],
         notes=notes,
     )
+
+
+class CaptureUnderLoad(BaseModel):
+    """One long recording from the dashboard while Chromium shows the Collect page with the 3D view."""
+
+    capture: str = Field(description="process: capture in a process of its own; thread: in the server.")
+    load: str = Field(description="What else ran: CPU hogs, a tiny pretraining job.")
+    minutes: float
+    expected_frames: int = Field(description="Episode duration x rate: every tick writes a frame or a loss.")
+    recorded_frames: int
+    frames_lost: dict[str, int] = Field(description="Lost frames by cause: sensor, recorder, disk.")
+    late_ticks: int
+    pose_valid_fraction: float | None
+    tags: list[str]
+    render_size: list[int] | None = Field(None, description="The simulated Mini's taxim resolution at start.")
+    browser_fps: float = Field(description="Live frames the Collect page decoded per second meanwhile.")
+    viewer_connected: bool = Field(description="The 3D view's canvas and WebSocket were up on the page.")
+    job_state: str | None
+
+    def report(self) -> str:
+        lost = self.frames_lost
+        total = sum(lost.values())
+        valid = "n/a" if self.pose_valid_fraction is None else f"{100 * self.pose_valid_fraction:.1f}%"
+        return (
+            f"dashboard recording ({self.capture} capture, {self.load}, Chromium on Collect with the 3D view "
+            f"{'connected' if self.viewer_connected else 'NOT connected'}): {self.recorded_frames} of "
+            f"{self.expected_frames} frames in {self.minutes:g} min, lost {total} (sensor {lost['sensor']}, "
+            f"recorder {lost['recorder']}, disk {lost['disk']}), late ticks {self.late_ticks}, pose valid "
+            f"{valid}, render {self.render_size}, live view {self.browser_fps:.1f} fps in the browser, job "
+            f"{self.job_state}, tags {self.tags or 'none'}"
+        )
+
+
+def _viser_connected(page: Any) -> bool:
+    frame = page.frame_locator("#viewer-live")
+    try:
+        frame.locator("canvas").first.wait_for(timeout=60_000)
+        frame.get_by_text("UniT Collect", exact=True).first.wait_for(timeout=60_000)
+    except Exception as exc:  # playwright's TimeoutError: report it, measure on
+        logger.warning("the 3D view did not connect: %s", exc)
+        return False
+    return True
+
+
+def run_capture_under_load(
+    *,
+    minutes: float = 5.0,
+    capture: str = "process",
+    hogs: int = 0,
+    train: bool = True,
+    server_args: list[str] | None = None,
+) -> CaptureUnderLoad:
+    """Record ``minutes`` from a fresh ``unit-collect serve`` (simulated rig, 3D view on) with Chromium on
+    the Collect page, ``hogs`` CPU hogs and (``train``) a tiny pretraining job running, the sensor
+    capturing per ``capture``; the frames lost by cause come from the committed episode's metadata."""
+    from playwright.sync_api import sync_playwright
+
+    from unit_collect.app.recorder.bench import BackgroundLoad
+    from unit_collect.core.store import EpisodeStore
+
+    args = server_args or ["--sensor", "sim", "--mocap", "sim"]
+    duration_s = minutes * 60.0
+    with (
+        tempfile.TemporaryDirectory(prefix="bench-capture-load-") as data,
+        BackgroundLoad(hogs=hogs, train=train) as load,
+        start_server(Path(data), args=args, env={"UNIT_COLLECT_CAPTURE": capture}, timeout_s=600) as srv,
+        tempfile.TemporaryDirectory(prefix="bench-chromium-") as profile,
+        sync_playwright() as pw,
+    ):
+        context = launch_chromium(pw, profile, viewport={"width": 1400, "height": 1000})
+        page = context.new_page()
+        page.goto(f"{srv.url}#collect" if "?" in srv.url else f"{srv.base}/#collect")
+        page.wait_for_selector("body[data-ready=collect]", timeout=60_000)
+        connected = _viser_connected(page)
+        srv.post_json("/api/recording/select", {"dataset": "bench-load", "object": "ball"})
+        page.evaluate("window.unitLive.frames = 0")
+        t0 = time.monotonic()
+        srv.post_json("/api/recording/start", {"countdown_s": 0, "duration_s": duration_s})
+        deadline = t0 + duration_s + 120
+        while srv.get_json("/api/recording")["health"]["state"] != "idle" and time.monotonic() < deadline:
+            time.sleep(1.0)
+        fps = page.evaluate("window.unitLive.frames") / (time.monotonic() - t0)
+        status = srv.get_json("/api/recording")
+        job_state = load.job_state
+        context.close()
+        result = status.get("last_result") or {}
+        store = EpisodeStore.open(Path(data) / "datasets" / "bench-load", mode="r")
+        if result.get("index") is None or store.n_episodes == 0:
+            raise RuntimeError(f"the dashboard recording committed no episode: {result.get('reason')}")
+        meta = store.episode_meta(int(result["index"]))
+        stats = meta.extra["recording"]
+        store.close()
+    return CaptureUnderLoad(
+        capture=capture,
+        load=load.describe(),
+        minutes=minutes,
+        expected_frames=round(duration_s * float(status["health"]["rate_hz"])),
+        recorded_frames=int(stats["frames"]),
+        frames_lost=stats["frames_lost"],
+        late_ticks=int(stats["late_ticks"]),
+        pose_valid_fraction=stats["pose_valid_fraction"],
+        tags=list(meta.tags),
+        render_size=meta.camera.get("render_size"),
+        browser_fps=fps,
+        viewer_connected=connected,
+        job_state=job_state,
+    )
