@@ -5,16 +5,18 @@ Every source (the real GelSight Mini, a ``video:PATH`` replay, the simulated Min
 
     with open_sensor("gelsight:2BKRPJ8R") as sensor:      # or "sim", "sim:usb_plug", "video:/data/run1"
         frame = sensor.read(timeout_ms=500)                 # the next new frame (blocks)
-        frame = sensor.read_latest(max_age_ms=200)          # the newest frame, no wait (recorder ticks)
+        frame = sensor.read_latest(max_age_ms=200)          # the newest frame, no wait
+        frames = sensor.read_since(frame.index)             # every frame held since, no wait (recorder ticks)
         frame = await sensor.async_read(timeout_ms=500)     # read() for asyncio code (the service)
         sensor.info.settings                                # camera settings as read back from the device
 
 A background thread captures continuously from :meth:`TactileSensor.connect` on, timestamping each
 frame right after the grab (host epoch seconds). When the device fails (unplugged, read time-out,
 frozen stream) the thread logs it and reconnects; if that fails the error is kept and raised by the
-next read. Frames are :class:`TactileFrame`: ``image`` ``(240, 320, 3)`` uint8 BGR, ``timestamp``,
-``index``, ``shear`` ``(7, 9, 2)`` float32 px or ``None``, ``true_pose`` ``(7,)`` ``T_sensor_object``
-(simulator only) or ``None``.
+next read. The spec's scheme picks the backend from :data:`hardware.registry.SENSORS` (this contract
+imports none of them). Frames are :class:`TactileFrame`: ``image`` ``(240, 320, 3)`` uint8 BGR,
+``timestamp``, ``index``, ``shear`` ``(7, 9, 2)`` float32 px or ``None``, ``true_pose`` ``(7,)``
+``T_sensor_object`` (simulator only) or ``None``.
 """
 
 from __future__ import annotations

@@ -140,7 +140,9 @@ def test_connect_errors_come_back_from_the_capture_process(tmp_path: Path) -> No
     assert not sensor.is_connected
 
 
-_PARENT = """
+# A parent that starts a device process, prints its pid and waits: SIGKILLed by the test.
+_PARENTS = {
+    "capture": """
 import sys, time
 from hardware.capture import ProcessSensor
 sensor = ProcessSensor(sys.argv[1], rate_hz=10.0)
@@ -148,13 +150,25 @@ sensor.connect()
 sensor.read(timeout_ms=5000)
 print(sensor.pid, flush=True)
 time.sleep(600)
-"""
+""",
+    "sim-motive": """
+import time
+from hardware.mocap import open_mocap
+mocap = open_mocap("sim", bodies=["sensor", "usb_plug"], process=True)
+mocap.connect()
+mocap.wait_frame(5.0)
+print(mocap.sim_server.pid, flush=True)
+time.sleep(600)
+""",
+}
 
 
-def test_the_capture_process_never_outlives_a_killed_parent(frames_folder: Path) -> None:
+@pytest.mark.parametrize("kind", sorted(_PARENTS))
+def test_a_device_process_never_outlives_a_killed_parent(frames_folder: Path, kind: str) -> None:
+    """The capture process (and the simulated Motive's) ends when the recording process is SIGKILLed."""
     before = _rings()
     parent = subprocess.Popen(
-        [sys.executable, "-c", _PARENT, f"video:{frames_folder}"], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", _PARENTS[kind], f"video:{frames_folder}"], stdout=subprocess.PIPE, text=True
     )
     try:
         assert parent.stdout is not None
@@ -168,13 +182,12 @@ def test_the_capture_process_never_outlives_a_killed_parent(frames_folder: Path)
                 os.kill(child, 0)
             except ProcessLookupError:
                 return True
-            # a zombie of ours? it was re-parented, so not ours: read its state
-            try:
+            try:  # re-parented, so not our zombie to reap: read its state
                 return Path(f"/proc/{child}/stat").read_text().split()[2] == "Z"
             except OSError:
                 return True
 
-        assert _until(gone, 15.0), f"capture process {child} outlived its killed parent"
+        assert _until(gone, 15.0), f"{kind} process {child} outlived its killed parent"
         assert _rings() == before, "no ring left behind in shared memory"
     finally:
         parent.kill()

@@ -1,16 +1,13 @@
 """The simulated Motive in a process of its own (``open_mocap("sim", process=True)``): the same NatNet
-stream over real UDP, the same truth, and no process left behind when its parent is killed."""
+stream over real UDP, the same truth (that it never outlives a killed parent is tested with the capture
+process, tests/hardware/test_capture_process.py)."""
 
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
-from natnet_helpers import until
 
 from hardware.mocap import open_mocap
 from hardware.natnet.sim_motive import SimMotiveConfig
@@ -32,37 +29,3 @@ def test_it_streams_the_scenario_that_its_config_names() -> None:
         errors.append(np.abs(f.bodies["sensor"].pose[:3] - sensor[:3]).max())
         assert f.bodies["sensor"].valid and f.bodies["usb_plug"].valid
     assert np.median(errors) < 1e-3, "poses at their exposure times are the scenario's (within 1 mm)"
-
-
-_PARENT = """
-from hardware.mocap import open_mocap
-import time
-m = open_mocap("sim", bodies=["sensor", "usb_plug"], process=True)
-m.connect()
-m.wait_frame(5.0)
-print(m.sim_server.pid, flush=True)
-time.sleep(600)
-"""
-
-
-def test_it_never_outlives_a_killed_parent() -> None:
-    parent = subprocess.Popen([sys.executable, "-c", _PARENT], stdout=subprocess.PIPE, text=True)
-    try:
-        assert parent.stdout is not None
-        child = int(parent.stdout.readline())
-        parent.kill()
-        parent.wait(10)
-
-        def gone() -> bool:
-            try:
-                os.kill(child, 0)
-            except ProcessLookupError:
-                return True
-            try:
-                return Path(f"/proc/{child}/stat").read_text().split()[2] == "Z"
-            except OSError:
-                return True
-
-        assert until(gone, 15.0), f"simulated Motive process {child} outlived its killed parent"
-    finally:
-        parent.kill()
