@@ -123,7 +123,8 @@ class SimMotive:
             ),
         )
         self.frames_sent = 0
-        self.frames_lost = 0
+        self.frames_lost = 0  # frames not sent: loss_prob, or skipped late (below)
+        self.frames_late = 0  # of those, skipped because this process stalled (not the seed's doing)
         self._cmd: socket.socket | None = None
         self._data: socket.socket | None = None
         self._clients: dict[tuple[str, int], float] = {}  # address -> monotonic time of its last request
@@ -351,6 +352,7 @@ class SimMotive:
             k += 1
             if late > 0.25:  # this process stalled: skip frames as a busy Motive would
                 self.frames_lost += 1
+                self.frames_late += 1
                 continue
             packet = self._pack(k, poses[i], tracked, mid, received, time.monotonic())
             self._last_packet = packet

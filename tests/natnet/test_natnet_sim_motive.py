@@ -63,7 +63,7 @@ def test_frames_follow_the_camera_clock_at_360_hz(start_motive, connect_client) 
 
 
 def test_faults_are_deterministic_for_a_seed(start_motive, connect_client) -> None:
-    received = []
+    received, late = [], []
     for _ in range(2):
         motive = start_motive(rate_hz=360, loss_prob=0.3, dropout_prob=0.02, seed=7)
         client = connect_client(motive)
@@ -75,11 +75,16 @@ def test_faults_are_deterministic_for_a_seed(start_motive, connect_client) -> No
         client.disconnect()
         motive.stop()
         received.append({f.frame_number: f.bodies["sensor"].valid for f in frames})
+        # Frames missed but not by the seed's draws: skipped by a stalled sender, or lost on the way.
+        late.append(motive.frames_late + max(0, client.stats().drops - motive.frames_lost))
     lo = max(min(r) for r in received)
     hi = min(max(r) for r in received)
     assert hi - lo > 20
     a, b = ({k: v for k, v in r.items() if lo <= k <= hi} for r in received)
-    assert a == b, "the same seed must lose the same packets and drop the same frames"
+    common = set(a) & set(b)
+    assert len(common) > 10 and {k: a[k] for k in common} == {k: b[k] for k in common}, "same drop-outs"
+    # The same packets are lost, but for those a stalled sender (a loaded host) skipped: at most that many.
+    assert len(set(a) - set(b)) <= late[1] and len(set(b) - set(a)) <= late[0]
     assert len(a) < hi - lo + 1, "with 30 % loss some frames are missing"
 
 

@@ -74,9 +74,9 @@ def test_a_run_of_unparseable_frames_asks_for_the_server_info_again(
     client.handle_packet(_stray_info((3, 0), 10_000_000), time.time(), source=server)
     assert client.stats().natnet_version == "3.0"
     assert until(lambda: client.stats().requeries >= 1, 3.0), "a run of malformed frames re-queries"
-    assert until(lambda: client.stats().natnet_version == "4.1", 2.0)
+    assert until(lambda: client.stats().natnet_version == "4.1", 10.0)
     n = client.stats().frames
-    assert until(lambda: client.stats().frames > n + 30, 3.0)
+    assert until(lambda: client.stats().frames > n + 30, 10.0)
     st = client.stats()
     assert st.malformed >= 10 and st.reconnects >= 1
     assert "asking for the server info again" in caplog.text

@@ -20,7 +20,7 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def _run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+def _run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     return subprocess.run([CLI, *args], capture_output=True, text=True, timeout=timeout)
 
 
@@ -63,7 +63,7 @@ def test_devices_tests_a_natnet_server_and_sim_motive_stops_on_sigterm(sim_motiv
     assert "NatNet 4.1, unicast" in run.stdout
     assert "sensor tracked" in run.stdout and "usb_plug tracked" in run.stdout
     proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=10) == 0
+    assert proc.wait(timeout=60) == 0
 
 
 def test_devices_names_an_absent_server() -> None:

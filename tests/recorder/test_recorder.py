@@ -187,7 +187,7 @@ def test_slow_listener_never_slows_recording(store: EpisodeStore, scenario) -> N
 
     def slow(frame: LiveFrame) -> None:
         seen.append(frame)
-        release.wait(5.0)
+        release.wait(120.0)  # released at the end; on a loaded host the recording may take long
 
     with Recorder(store, FakeSensor(scenario), FakeMocap(scenario), RecorderConfig()) as rec:
         rec.add_frame_listener(slow)

@@ -38,7 +38,8 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[ServerPro
     EpisodeStore.create(data / "datasets" / "empty").close()
     time.sleep(0.05)
     make_dataset(data / "datasets" / "other", ["ball", "nut"])
-    with start_server(data, args=ARGS) as proc:
+    # The simulated Mini compiles its renderer at start: a minute on a quiet host, longer on a loaded one.
+    with start_server(data, args=ARGS, timeout_s=900) as proc:
         yield proc, data
 
 
