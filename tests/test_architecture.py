@@ -25,10 +25,13 @@ def test_import_contracts_are_kept() -> None:
     "module",
     [
         "training.config",
+        "training.kinds",
+        "training.launch",
         "training.rundir",
         "training.policy.config",
         "unit_collect.app.cli",
         "unit_collect.app.jobs",
+        "unit_collect.app.jobs.settings",
         "unit_collect.app.service.app",
     ],
 )

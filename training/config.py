@@ -233,8 +233,10 @@ class PretrainConfig(_Section):
     n_grid: int = Field(4, ge=1, le=16, description="Frames per row of the reconstruction grids.")
 
 
-class SplitConfig(_Section):
-    """Episode-level split made (in memory, 'unit' mode) when the store has no saved split."""
+class FallbackSplitConfig(_Section):
+    """Episode-level split made (in memory, 'unit' mode) when the store has no saved split.
+
+    (Named apart from :class:`unit_collect.core.splits.SplitConfig`, the store's split request.)"""
 
     val_ratio: float = Field(0.1, ge=0.0, lt=1.0, description="Held-out episode ratio when none is saved.")
     seed: int = Field(DEFAULT_SPLIT_SEED, ge=0, description="Seed of that split (the paper: 42).")
@@ -253,7 +255,7 @@ class _HeadJobConfig(_Section):
     finetune: bool = Field(False, description="Also train the UniT encoder (paper's 'Fine-Tune').")
     head: HeadConfig = Field(default_factory=HeadConfig)
     optim: HeadOptimConfig = Field(default_factory=HeadOptimConfig)
-    split: SplitConfig = Field(default_factory=SplitConfig)
+    split: FallbackSplitConfig = Field(default_factory=FallbackSplitConfig)
     trainer: TrainerConfig = Field(default_factory=lambda: TrainerConfig(epochs=400, batch_size=128))
     eval_every: int = Field(10, ge=1, description="Epochs between evaluations on the held-out episodes.")
     final_last_n: int = Field(10, ge=1, description="Final metric = mean of the last N evaluations.")
@@ -496,16 +498,3 @@ def input_changes(model: type[BaseModel], saved: dict[str, Any], new: BaseModel)
             continue
         changes.append(f"{name}: {old} -> {cur}")
     return changes
-
-
-def config_schemas() -> dict[str, dict[str, Any]]:
-    """JSON schema of each job config, keyed by job name (what the dashboard builds its forms from)."""
-    # Imported here: training.policy.config builds on this module's models.
-    from training.policy.config import PolicyConfig
-
-    return {
-        "pretrain": PretrainConfig.model_json_schema(),
-        "pose": PoseConfig.model_json_schema(),
-        "classify": ClassifyConfig.model_json_schema(),
-        "policy": PolicyConfig.model_json_schema(),
-    }

@@ -10,14 +10,21 @@ Layout (docs/training.md)::
       images/          pretraining only: PNGs with the step in the name (reconstruction grids, latents)
       summary.json     final metrics, written once at the end
       train.log        the job's log lines
+      job.log          stdout and stderr of the job's process (written by the job queue's executor)
+      job_config.json  the config the job queue validated and passed with --config
       .run.lock        flock held by the job writing the run: a second job on the same RUN_DIR is refused
 
 The dashboard only reads these files while a job runs; jobs write every one of them (JSON and PNG)
-atomically (temp file in the same folder + rename) so a reader never sees half a file.
+atomically (temp file in the same folder + rename) so a reader never sees half a file. Watchers read
+them with :meth:`RunDir.read_log_from` / :meth:`RunDir.read_metrics_from` (incrementally, by byte
+offset, for streaming) and :meth:`RunDir.current_progress` / :meth:`RunDir.current_summary` (None while
+not there yet); non-finite numbers (a diverged loss) come back as None, as strict JSON needs.
 """
 
 from __future__ import annotations
 
+import codecs
+import contextlib
 import json
 import logging
 import os
@@ -27,7 +34,7 @@ import time
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, ValidationError
 
 from unit_collect.core.store.errors import StoreLockedError
 from unit_collect.core.store.lock import WriterLock
@@ -55,6 +62,10 @@ class Progress(BaseModel):
 
 
 LOCK_NAME = ".run.lock"  # held by the job writing the run (see RunDir.prepare)
+JOB_LOG_NAME = "job.log"
+JOB_CONFIG_NAME = "job_config.json"
+#: The most one incremental read returns (a client asks again from the offset it got).
+MAX_READ_BYTES = 256 * 1024
 REPLACED_MESSAGE = "%s held a run that never saved a checkpoint: its files were replaced by this new run"
 
 
@@ -68,6 +79,32 @@ def plain_json(value: Any) -> Any:
     if hasattr(value, "tolist"):  # numpy scalar or array (and torch tensors)
         return value.tolist()
     return str(value)
+
+
+def loads_finite(text: str) -> Any:
+    """``json.loads`` with NaN and +-Infinity (which ``metrics.jsonl`` of a diverged run can hold) read as
+    None: strict JSON, as the API and the browser need, cannot carry them."""
+    return json.loads(text, parse_constant=lambda _name: None)
+
+
+def _read_bytes(path: Path, offset: int, limit: int = MAX_READ_BYTES) -> bytes:
+    """Up to ``limit`` bytes of ``path`` from ``offset`` (empty when it does not exist yet)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(max(0, offset))
+            return f.read(limit)
+    except OSError:
+        return b""
+
+
+def read_text_from(path: Path, offset: int) -> tuple[str, int]:
+    """Text of ``path`` from byte ``offset`` and the offset to continue from; a UTF-8 character cut by
+    the read limit or a write in progress is left for the next call instead of becoming U+FFFD."""
+    data = _read_bytes(path, offset)
+    decoder = codecs.getincrementaldecoder("utf-8")(errors="replace")
+    text = decoder.decode(data, final=False)
+    pending, _ = decoder.getstate()
+    return text, max(0, offset) + len(data) - len(pending)
 
 
 def write_bytes_atomic(path: Path, data: bytes) -> None:
@@ -121,6 +158,14 @@ class RunDir:
         return self.path / "train.log"
 
     @property
+    def job_log_path(self) -> Path:
+        return self.path / JOB_LOG_NAME
+
+    @property
+    def job_config_path(self) -> Path:
+        return self.path / JOB_CONFIG_NAME
+
+    @property
     def checkpoints_dir(self) -> Path:
         return self.path / "checkpoints"
 
@@ -144,6 +189,11 @@ class RunDir:
     def exists(self) -> bool:
         """True when a job already wrote a config here."""
         return self.config_path.is_file()
+
+    def can_resume(self) -> bool:
+        """True when ``--resume`` would continue this run (it saved ``checkpoints/latest.pt``); a run
+        stopped before its first checkpoint starts afresh instead (what ``--auto-resume`` does)."""
+        return self.latest_checkpoint.is_file()
 
     def has_checkpoint(self) -> bool:
         """True when the run saved at least one checkpoint (so it holds training worth keeping)."""
@@ -254,3 +304,44 @@ class RunDir:
         if not self.summary_path.is_file():
             return None
         return json.loads(self.summary_path.read_text())
+
+    # --- watching a run (the dashboard, the job queue) ---
+    def read_log_from(self, offset: int = 0) -> tuple[str, int]:
+        """``job.log`` from byte ``offset`` (at most 256 KiB) and the offset to continue from."""
+        return read_text_from(self.job_log_path, offset)
+
+    def log_tail(self, n_bytes: int = 2000) -> str:
+        """The last ``n_bytes`` of ``job.log`` (empty when there is none)."""
+        try:
+            size = self.job_log_path.stat().st_size
+        except OSError:
+            return ""
+        return read_text_from(self.job_log_path, max(0, size - n_bytes))[0]
+
+    def read_metrics_from(self, offset: int = 0) -> tuple[list[dict[str, Any]], int]:
+        """Complete ``metrics.jsonl`` records from byte ``offset`` and the offset to continue from; a
+        line still being written waits for the next call, non-finite numbers are None."""
+        data = _read_bytes(self.metrics_path, offset)
+        complete = data[: data.rfind(b"\n") + 1]
+        records = []
+        for line in complete.decode(errors="replace").splitlines():
+            with contextlib.suppress(json.JSONDecodeError):
+                item = loads_finite(line)
+                if isinstance(item, dict):
+                    records.append(item)
+        return records, max(0, offset) + len(complete)
+
+    def current_summary(self) -> dict[str, Any] | None:
+        """``summary.json`` (non-finite numbers as None), or None before it is complete."""
+        try:
+            summary = loads_finite(self.summary_path.read_text())
+        except (OSError, ValueError):  # not there yet, or being written: the next poll has it
+            return None
+        return summary if isinstance(summary, dict) else None
+
+    def current_progress(self) -> Progress | None:
+        """``progress.json``, or None before it exists (or while unreadable)."""
+        try:
+            return self.read_progress()
+        except (OSError, ValidationError):
+            return None

@@ -3,7 +3,9 @@
 The real trainer needs ~30 s to import torch on a busy machine; the queue's own behaviour (argv, SIGTERM,
 exit codes, run-directory files, resume) is what these tests check, and the browser test runs a real
 tiny pretraining end to end. Usage (as the queue calls it):
-``stand_in_trainer.py train KIND DATASET --out RUN_DIR --config FILE [--resume]``.
+``stand_in_trainer.py train KIND DATASET --out RUN_DIR --config FILE [--resume | --auto-resume]``; like the
+trainer it saves ``checkpoints/latest.pt`` (here: the step as text) and ``--auto-resume`` continues from it
+when there is one, else starts afresh.
 Environment: STAND_IN_STEPS (default 5), STAND_IN_STEP_S (0.05), STAND_IN_FAIL_AT (step, optional).
 """
 
@@ -23,14 +25,12 @@ def main(argv: list[str]) -> int:
     _, kind, dataset = argv[:3]
     out = Path(argv[argv.index("--out") + 1])
     config = json.loads(Path(argv[argv.index("--config") + 1]).read_text())
-    resume = "--resume" in argv
     run = RunDir(out)
+    resume = "--resume" in argv or ("--auto-resume" in argv and run.can_resume())
     run.path.mkdir(parents=True, exist_ok=True)
     if not resume:
         run.config_path.write_text(json.dumps(config))
-    start = 0
-    if resume and run.read_progress() is not None:
-        start = run.read_progress().step
+    start = int(run.latest_checkpoint.read_text()) if resume else 0
     steps = int(os.environ.get("STAND_IN_STEPS", "5"))
     fail_at = int(os.environ.get("STAND_IN_FAIL_AT", "-1"))
     stop = {"now": False}
@@ -50,6 +50,8 @@ def main(argv: list[str]) -> int:
             return 1
         time.sleep(float(os.environ.get("STAND_IN_STEP_S", "0.05")))
         run.append_metrics({"step": step, "kind": "train", "loss": 1.0 / step})
+        run.checkpoints_dir.mkdir(exist_ok=True)
+        run.latest_checkpoint.write_text(str(step))
         run.write_progress(
             Progress(state="running", step=step, total_steps=steps, fraction=step / steps, eta_s=1.0)
         )

@@ -112,7 +112,7 @@ def test_cancel_sends_sigterm_and_resume_continues(queue: JobQueue, tmp_path: Pa
     queue.resume(job.id)
     resumed = queue.wait(job.id, 30)
     assert resumed.state == JobState.SUCCEEDED and resumed.attempts == 2
-    assert queue.argv(resumed)[-1] != "--resume"  # the flag was used once and cleared
+    assert queue.argv(resumed)[-1] != "--auto-resume"  # the flag was used once and cleared
     log, _ = queue.read_log(job.id)
     assert f"from step {steps_before} (resume=True)" in log
 
@@ -296,7 +296,7 @@ def test_chained_job_ends_when_its_representation_fails_or_is_cancelled(tmp_path
     try:
         failed = q.wait(after_failing.id, 30)
         cancelled = q.wait(after_dropped.id, 30)
-        assert "--resume" not in q.argv(q.resume(after_failing.id))  # it never ran: nothing to resume from
+        assert "--auto-resume" not in q.argv(q.resume(after_failing.id))  # never ran: nothing to resume
     finally:
         q.close()
     assert failed.state == JobState.FAILED and failed.attempts == 0  # never launched
@@ -330,9 +330,9 @@ def test_api_queues_a_head_behind_a_running_pretraining(data_dir: Path, monkeypa
 def test_queue_of_an_older_release_gains_the_dependency_column(tmp_path: Path) -> None:
     import sqlite3
 
-    from unit_collect.app import jobs
+    from unit_collect.app.jobs import queue
 
-    old_schema = jobs._SCHEMA.replace(",\n    depends_on TEXT", "")
+    old_schema = queue._SCHEMA.split(",\n    depends_on TEXT")[0] + "\n)"
     assert "depends_on" not in old_schema
     db = sqlite3.connect(tmp_path / "jobs.sqlite")
     db.execute(old_schema)
@@ -366,3 +366,36 @@ def test_job_configs_resolve_like_the_cli(tmp_path: Path) -> None:
     assert same.preset == "tiny" and same.model == tiny.model
     with pytest.raises(ConfigError, match="conflicting presets"):
         build_job_config("pretrain", dataset=tmp_path, preset="tiny", overrides={"preset": "small"})
+
+
+def test_a_real_pretrain_cancelled_in_its_first_seconds_resumes_cleanly(tmp_path: Path) -> None:
+    """Issue 10: a tiny pretraining cancelled within seconds of its launch (before it wrote config.json
+    or a checkpoint) used to fail on Resume with "cannot resume: ... holds no run (no config.json)". The
+    resumed launch passes --auto-resume: it starts the run afresh when there is nothing to continue."""
+    from service_helpers import make_dataset
+
+    from training.rundir import RunDir
+
+    dataset = tmp_path / "ds"
+    make_dataset(dataset, ["ball", "nut", "ball"])
+    config = build_job_config(
+        "pretrain", dataset=dataset, preset="tiny", overrides={"trainer": {"steps": 4, "log_every": 2}}
+    )
+    q = JobQueue(tmp_path / "jobs.sqlite", tmp_path / "runs", poll_s=0.05)  # the real `unit-collect train`
+    q.start()
+    try:
+        job = q.submit("pretrain", config, dataset=dataset)
+        deadline = time.monotonic() + 30
+        while q.get(job.id).state != JobState.RUNNING and time.monotonic() < deadline:
+            time.sleep(0.02)
+        q.cancel(job.id)  # still importing torch: nothing of the run is written yet
+        cancelled = q.wait(job.id, 60)
+        assert cancelled.state == JobState.CANCELLED
+        run = RunDir(cancelled.run_dir)
+        assert not run.can_resume()  # the case of the issue: no checkpoint to resume from
+        resumed = q.wait(q.resume(job.id).id, 300)
+        assert resumed.state == JobState.SUCCEEDED, (resumed.error, q.read_log(job.id)[0][-3000:])
+        assert "--auto-resume" in q.read_log(job.id)[0]
+        assert run.read_progress().state == "done" and run.read_summary()["steps"] == 4
+    finally:
+        q.close()

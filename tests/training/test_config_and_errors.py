@@ -15,8 +15,8 @@ from training.config import (
     PoseConfig,
     PretrainConfig,
     build_config,
-    config_schemas,
 )
+from training.kinds import config_schemas
 from training.losses import LPIPSWeightsError, load_lpips, ssim
 from training.rundir import RunDir
 from training.trainer import ResumableBatchSampler

@@ -14,7 +14,7 @@ from typing import Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from training.config import HeadOptimConfig, SplitConfig, TrainerConfig, Width
+from training.config import FallbackSplitConfig, HeadOptimConfig, TrainerConfig, Width
 from unit_collect.core.conventions import POSE6D_KEY
 
 
@@ -163,7 +163,9 @@ class PolicyConfig(_Section):
     ddim: DDIMConfig = Field(default_factory=DDIMConfig, description="Noise schedule and sampler.")
     ema: EMAConfig = Field(default_factory=EMAConfig, description="EMA of the trainable weights.")
     optim: HeadOptimConfig = Field(default_factory=HeadOptimConfig, description="AdamW and its schedule.")
-    split: SplitConfig = Field(default_factory=SplitConfig, description="Split used when none is saved.")
+    split: FallbackSplitConfig = Field(
+        default_factory=FallbackSplitConfig, description="Split used when none is saved."
+    )
     trainer: TrainerConfig = Field(
         default_factory=lambda: TrainerConfig(epochs=500, batch_size=128), description="The shared loop."
     )

@@ -9,6 +9,7 @@ from typing import Any
 import typer
 
 from unit_collect.app.cli.options import parse_size
+from unit_collect.app.cli.submit import CONFIG_HELP
 
 
 def run_server(*, host: str, token: str | None, **fields: Any) -> None:
@@ -23,6 +24,8 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
 
     import uvicorn
 
+    from unit_collect.app.jobs.executor import ExecutorError
+    from unit_collect.app.jobs.settings import load_settings, make_executor
     from unit_collect.app.service.app import create_app
     from unit_collect.app.service.datasets import DataDirError, check_data_dir
     from unit_collect.app.service.settings import ServiceSettings, UnsafeSettings, is_loopback
@@ -37,7 +40,9 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
         raise typer.Exit(2) from exc
     try:
         check_data_dir(settings.data_dir, settings.datasets_dir)  # before anything is created in it
-    except DataDirError as exc:
+        # The executor's config, checked before anything listens (the app builds its own from it).
+        make_executor(settings.executor, load_settings(settings.executor_config), slots=settings.slots)
+    except (DataDirError, ExecutorError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
     port = settings.port
@@ -111,6 +116,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         sim_render_size: str | None = typer.Option(
             None, help="Simulated Mini render size HxW, e.g. 120x160 (faster than 240x320 on a busy CPU)."
         ),
+        executor: str = typer.Option(
+            "local", help="Where training jobs run: local (subprocesses) or slurm (docs/cluster.md)."
+        ),
+        executor_config: Path | None = typer.Option(
+            None,
+            help=CONFIG_HELP,
+        ),
     ) -> None:
         """Start the dashboard: REST API, live view, 3D viewer and the training job queue."""
         run_server(
@@ -125,6 +137,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             job_slots=job_slots,
             gpus=gpu,
             sim_render_size=parse_size(sim_render_size),
+            executor=executor,
+            executor_config=executor_config,
         )
 
     @bench.command("dashboard")

@@ -6,6 +6,7 @@ import logging
 from dataclasses import dataclass
 
 from unit_collect.app.jobs import JobQueue
+from unit_collect.app.jobs.settings import load_settings, make_executor
 from unit_collect.app.service.datasets import DatasetRegistry, check_data_dir, layout_hints
 from unit_collect.app.service.hub import LiveHub
 from unit_collect.app.service.rig import Rig
@@ -31,7 +32,8 @@ class ServiceContext:
         """Create the data directory layout, open the job queue, connect the devices, start the viewer.
 
         Raises :class:`~unit_collect.app.service.datasets.DataDirError`, creating nothing, when the data
-        directory is a datasets folder or a dataset.
+        directory is a datasets folder or a dataset, and
+        :class:`~unit_collect.app.jobs.executor.ExecutorError` when the executor's config is missing or wrong.
         """
         check_data_dir(settings.data_dir, settings.datasets_dir)
         for path in (settings.data_dir, settings.datasets_dir, settings.runs_dir):
@@ -39,9 +41,13 @@ class ServiceContext:
         datasets = DatasetRegistry(settings.datasets_dir)
         for hint in layout_hints(settings.data_dir, settings.datasets_dir):
             logger.warning("%s", hint)
-        jobs = JobQueue(
-            settings.jobs_db, settings.runs_dir, slots=settings.slots, cancel_grace_s=settings.cancel_grace_s
+        executor = make_executor(
+            settings.executor,
+            load_settings(settings.executor_config),
+            slots=settings.slots,
+            cancel_grace_s=settings.cancel_grace_s,
         )
+        jobs = JobQueue(settings.jobs_db, settings.runs_dir, executor=executor)
         jobs.start()
         rig = Rig(settings, datasets)
         scene = None

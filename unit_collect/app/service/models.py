@@ -6,6 +6,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from training.kinds import ALL_PRESETS, JOB_KINDS
 from unit_collect.app.jobs import JobRecord
 from unit_collect.app.recorder import RecorderStatus
 from unit_collect.app.service.paths import SafeName
@@ -223,15 +224,25 @@ class RecordingStatus(BaseModel):
 # --- jobs --------------------------------------------------------------------------------------------------
 
 
+#: The job kinds and presets of the registry (training.kinds): the API accepts exactly these.
+JobKindName = Literal[tuple(JOB_KINDS)]  # type: ignore[valid-type]
+PresetName = Literal[ALL_PRESETS]  # type: ignore[valid-type]
+
+
 class JobCreate(_Body):
-    kind: Literal["pretrain", "pose", "classify", "policy"]
+    kind: JobKindName
     dataset: SafeName
-    preset: Literal["paper", "small", "tiny"] = "tiny"
+    preset: PresetName = Field("tiny", description="A preset of the kind (GET /api/jobs/kinds lists them).")
     name: Text = Field("", max_length=120)
     representation: SafeName | None = Field(
         None, description="Job id of a pretraining run whose encoder the head/policy uses."
     )
     config: dict[str, Any] = Field(default_factory=dict, description="Overrides of the preset, nested.")
+    resources: dict[str, Any] | None = Field(
+        None,
+        description="Cluster resources over the executor's defaults (GET /api/jobs/executor has their "
+        "schema); only for a cluster executor.",
+    )
 
 
 class JobOut(JobRecord):
@@ -240,6 +251,8 @@ class JobOut(JobRecord):
     )
     summary: dict[str, Any] | None = Field(None, description="summary.json once the job finished.")
     images: list[str] = Field(default_factory=list, description="PNG names under images/, oldest first.")
+    cancellable: bool = Field(False, description="Cancel applies (queued or running).")
+    resumable: bool = Field(False, description="Resume applies (ended without succeeding).")
 
 
 class JobKindInfo(BaseModel):
@@ -250,8 +263,24 @@ class JobKindInfo(BaseModel):
         description="The resolved config of each preset (paths are placeholders, set from the job's fields)."
     )
     needs_representation: bool
+    path_fields: list[str] = Field(
+        description="Config fields set from the job's dataset/representation, not from the form."
+    )
 
     model_config = ConfigDict(populate_by_name=True)
+
+
+class ExecutorInfo(BaseModel):
+    """Where the server's jobs run, and the resources a job may ask for there."""
+
+    name: str = Field(description="local (subprocesses of the server) or slurm.")
+    resources_schema: dict[str, Any] | None = Field(
+        None, description="JSON schema of a job's resources; null when the executor takes none."
+    )
+    defaults: dict[str, Any] | None = Field(None, description="Resources a job gets when it names none.")
+    shared_roots: list[str] = Field(
+        default_factory=list, description="Folders the cluster sees; datasets and runs must be under one."
+    )
 
 
 class LogChunk(BaseModel):

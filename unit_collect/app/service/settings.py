@@ -9,6 +9,7 @@ from __future__ import annotations
 import ipaddress
 import logging
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -69,6 +70,15 @@ class ServiceSettings(BaseSettings):
     live_jpeg_quality: int = Field(80, ge=10, le=100, description="JPEG quality of live frames.")
     target_minutes: float = Field(20.0, gt=0, description="Minutes of contact to record per object.")
     cancel_grace_s: float = Field(10.0, gt=0, description="Seconds between SIGTERM and SIGKILL on cancel.")
+    executor: Literal["local", "slurm"] = Field(
+        "local",
+        description="Where training jobs run: local subprocesses, or a SLURM cluster (docs/cluster.md).",
+    )
+    executor_config: Path | None = Field(
+        None,
+        description="Executor config file (default: $UNIT_COLLECT_EXECUTOR_CONFIG, else "
+        "~/.config/unit-collect/executor.yaml).",
+    )
 
     @field_validator("sensor", "mocap")
     @classmethod

@@ -1,6 +1,8 @@
-// Jobs page: launch pretrain / pose / classify / policy with forms built from the training configs'
-// JSON schema, the queue with live progress and ETA, a job's loss curves, images, log and final
-// metrics (streamed over WS /ws/jobs/{id}), cancel / resume, and a comparison of runs.
+// Jobs page: launch a job of every kind the server lists (GET /api/jobs/kinds: the registry of
+// training.kinds) with forms built from the training configs' JSON schema, and the cluster resources
+// when the server's executor takes them (GET /api/jobs/executor), the queue with live progress and ETA,
+// a job's loss curves, images, log and final metrics (streamed over WS /ws/jobs/{id}), cancel / resume,
+// and a comparison of runs.
 
 import { api, attempt, clear, duration, el, fmt, toast, wsUrl } from "./api.js";
 import { buildForm } from "./form.js";
@@ -9,14 +11,14 @@ import { color, plot } from "./plot.js";
 const ui = {};
 let kinds = [];
 let form = null;
+let executor = null; // {name, resources_schema, defaults}
+let resourcesForm = null;
 let stream = null;
 let detail = null; // {id, metrics: [], log: ""}
 let pollTimer = null;
 let jobNames = {}; // id -> name, for "waiting for ..." lines
 const compare = new Set();
 
-// Set by the job's own fields (dataset, representation), not in the form.
-const SKIP = ["job", "preset", "representation", "other_dataset", "data.dataset"];
 
 function badge(state) {
   return el("span", { class: `badge ${state}` }, state);
@@ -49,7 +51,8 @@ function renderForm() {
   if (!presets.includes(ui.preset.value)) ui.preset.value = presets.includes("tiny") ? "tiny" : presets[0];
   for (const option of ui.preset.options) option.disabled = !presets.includes(option.value);
   ui.representationRow.hidden = !kind.needs_representation;
-  form = buildForm(kind.schema, kind.defaults[ui.preset.value], SKIP);
+  // The job's own fields (dataset, representation) are not in the form.
+  form = buildForm(kind.schema, kind.defaults[ui.preset.value], ["job", "preset", ...kind.path_fields]);
   clear(ui.form, form.node);
 }
 
@@ -67,6 +70,7 @@ async function launch() {
   await attempt(async () => {
     const body = { kind: ui.kind.value, dataset: ui.dataset.value, preset: ui.preset.value, name: ui.name.value.trim(), config: form.read() };
     if (!ui.representationRow.hidden && ui.representation.value) body.representation = ui.representation.value;
+    if (resourcesForm) body.resources = resourcesForm.read();
     const job = await api("POST", "/api/jobs", body);
     toast(job.waiting_for ? `Queued ${job.id}: starts when ${job.waiting_for} has succeeded` : `Queued ${job.id}`);
     await loadQueue();
@@ -82,11 +86,11 @@ function jobRow(job) {
     el("td", {}, box),
     el("td", {}, el("a", { href: `#jobs/${job.id}`, onclick: (e) => { e.preventDefault(); openJob(job.id); } }, job.name)),
     el("td", {}, job.kind),
-    el("td", { class: "state" }, badge(job.state), " ", dependency(job)),
+    el("td", { class: "state" }, badge(job.state), " ", dependency(job), job.cluster_state && job.state !== "succeeded" ? el("span", { class: "muted" }, ` ${job.cluster_state}`) : null),
     el("td", {}, progressBar(job.state === "succeeded" ? 1 : p.fraction), el("span", { class: "muted" }, p.eta_s && job.state === "running" ? `ETA ${duration(p.eta_s)}` : "")),
     el("td", {},
-      ["queued", "running"].includes(job.state) ? el("button", { class: "cancel", onclick: () => act(job.id, "cancel") }, "Cancel") : null,
-      ["failed", "cancelled", "interrupted"].includes(job.state) ? el("button", { class: "resume", onclick: () => act(job.id, "resume") }, "Resume") : null),
+      job.cancellable ? el("button", { class: "cancel", onclick: () => act(job.id, "cancel") }, "Cancel") : null,
+      job.resumable ? el("button", { class: "resume", onclick: () => act(job.id, "resume") }, "Resume") : null),
     el("td", { class: "muted" }, job.error || ""));
 }
 
@@ -179,6 +183,7 @@ function openJob(id) {
 
 export async function show(page) {
   kinds = await api("GET", "/api/jobs/kinds");
+  executor = await api("GET", "/api/jobs/executor");
   const datasets = (await api("GET", "/api/datasets")).map((d) => d.name);
   ui.kind = el("select", { name: "kind", onchange: renderForm }, kinds.map((k) => el("option", { value: k.kind }, `${k.kind}: ${k.title}`)));
   ui.dataset = el("select", { name: "dataset", onchange: () => localStorage.setItem("jobs.dataset", ui.dataset.value) },
@@ -188,11 +193,13 @@ export async function show(page) {
   const candidates = [localStorage.getItem("jobs.dataset"), recording && recording.dataset, localStorage.getItem("episodes.dataset")];
   const start = candidates.find((d) => d && datasets.includes(d));
   if (start) ui.dataset.value = start;
-  ui.preset = el("select", { name: "preset", onchange: renderForm }, ["tiny", "small", "paper"].map((p) => el("option", { value: p }, p)));
+  const presets = [...new Set(kinds.flatMap((k) => Object.keys(k.defaults)))];
+  ui.preset = el("select", { name: "preset", onchange: renderForm }, presets.map((p) => el("option", { value: p }, p)));
   ui.name = el("input", { name: "name", placeholder: "run name", size: 18 });
   ui.representation = el("select", { name: "representation" });
   ui.representationRow = el("label", {}, "Representation", ui.representation);
   ui.form = el("div", { id: "config-form" });
+  resourcesForm = executor.resources_schema ? buildForm(executor.resources_schema, executor.defaults || {}, []) : null;
   ui.queue = el("div", { id: "job-queue" });
   ui.detailHead = el("div");
   ui.curves = el("canvas", { class: "plot", id: "job-curves" });
@@ -207,6 +214,7 @@ export async function show(page) {
         el("h3", {}, "Launch a training job"),
         el("div", { class: "toolbar" }, el("label", {}, "Kind", ui.kind), el("label", {}, "Dataset", ui.dataset), el("label", {}, "Preset", ui.preset), ui.representationRow, ui.name),
         el("details", {}, el("summary", {}, "Configuration (defaults of the preset)"), ui.form),
+        resourcesForm ? el("details", { id: "resources-form" }, el("summary", {}, `Cluster resources (${executor.name})`), resourcesForm.node) : null,
         el("div", { class: "toolbar", style: "margin-top:.6rem" }, el("button", { class: "primary", id: "launch", onclick: launch }, "Launch"))),
       el("div", { class: "panel grow" }, el("h3", {}, "Queue"), ui.queue)),
     el("div", { class: "row", style: "margin-top: .8rem" }, ui.detail, ui.compare));

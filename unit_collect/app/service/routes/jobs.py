@@ -1,4 +1,5 @@
-"""Training jobs: kinds and their form schemas, launch, list, cancel, resume, logs, metrics, images."""
+"""Training jobs: kinds and their form schemas, the executor, launch, list, cancel, resume, logs, metrics,
+images. The same for every executor (local subprocesses or a cluster)."""
 
 from __future__ import annotations
 
@@ -10,13 +11,25 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse
+from pydantic import ValidationError
 
 from training.config import ConfigError
+from training.kinds import JOB_KINDS, JobKind
 from training.rundir import RunDir
-from unit_collect.app.jobs import JOB_KINDS, TERMINAL, JobKind, JobQueue, JobState, build_job_config
+from unit_collect.app.jobs import RESUMABLE, TERMINAL, JobQueue, JobState, build_job_config
+from unit_collect.app.jobs.configs import PATH_FIELDS
+from unit_collect.app.jobs.executor import ExecutorError, PathNotShared
+from unit_collect.app.jobs.records import ACTIVE
 from unit_collect.app.service.deps import DatasetsDep, JobsDep
-from unit_collect.app.service.errors import Conflict, NotFound, invalid_config
-from unit_collect.app.service.models import JobCreate, JobKindInfo, JobOut, LogChunk, MetricsChunk
+from unit_collect.app.service.errors import Conflict, Invalid, NotFound, invalid_config, invalid_fields
+from unit_collect.app.service.models import (
+    ExecutorInfo,
+    JobCreate,
+    JobKindInfo,
+    JobOut,
+    LogChunk,
+    MetricsChunk,
+)
 from unit_collect.app.service.paths import NAME_PATTERN, JobId, safe_child
 
 logger = logging.getLogger(__name__)
@@ -26,7 +39,6 @@ router = APIRouter(tags=["jobs"])
 Offset = Annotated[int, Query(ge=0, le=2**53, description="Byte offset returned by the previous call.")]
 ImageName = Annotated[str, Query(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}\.png$")]
 STREAM_PERIOD_S = 0.5
-_PENDING = frozenset({JobState.QUEUED, JobState.RUNNING})
 
 
 def job_out(jobs: JobQueue, job_id: str) -> JobOut:
@@ -41,6 +53,8 @@ def job_out(jobs: JobQueue, job_id: str) -> JobOut:
         progress=progress.model_dump(mode="json") if progress else None,
         summary=summary,
         images=images,
+        cancellable=record.state in ACTIVE,
+        resumable=record.state in RESUMABLE,
     )
 
 
@@ -54,9 +68,23 @@ def job_kinds() -> list[JobKindInfo]:
             schema=k.model.model_json_schema(),
             defaults={p: _preset_defaults(k, p) for p in k.presets},
             needs_representation=k.needs_representation,
+            path_fields=[".".join(p) for p in PATH_FIELDS],
         )
         for k in JOB_KINDS.values()
     ]
+
+
+@router.get("/api/jobs/executor", response_model=ExecutorInfo)
+def job_executor(jobs: JobsDep) -> ExecutorInfo:
+    """Where this server's jobs run, and the schema and defaults of a job's resources there."""
+    executor = jobs.executor
+    model = executor.resources_model
+    return ExecutorInfo(
+        name=executor.name,
+        resources_schema=None if model is None else model.model_json_schema(),
+        defaults=executor.default_resources(),
+        shared_roots=[str(r) for r in getattr(executor, "shared_roots", ())],
+    )
 
 
 @router.get("/api/jobs", response_model=list[JobOut])
@@ -82,7 +110,21 @@ def create_job(body: JobCreate, jobs: JobsDep, datasets: DatasetsDep) -> JobOut:
         )
     except ConfigError as exc:
         raise invalid_config(exc) from exc
-    record = jobs.submit(body.kind, config, dataset=dataset.resolve(), name=body.name, depends_on=after)
+    try:
+        record = jobs.submit(
+            body.kind,
+            config,
+            dataset=dataset.resolve(),
+            name=body.name,
+            depends_on=after,
+            resources=body.resources,
+        )
+    except ValidationError as exc:
+        raise invalid_fields(exc, ("body", "resources")) from exc
+    except PathNotShared as exc:
+        raise Invalid(str(exc), errors=[{"loc": "body", "msg": str(exc)}]) from exc
+    except ExecutorError as exc:
+        raise Invalid(str(exc), errors=[{"loc": "body.resources", "msg": str(exc)}]) from exc
     return job_out(jobs, record.id)
 
 
@@ -93,14 +135,15 @@ def get_job(job_id: JobId, jobs: JobsDep) -> JobOut:
 
 @router.post("/api/jobs/{job_id}/cancel", response_model=JobOut)
 def cancel_job(job_id: JobId, jobs: JobsDep) -> JobOut:
-    """Cancel a queued job, or SIGTERM a running one (it checkpoints and exits)."""
+    """Cancel a queued job, or stop a running one (SIGTERM: it checkpoints and exits)."""
     jobs.cancel(job_id)
     return job_out(jobs, job_id)
 
 
 @router.post("/api/jobs/{job_id}/resume", response_model=JobOut)
 def resume_job(job_id: JobId, jobs: JobsDep) -> JobOut:
-    """Requeue a cancelled, failed or interrupted job; it continues from its last checkpoint."""
+    """Requeue a job that ended without succeeding; it continues from its last checkpoint (or starts
+    afresh when it was stopped before its first one)."""
     jobs.resume(job_id)
     return job_out(jobs, job_id)
 
@@ -187,8 +230,8 @@ def _representation(jobs: JobQueue, job_id: str) -> tuple[Path, str | None]:
     job = jobs.get(job_id)
     if job.kind != "pretrain":
         raise NotFound(f"job {job_id} is a {job.kind} job; the representation must come from a pretrain job")
-    if job.state != JobState.SUCCEEDED and job.state not in _PENDING:
+    if job.state != JobState.SUCCEEDED and job.state not in ACTIVE:
         raise Conflict(
             f"pretraining job {job_id} is {job.state.value}; resume it first or pick another representation"
         )
-    return Path(job.run_dir).resolve(), (job.id if job.state in _PENDING else None)
+    return Path(job.run_dir).resolve(), (job.id if job.state in ACTIVE else None)
