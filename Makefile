@@ -10,11 +10,12 @@ CHROMIUM ?= /usr/bin/chromium
 install: $(STAMP)
 
 # Re-installs only when the dependency declarations change (idempotent and fast otherwise).
-$(STAMP): pyproject.toml constraints.txt
+$(STAMP): pyproject.toml constraints.txt .ci/ensure-browsers .ci/ensure-slurm
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -c constraints.txt -e ".[all,dev]"
 	@bash .ci/ensure-browsers
+	@bash .ci/ensure-slurm
 	@touch $(STAMP)
 
 demo: install
