@@ -21,8 +21,11 @@ or directly (a cluster of one's own, e.g. with another ``MinJobAge``)::
 
 ``python tests/cluster/slurm_cluster.py`` starts one and keeps it up until Ctrl-C (prints the env).
 
-Needs root (``slurmd`` must be able to start job steps as the submitting user) and the binaries; else
-:func:`unavailable_reason` says why and the fixtures skip with that reason. Findings about what such a
+Needs only the binaries; else :func:`unavailable_reason` says why and the fixtures skip with that
+reason. As root the daemons run as root (as on a real cluster: slurmd can start jobs of any user). As
+another user they run as that user (``SlurmUser``/``SlurmdUser``), which works for that user's own jobs
+(``sbatch``, ``srun``, signals, time limits); a job of any other user fails to launch
+(``launch_failed_requeued_held``: slurmstepd cannot chown its spool directory). Findings about what such a
 cluster shows (states, timings, signals, requeue): ``/work/team/slurm.md``.
 """
 
@@ -30,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import pwd
 import re
 import shutil
 import signal
@@ -84,9 +88,11 @@ def unavailable_reason() -> str | None:
             f"SLURM test cluster unavailable: {', '.join(missing)} not installed "
             "(run `bash .ci/ensure-slurm` as root, or `sudo apt-get install slurm-wlm munge`)"
         )
-    if os.geteuid() != 0:
-        return "SLURM test cluster unavailable: slurmd must run as root to start job steps (not root here)"
     return None
+
+
+def _user() -> str:
+    return pwd.getpwuid(os.geteuid()).pw_name
 
 
 def _which(name: str) -> str | None:
@@ -254,8 +260,8 @@ class SlurmCluster:
             "SlurmctldHost": f"{self.node}(127.0.0.1)",
             "SlurmctldPort": str(self.ctld_port),
             "SlurmdPort": str(self.slurmd_port),
-            "SlurmUser": "root",
-            "SlurmdUser": "root",
+            "SlurmUser": _user(),
+            "SlurmdUser": _user(),
             "AuthType": "auth/munge",
             "AuthInfo": f"socket={self.munge_socket}",
             "CredType": "cred/munge",
@@ -540,7 +546,7 @@ class SlurmCluster:
 def slurm_cluster_session() -> Iterator[SlurmCluster]:
     """The session's single-node cluster (started on first use, stopped and removed at the end).
 
-    Skips, with the reason, only when the binaries are missing or we are not root; a cluster that is
+    Skips, with the reason, only when the binaries are missing; a cluster that is
     installed but does not come up is an error, not a skip.
     """
     reason = unavailable_reason()

@@ -8,7 +8,10 @@ are observations for /work/team/slurm.md, never asserted tightly.
 from __future__ import annotations
 
 import os
+import pwd
+import shutil
 import socket
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -549,3 +552,41 @@ def _pids_naming(marker: str):
                     yield int(d.name)
             except OSError:
                 continue
+
+
+NON_ROOT_SMOKE = r"""
+import subprocess, sys
+sys.path.insert(0, sys.argv[1])
+from slurm_cluster import SlurmCluster
+with SlurmCluster.start() as c:
+    print("ROOT", c.root, flush=True)
+    job = c.sbatch("-n", "2", "-o", str(c.root / "jobs" / "id.out"), "--wrap", "id -un; srun -n 2 hostname")
+    info = c.wait_for(job, ("COMPLETED", "FAILED", "CANCELLED"), timeout=120)
+    print("STATE", info["JobState"], info["UserId"], flush=True)
+    print("OUT", " ".join((c.root / "jobs" / "id.out").read_text().split()), flush=True)
+"""
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="starts the cluster as another user (needs root to switch)")
+def test_cluster_as_a_non_root_user(tmp_path: Path):
+    _skip_unless_available()
+    setpriv = shutil.which("setpriv")
+    try:
+        nobody = pwd.getpwnam("nobody")
+    except KeyError:
+        pytest.skip("no user nobody")
+    if setpriv is None:
+        pytest.skip("setpriv (util-linux) not installed")
+    argv = [setpriv, f"--reuid={nobody.pw_uid}", f"--regid={nobody.pw_gid}", "--clear-groups"]
+    argv += [sys.executable, "-c", NON_ROOT_SMOKE, str(Path(__file__).parent)]
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "PYTEST_"))}
+    p = subprocess.run(
+        argv, env={**env, "HOME": "/tmp"}, cwd="/tmp", capture_output=True, text=True, timeout=240
+    )
+    assert p.returncode == 0, p.stdout + p.stderr
+    lines = dict(line.split(" ", 1) for line in p.stdout.splitlines() if " " in line)
+    assert lines["STATE"] == f"COMPLETED {nobody.pw_name}({nobody.pw_uid})", p.stdout
+    node = socket.gethostname().split(".")[0]
+    assert lines["OUT"] == f"{nobody.pw_name} {node} {node}", p.stdout
+    assert not Path(lines["ROOT"]).exists()
+    assert list(_pids_naming(lines["ROOT"])) == []
