@@ -294,8 +294,10 @@ class SlurmCluster:
             "PreemptType": "preempt/partition_prio",
             "PreemptMode": "REQUEUE",
             "JobRequeue": "1",
-            # Seconds between SIGTERM and SIGKILL at cancel / time limit (default 30).
-            "KillWait": "2",
+            # Seconds between SIGTERM and SIGKILL at cancel, time limit, preemption (default 30). A job
+            # that exits on SIGTERM ends at once; 10 s leaves a training job on a busy 2-core machine
+            # time to write its checkpoint.
+            "KillWait": "10",
             # Finished jobs stay visible to squeue/scontrol this long (default 300 s); the whole session.
             "MinJobAge": "3600",
             "InactiveLimit": "0",
@@ -522,6 +524,11 @@ class SlurmCluster:
         p = self.run("sinfo", "-h", "-N", "-n", self.node, "-o", "%T", check=False, timeout=15)
         states = p.stdout.split()
         return states[0].upper().rstrip("*~#!%$@^-") if p.returncode == 0 and states else None
+
+    @property
+    def kill_wait(self) -> int:
+        """Seconds between SIGTERM and SIGKILL (``KillWait``)."""
+        return int(self.conf["KillWait"])
 
     def check_alive(self) -> None:
         """Raise :class:`SlurmError` (with the log tails) when a daemon has died."""

@@ -194,11 +194,12 @@ def test_scancel_sends_term_then_kill_after_killwait(slurm_cluster: SlurmCluster
     t0 = time.time()
     slurm_cluster.run("scancel", str(job))
     info = slurm_cluster.wait_for(job, "CANCELLED", timeout=120)
-    timing("scancel -> CANCELLED (TERM ignored, KillWait=2)", time.time() - t0)
+    timing(f"scancel -> CANCELLED (TERM ignored, KillWait={slurm_cluster.kill_wait})", time.time() - t0)
     assert slurm_cluster.run("squeue", "-h", "-j", str(job)).stdout.strip() == ""  # gone from squeue
     ev = events(log)
     assert "got TERM" in ev, log_lines(log)
     assert "exit 3" not in ev  # killed (SIGKILL) while still in its grace period
+    assert time.time() - ev["got TERM"] >= slurm_cluster.kill_wait - 1  # not before KillWait
     assert info["ExitCode"] == "0:9", info  # signal 9
     timing("scancel -> SIGTERM delivered", ev["got TERM"] - t0)
     if "got CONT" in ev:
@@ -213,7 +214,7 @@ def test_scancel_graceful_exit_and_signal_only(slurm_cluster: SlurmCluster, tmp_
     slurm_cluster.run("scancel", str(job))
     info = slurm_cluster.wait_for(job, "CANCELLED")
     assert "exit 3" in events(log), log_lines(log)
-    assert info["ExitCode"].endswith(":15") or info["ExitCode"].startswith("3:"), info
+    assert info["ExitCode"] == "3:0", info  # the process's own exit code (it was the batch step: exec)
 
     # scancel --signal=TERM without --batch: only job *steps* are signalled; a batch-only job gets nothing.
     job2, log2 = signal_job(slurm_cluster, tmp_path, grace=0.2)
