@@ -33,7 +33,7 @@ from pathlib import Path
 from pydantic import BaseModel, ConfigDict, Field
 
 from training.launch import EXIT_CANCELLED, EXIT_DONE
-from training.rundir import write_bytes_atomic
+from training.rundir import RunDir, write_bytes_atomic
 from unit_collect.app.jobs.executor import (
     Executor,
     Launch,
@@ -105,8 +105,9 @@ class SlurmExecutor(Executor):
         self.python = Path(settings.python) if settings.python else Path(sys.executable)
         self._last_poll = 0.0
         self._escalated: set[str] = set()
-        if settings.python is None:  # this interpreter must be one the nodes can run
-            check_shared({"this Python (the venv)": Path(sys.executable)}, self.shared_roots, where="SLURM")
+        if settings.python is None:  # this environment (the venv) must be one the nodes can run
+            where = "the SLURM compute nodes"
+            check_shared({"this Python environment": Path(sys.prefix)}, self.shared_roots, where=where)
 
     @property
     def capacity(self) -> None:
@@ -190,6 +191,10 @@ class SlurmExecutor(Executor):
         return job.external_id is not None
 
 
+#: What slurmstepd writes into the job's output when it kills a job over its memory (no cgroups).
+MEMORY_KILL = "exceeded job memory limit"
+
+
 def ended(
     job: JobRecord, record: Accounting | None, exit_record: tuple[int, str] | None, *, cancelled: bool
 ) -> Observation:
@@ -198,35 +203,29 @@ def ended(
     state = record.state if record is not None else None
     code = exit_record[0] if exit_record is not None else (record.exit_code if record is not None else None)
     stop = exit_record[1] if exit_record is not None else "none"
+    slurm_job = f"SLURM job {job.external_id}"
+
+    def end(to: JobState, error: str | None = None) -> Observation:
+        return Observation("ended", state=to, returncode=code, detail=state, error=error)
+
     if cancelled:
-        return Observation("ended", state=JobState.CANCELLED, returncode=code, detail=state)
-    if state in CLUSTER_STATES or (stop == "time_limit" and code == EXIT_CANCELLED):
-        end = CLUSTER_STATES.get(state or "", JobState.TIMEOUT)
-        error = (
-            f"{CLUSTER_WORDS[end]} (SLURM job {job.external_id}); resume continues from its last checkpoint"
-        )
-        return Observation("ended", state=end, returncode=code, detail=state, error=error)
+        return end(JobState.CANCELLED)
+    if state in CLUSTER_STATES or (stop == "time_limit" and state != "COMPLETED"):
+        to = CLUSTER_STATES.get(state or "", JobState.TIMEOUT)
+        return end(to, f"{CLUSTER_WORDS[to]} ({slurm_job}); resume continues from its last checkpoint")
     if state == "CANCELLED" or (code == EXIT_CANCELLED and stop == "term"):
-        error = f"cancelled on the cluster (scancel of SLURM job {job.external_id}), not by the dashboard"
-        return Observation("ended", state=JobState.CANCELLED, returncode=code, detail=state, error=error)
+        return end(JobState.CANCELLED, f"cancelled on the cluster ({slurm_job}), not by the dashboard")
     if state == "COMPLETED" or (state is None and code == EXIT_DONE):
-        return Observation("ended", state=JobState.SUCCEEDED, returncode=code, detail=state)
+        return end(JobState.SUCCEEDED)
     if record is None and exit_record is None:
-        error = (
-            f"SLURM job {job.external_id} is unknown to squeue, scontrol and sacct and left no exit "
-            "record: it was killed before its end (see job.log); resume it"
+        return end(
+            JobState.FAILED,
+            f"{slurm_job} is unknown to squeue, scontrol and sacct and left no exit record: it was "
+            "killed before its end (see job.log); resume it",
         )
-        return Observation("ended", state=JobState.FAILED, error=error)
-    if state == "OUT_OF_MEMORY":
-        error = f"out of memory: the cluster killed SLURM job {job.external_id} over its memory limit"
-        return Observation("ended", state=JobState.FAILED, returncode=code, detail=state, error=error)
-    return Observation(
-        "ended",
-        state=JobState.FAILED,
-        returncode=code,
-        detail=state,
-        error=failure_reason(Path(job.run_dir), code),
-    )
+    if state == "OUT_OF_MEMORY" or MEMORY_KILL in RunDir(job.run_dir).log_tail().lower():
+        return end(JobState.FAILED, f"out of memory: the cluster killed {slurm_job} over its memory limit")
+    return end(JobState.FAILED, failure_reason(Path(job.run_dir), code))
 
 
 def _cancel_mark(job: JobRecord) -> Path:
