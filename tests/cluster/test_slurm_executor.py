@@ -292,3 +292,19 @@ def test_train_command_submits_to_slurm_and_waits_for_the_job(cluster, tmp_path:
     assert json.loads(headline)["steps"] == 3  # the job's own output, followed from job.log
     assert RunDir(out).read_summary()["steps"] == 3
     assert "#SBATCH --time=5" in (out / "slurm" / "launch-1.sbatch").read_text()
+
+
+def test_bench_jobs_measures_each_executor_against_the_direct_run(
+    cluster, tmp_path: Path, monkeypatch
+) -> None:
+    from unit_collect.app.jobs.bench import bench_jobs
+
+    monkeypatch.setenv("STAND_IN_STEPS", "100000")
+    config = slurm_config(tmp_path, tmp_path)
+    result = bench_jobs(["local", "slurm"], config=config, repeats=1, folder=tmp_path, command=STAND_IN)
+    assert [e.executor for e in result.executors] == ["local", "slurm"]
+    for timing in (result.direct, *result.executors):
+        assert timing.first_step_s > 0 and timing.cancel_s > 0 and len(timing.cancel_samples) == 1
+    slurm = result.executors[1]
+    assert slurm.overhead_first_step_s == round(slurm.first_step_s - result.direct.first_step_s, 3)
+    assert "slurm" in result.report() and list(tmp_path.glob("bench-jobs-*")) == []  # cleaned up

@@ -172,3 +172,32 @@ def follow(executor: Any, launch: Any, external_id: str | None) -> int:
         if seen is not None and seen.phase == "running":
             record = record.model_copy(update={"state": JobState.RUNNING})
         time.sleep(0.5)
+
+
+def register_bench(bench: typer.Typer) -> None:
+    """Add `bench jobs` to the bench group."""
+
+    @bench.command("jobs")
+    def bench_jobs(
+        executors: list[str] = typer.Option(
+            ["local"], "--executor", help="Executors to measure (repeatable): local, slurm."
+        ),
+        executor_config: Path | None = typer.Option(None, "--executor-config", help=CONFIG_HELP),
+        repeats: int = typer.Option(3, min=1, max=20, help="Launches per executor (the median is reported)."),
+        folder: Path | None = typer.Option(
+            None, "--dir", help="Where the bench's dataset and runs go (default: a temporary folder)."
+        ),
+        out: Path | None = typer.Option(None, "--json-out", help="Also write the figures as JSON here."),
+    ) -> None:
+        """Per executor: seconds from submit to the job's first training step and from cancel to its end,
+        against the same tiny pretraining started directly (the baseline, in the same run)."""
+        from unit_collect.app.jobs.bench import bench_jobs as run_bench
+        from unit_collect.app.jobs.executor import ExecutorError
+
+        try:
+            result = run_bench(executors, config=executor_config, repeats=repeats, folder=folder)
+        except ExecutorError as exc:
+            raise fail(str(exc)) from None
+        typer.echo(result.report())
+        if out is not None:
+            out.write_text(result.model_dump_json(indent=2))

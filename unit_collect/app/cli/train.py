@@ -311,7 +311,8 @@ def _bench_train(
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
-    """Add the `train` group (one command per job kind, and describe), `bench train` and `bench policy`."""
+    """Add the `train` group (one command per job kind, and describe), `bench train`, `bench policy` and
+    `bench jobs`."""
     train_app = typer.Typer(
         help="Train UniT and its downstream heads (run directories: docs/training.md).", no_args_is_help=True
     )
@@ -321,3 +322,4 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     app.add_typer(train_app, name="train")
     bench.command("train")(_bench_train)
     policy_cli.register_bench(bench)
+    submit.register_bench(bench)
