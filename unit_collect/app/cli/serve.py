@@ -9,7 +9,7 @@ from typing import Any
 import typer
 
 from unit_collect.app.cli.options import parse_size
-from unit_collect.app.cli.submit import CONFIG_HELP
+from unit_collect.app.cli.submit import CONFIG_HELP, ExecutorName
 
 
 def run_server(*, host: str, token: str | None, **fields: Any) -> None:
@@ -116,11 +116,14 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         sim_render_size: str | None = typer.Option(
             None, help="Simulated Mini render size HxW, e.g. 120x160 (faster than 240x320 on a busy CPU)."
         ),
-        executor: str = typer.Option(
-            "local", help="Where training jobs run: local (subprocesses) or slurm (docs/cluster.md)."
+        executor: ExecutorName = typer.Option(
+            ExecutorName.local,
+            envvar="UNIT_COLLECT_EXECUTOR",
+            help="Where training jobs run: local (subprocesses) or slurm (docs/cluster.md).",
         ),
         executor_config: Path | None = typer.Option(
             None,
+            envvar="UNIT_COLLECT_EXECUTOR_CONFIG",
             help=CONFIG_HELP,
         ),
     ) -> None:
@@ -137,7 +140,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             job_slots=job_slots,
             gpus=gpu,
             sim_render_size=parse_size(sim_render_size),
-            executor=executor,
+            executor=executor.value,
             executor_config=executor_config,
         )
 

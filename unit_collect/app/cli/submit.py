@@ -16,6 +16,7 @@ import shlex
 import sys
 import time
 from dataclasses import asdict, dataclass
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -25,13 +26,20 @@ from training.launch import EXIT_CANCELLED, EXIT_DONE, EXIT_FAILED
 from unit_collect.app.cli.job_runner import JobOptions, fail
 
 EXECUTOR_HELP = "Where the job runs: local (this machine) or slurm (docs/cluster.md)."
+
+
+class ExecutorName(str, Enum):
+    local = "local"
+    slurm = "slurm"
+
+
 CONFIG_HELP = (
     "Executor config file (default: $UNIT_COLLECT_EXECUTOR_CONFIG, ~/.config/unit-collect/executor.yaml)."
 )
 
 # name, type, typer option: the options of ExecutorOptions, after the job's own in --help.
 EXECUTOR_PARAMETERS: tuple[tuple[str, Any, Any], ...] = (
-    ("executor", str, typer.Option("local", "--executor", help=EXECUTOR_HELP)),
+    ("executor", ExecutorName, typer.Option(ExecutorName.local, "--executor", help=EXECUTOR_HELP)),
     ("executor_config", Path | None, typer.Option(None, "--executor-config", help=CONFIG_HELP)),
     ("partition", str | None, typer.Option(None, "--slurm-partition", help="SLURM partition.")),
     ("gpus", int | None, typer.Option(None, "--gpus", min=0, help="GPUs per node (slurm).")),
@@ -65,7 +73,7 @@ _OPTION_NAMES = {name: option.param_decls[0] for name, _, option in EXECUTOR_PAR
 class ExecutorOptions:
     """Where a training command runs, and a cluster job's resources (None: the config file's default)."""
 
-    executor: str
+    executor: ExecutorName
     executor_config: Path | None
     partition: str | None
     gpus: int | None
@@ -107,7 +115,7 @@ def submit_job(kind: Any, cfg: Any, *, out: Path, job: JobOptions, where: Execut
     run = RunDir(out.absolute())
     resumes = job.resumes(out)
     try:
-        executor = make_executor(where.executor, load_settings(where.executor_config))
+        executor = make_executor(where.executor.value, load_settings(where.executor_config))
         resources = executor.validate_resources(resources)
         executor.check_paths({"--out": run.path, **config_paths(cfg)})
     except ValidationError as exc:
@@ -179,8 +187,8 @@ def register_bench(bench: typer.Typer) -> None:
 
     @bench.command("jobs")
     def bench_jobs(
-        executors: list[str] = typer.Option(
-            ["local"], "--executor", help="Executors to measure (repeatable): local, slurm."
+        executors: list[ExecutorName] = typer.Option(
+            [ExecutorName.local], "--executor", help="Executors to measure (repeatable): local, slurm."
         ),
         executor_config: Path | None = typer.Option(None, "--executor-config", help=CONFIG_HELP),
         repeats: int = typer.Option(3, min=1, max=20, help="Launches per executor (the median is reported)."),
@@ -195,7 +203,9 @@ def register_bench(bench: typer.Typer) -> None:
         from unit_collect.app.jobs.executor import ExecutorError
 
         try:
-            result = run_bench(executors, config=executor_config, repeats=repeats, folder=folder)
+            result = run_bench(
+                [e.value for e in executors], config=executor_config, repeats=repeats, folder=folder
+            )
         except ExecutorError as exc:
             raise fail(str(exc)) from None
         typer.echo(result.report())

@@ -220,7 +220,7 @@ def kind_command(kind: JobKind, shortcuts: Shortcuts | None = None) -> Callable[
         cfg = resolve_config(
             kind.model, preset=preset_name, presets=dict(kind.presets), out=out, job=job, flags=flags
         )
-        if where.executor != "local":
+        if where.executor != submit.ExecutorName.local:
             raise typer.Exit(submit.submit_job(kind, cfg, out=out, job=job, where=where))
         where.refuse_cluster_options()
         relaunch_under_torchrun(job, out)
