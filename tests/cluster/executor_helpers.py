@@ -24,7 +24,16 @@ from unit_collect.app.jobs.settings import load_settings, make_executor  # noqa:
 STAND_IN = [sys.executable, str(ROOT / "tests" / "service" / "stand_in_trainer.py")]
 T = TypeVar("T")
 
-__all__ = ["ROOT", "STAND_IN", "make_dataset", "point_at", "slurm_config", "slurm_queue", "wait_until"]
+__all__ = [
+    "ROOT",
+    "STAND_IN",
+    "make_dataset",
+    "point_at",
+    "slurm_config",
+    "slurm_queue",
+    "slurm_service",
+    "wait_until",
+]
 
 
 def point_at(cluster: Any, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -43,6 +52,16 @@ def slurm_config(folder: Path, shared: Path, **defaults: Any) -> Path:
     settings = {"shared_roots": [str(shared), str(ROOT)], "poll_s": 0.5, "cancel_grace_s": 30}
     path.write_text(yaml.safe_dump({"slurm": {**settings, "defaults": resources}}))
     return path
+
+
+def slurm_service(data_dir: Path, config: Path) -> Any:
+    """The dashboard's settings for ``data_dir`` with its jobs on the SLURM executor of ``config`` (no
+    sensor, no mocap, no viewer: these tests are about jobs)."""
+    from unit_collect.app.service.settings import ServiceSettings
+
+    return ServiceSettings(
+        data_dir=data_dir, sensor="none", mocap="none", viewer=False, executor="slurm", executor_config=config
+    )
 
 
 def slurm_queue(folder: Path, config: Path, *, command: list[str] | None = None) -> JobQueue:

@@ -16,7 +16,16 @@ import sys
 from pathlib import Path
 
 import pytest
-from executor_helpers import ROOT, STAND_IN, make_dataset, point_at, slurm_config, slurm_queue, wait_until
+from executor_helpers import (
+    ROOT,
+    STAND_IN,
+    make_dataset,
+    point_at,
+    slurm_config,
+    slurm_queue,
+    slurm_service,
+    wait_until,
+)
 from fastapi.testclient import TestClient
 
 from training.rundir import RunDir
@@ -43,18 +52,10 @@ def test_dashboard_jobs_on_slurm_progress_cancel_resume_and_a_chained_pose_head(
     cluster, tmp_path: Path
 ) -> None:
     from unit_collect.app.service.app import create_app
-    from unit_collect.app.service.settings import ServiceSettings
 
     data_dir = tmp_path / "data"
     make_dataset(data_dir / "datasets" / "ds", ["ball", "nut", "ball", "nut", "ball", "nut"])
-    settings = ServiceSettings(
-        data_dir=data_dir,
-        sensor="none",
-        mocap="none",
-        viewer=False,
-        executor="slurm",
-        executor_config=slurm_config(tmp_path, tmp_path),
-    )
+    settings = slurm_service(data_dir, slurm_config(tmp_path, tmp_path))
     with TestClient(create_app(settings), base_url="http://127.0.0.1") as client:
         info = client.get("/api/jobs/executor").json()
         assert info["name"] == "slurm" and "time" in info["resources_schema"]["properties"]

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
-from executor_helpers import make_dataset, slurm_config
+from executor_helpers import make_dataset, slurm_config, slurm_service
 from pydantic import ValidationError
 from typer.testing import CliRunner
 
@@ -144,14 +144,7 @@ def test_paths_the_cluster_cannot_see_are_refused_by_the_api(tmp_path: Path) -> 
     make_dataset(data_dir / "datasets" / "ds", ["ball", "nut"])
     shared = tmp_path / "shared"  # the cluster sees this folder and the checkout, not the data dir
     shared.mkdir()
-    settings = ServiceSettings(
-        data_dir=data_dir,
-        sensor="none",
-        mocap="none",
-        viewer=False,
-        executor="slurm",
-        executor_config=slurm_config(tmp_path, shared),
-    )
+    settings = slurm_service(data_dir, slurm_config(tmp_path, shared))
     with TestClient(create_app(settings), base_url="http://127.0.0.1") as client:
         r = client.post("/api/jobs", json={"kind": "pretrain", "dataset": "ds"})
         assert r.status_code == 422, r.text

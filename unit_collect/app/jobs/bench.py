@@ -1,11 +1,12 @@
 """`unit-collect bench jobs`: what each executor adds to a job's start and to its cancel.
 
-For every executor named, ``repeats`` times: a tiny pretraining (the real ``unit-collect train``, one
-step logged at a time, never reaching its end) is submitted through a :class:`JobQueue` on that
-executor; measured are the seconds from ``submit`` to its first ``metrics.jsonl`` line (its first
-training step) and from ``cancel`` to the queue showing it ended. The baseline, in the same run, is the
-same command started directly as a subprocess (first step) and sent SIGTERM (its exit): the difference
-is the executor's overhead (for SLURM: sbatch, the scheduler, srun, and the queue's squeue polling).
+For every executor named, ``repeats`` times (interleaved with the baseline): a tiny pretraining (the
+real ``unit-collect train``, one step logged at a time, never reaching its end) is submitted through a
+:class:`JobQueue` on that executor; measured are the seconds from ``submit`` to its first
+``metrics.jsonl`` line (its first training step) and from ``cancel`` to the queue showing it ended. The
+baseline, in the same run, is the same command started directly as a subprocess (first step) and sent
+SIGTERM (its exit): the difference is the executor's overhead (for SLURM: sbatch, the scheduler, srun,
+and the queue's squeue polling).
 """
 
 from __future__ import annotations
@@ -180,15 +181,20 @@ def bench_jobs(
         for executor in made:
             executor.check_paths({"bench folder (--dir)": root})
         dataset = _write_dataset(root / "dataset")
-        direct = [
-            _direct(command or default_train_command(), dataset, root / f"direct-{i}") for i in range(repeats)
-        ]
+        # Interleaved (direct, then each executor, repeats times) so that a change in the machine's
+        # load during the run weighs on all of them alike.
+        direct: list[tuple[float, float]] = []
+        queued: dict[str, list[tuple[float, float]]] = {e.name: [] for e in made}
+        for i in range(repeats):
+            direct.append(_direct(command or default_train_command(), dataset, root / f"direct-{i}"))
+            for executor in made:
+                queued[executor.name].append(
+                    _queued(executor, command, root / f"{executor.name}-{i}", dataset)
+                )
         timings = []
         base = _timing(direct)
         for executor in made:
-            samples = [
-                _queued(executor, command, root / f"{executor.name}-{i}", dataset) for i in range(repeats)
-            ]
+            samples = queued[executor.name]
             t = _timing(samples)
             timings.append(
                 ExecutorTiming(
