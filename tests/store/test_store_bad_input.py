@@ -103,10 +103,10 @@ def _fail_writes_after(monkeypatch: pytest.MonkeyPatch, allowed: int, match: str
                 raise OSError(errno.ENOSPC, "No space left on device", str(path))
         real(path, data, fsync=fsync)
 
-    monkeypatch.setattr(chunk_io, "write_file_atomic", write)
-    import unit_collect.core.store.store as store_module
-
-    monkeypatch.setattr(store_module, "write_file_atomic", write)
+    for module in list(sys.modules.values()):
+        in_store = getattr(module, "__name__", "").startswith("unit_collect.core.store")
+        if in_store and getattr(module, "write_file_atomic", None) is real:
+            monkeypatch.setattr(module, "write_file_atomic", write)
 
 
 def test_full_disk_mid_episode_keeps_committed_episodes(filled, dataset: Path, monkeypatch) -> None:
@@ -216,8 +216,10 @@ def test_reader_during_a_live_write_sees_committed_episodes_only(filled, dataset
             ep.append(frame(1, i))
         reader = EpisodeStore.open(dataset)
         assert reader.n_episodes == 1 and reader.n_frames == 3
-        report = reader.verify()
-        assert report.ok and any("uncommitted rows" in p.message for p in report.problems)
+        report = reader.verify()  # the staged frames are past the published length: nobody sees them
+        assert report.clean and report.exit_code == 0
+        assert any(p.severity == "info" and "in flight" in p.message for p in report.problems)
+        assert reader.zarr_array(cv.TACTILE_KEY).shape[0] == 3
         with pytest.raises(IndexError):
             reader.read_frames(cv.TACTILE_KEY, [3])
     assert EpisodeStore.open(dataset).n_episodes == 2

@@ -84,7 +84,7 @@ def test_read_frames_matches_zarr_in_any_order(filled) -> None:
 
 def test_read_frames_decodes_each_chunk_once(filled, monkeypatch) -> None:
     store = filled(4, 6)
-    handle = store._array(cv.TACTILE_KEY)
+    handle = store.table.array(cv.TACTILE_KEY)
     assert handle.chunks[0] == 1  # one frame per chunk: the per-frame decode path
     decoded: list[int] = []
     real = type(handle)._decode_frame_into
@@ -101,7 +101,7 @@ def test_read_frames_decodes_each_chunk_once(filled, monkeypatch) -> None:
     expected = root[f"data/{cv.TACTILE_KEY}"].get_orthogonal_selection((np.array(idx),))
     np.testing.assert_array_equal(got, expected)
     # Low-dim keys hold many frames per chunk: unsorted indices still decode each chunk once.
-    pose = store._array(cv.POSE6D_KEY)
+    pose = store.table.array(cv.POSE6D_KEY)
     chunks: list[int] = []
     real_chunk = type(pose).decode_chunk
 

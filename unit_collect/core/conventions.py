@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from typing import Final, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict
 
 # --- data keys (diffusion_policy / UniT replay-buffer names) --------------------------------------
@@ -48,6 +49,27 @@ TIME_UNIT: Final = "s"
 TIME_BASE: Final = "host wall clock, seconds since the UTC epoch, at capture"
 POSE_FRAME: Final = "sensor"  # 6Dpose is T_sensor_object
 WORLD_UP: Final = "z"
+
+# --- what counts as an image key ----------------------------------------------------------------------
+#: The smallest height and width of an image frame: smaller uint8 grids are features, not pictures.
+MIN_IMAGE_SIDE: Final = 32
+IMAGE_CHANNELS: Final = (1, 3, 4)
+
+
+def is_image(frame_shape: tuple[int, ...], dtype: object) -> bool:
+    """THE rule for "is this per-frame key an image?", used by the store (1-frame chunks, the image codec),
+    the loader (scaled to [0, 1], resized, channels first) and the split audit.
+
+    An image frame is uint8, ``(H, W)`` or ``(H, W, C)`` with ``C`` in 1, 3 or 4, and both ``H`` and ``W``
+    at least :data:`MIN_IMAGE_SIDE` (32) pixels: a 48x48 thumbnail is an image, a 7x9 marker grid is not.
+    """
+    shape = tuple(int(v) for v in frame_shape)
+    if np.dtype(dtype) != np.uint8 or len(shape) not in (2, 3):  # type: ignore[call-overload]
+        return False
+    if len(shape) == 3 and shape[2] not in IMAGE_CHANNELS:
+        return False
+    return min(shape[:2]) >= MIN_IMAGE_SIDE
+
 
 DEFAULT_RATE_HZ: Final = 10.0
 DEFAULT_TARGET_MINUTES: Final = 20.0

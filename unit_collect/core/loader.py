@@ -2,9 +2,10 @@
 
 This module imports torch; nothing in the web service imports it (training runs in subprocesses).
 
-A sample is a dict of tensors, one per chosen key. Images (uint8 ``(H, W, 3)`` / ``(H, W)`` keys) come
-out as float32 ``(3, 128, 160)`` in ``[0, 1]``: scaled first, then resized bilinearly (half-pixel
-centres, no antialiasing: what ``torch.nn.functional.interpolate(mode="bilinear")`` does), colour order
+A sample is a dict of tensors, one per chosen key. Images (by the one rule,
+:func:`unit_collect.core.conventions.is_image`: uint8 ``(H, W[, C])``, at least 32x32) come out as
+float32 ``(3, 128, 160)`` in ``[0, 1]``: scaled first, then resized bilinearly (half-pixel centres, no
+antialiasing: what ``torch.nn.functional.interpolate(mode="bilinear")`` does), colour order
 as stored (BGR for our stores and UniT's). Other keys keep their stored dtype and shape. With
 ``horizon=H`` a sample is ``H`` consecutive frames of ONE episode, each tensor gaining a leading ``H``
 axis; windows may start up to ``pad_before`` frames before an episode's first frame and end up to
@@ -53,13 +54,6 @@ POSE_KEYS: frozenset[str] = frozenset({cv.POSE6D_KEY, cv.POSE3D_KEY})
 
 class LoaderError(ValueError):
     """The dataset cannot be loaded as asked (unknown key, bad horizon, empty side, ...)."""
-
-
-def _is_image(shape: tuple[int, ...], dtype: np.dtype) -> bool:
-    """uint8 frames of at least 32x32 pixels, grey or with 1, 3 or 4 channels."""
-    if dtype != np.uint8 or len(shape) not in (2, 3):
-        return False
-    return shape[0] >= 32 and shape[1] >= 32 and (len(shape) == 2 or shape[2] in (1, 3, 4))
 
 
 def _check_image_hw(image_hw: Any) -> tuple[int, int]:
@@ -185,7 +179,7 @@ class TactileDataset(PerProcessStore, Dataset):
                     f"{self.dataset_dir}: unknown key(s) {', '.join(unknown)}; "
                     f"the store has {', '.join(available)}"
                 )
-            self.image_keys = [k for k in self.keys if _is_image(store.spec(k).shape, store.spec(k).dtype)]
+            self.image_keys = [k for k in self.keys if cv.is_image(store.spec(k).shape, store.spec(k).dtype)]
             self.split = self._resolve_split(store, split)
             episodes = self._episodes_of_side(store)
             if drop_invalid is None:

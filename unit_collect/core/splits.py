@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from unit_collect.core import conventions as cv
 from unit_collect.core.conventions import DEFAULT_SPLIT_SEED
 from unit_collect.core.store import EpisodeMeta
 
@@ -529,11 +530,7 @@ class LeakageReport(BaseModel):
 
 
 def _default_image_key(store: EpisodeStore) -> str:
-    def is_image(key: str) -> bool:
-        spec = store.spec(key)
-        return spec.dtype == np.uint8 and len(spec.shape) in (2, 3) and min(spec.shape[:2]) >= 24
-
-    keys = [k for k in store.keys if is_image(k)]
+    keys = [k for k in store.keys if cv.is_image(store.spec(k).shape, store.spec(k).dtype)]
     if not keys:
         raise SplitError(f"{store.path} has no uint8 image key to audit (keys: {', '.join(store.keys)})")
     return "tactile_image" if "tactile_image" in keys else keys[0]

@@ -1,7 +1,9 @@
 """`unit-collect store info|verify|compact|merge` and `unit-collect bench store`.
 
 Errors a user can cause (a path that is not a store, a store locked by a recorder, incompatible
-stores) print one line and exit with status 2; a store that fails ``verify`` exits with status 1.
+stores) print one line and exit with status 2. ``verify`` exits 0 when the store is clean, 1 on any
+error (committed data missing or damaged), 3 when it reports only warnings (leftovers that the next
+writer repairs, or files another tool changed).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import typer
 
 EXIT_PROBLEMS = 1
 EXIT_BAD_INPUT = 2
+EXIT_WARNINGS = 3
 
 DatasetArg = typer.Argument(..., help="Dataset directory (holds replay_buffer.zarr) or the .zarr itself.")
 
@@ -61,15 +64,16 @@ def verify(
 ) -> None:
     """Check a store: episode ends, array lengths, metadata, and that every chunk decodes.
 
-    Exit status 0 when sound, 1 when any error is found (each one names the array and chunk).
+    Exit status 0 when clean, 1 when any error is found (each one names the array and chunk), 3 when
+    only warnings are (e.g. what an interrupted write left: the next open for writing repairs it).
     """
     from unit_collect.core.store import EpisodeStore
 
     with _user_errors(), EpisodeStore.open(dataset, mode="r") as store:
         report = store.verify(decode=not quick)
     typer.echo(report.model_dump_json(indent=2) if as_json else report.summary())
-    if not report.ok:
-        raise typer.Exit(EXIT_PROBLEMS)
+    if report.exit_code:
+        raise typer.Exit(report.exit_code)
 
 
 def compact(

@@ -2,7 +2,8 @@
 
 Measured on real GelSight Mini frames (taxim's calibration pack, 240x320 after INTER_AREA), one core:
 
-- Images (uint8 ``(H, W)`` / ``(H, W, C)`` frames of at least 64x64): one frame per chunk, so a random
+- Images (:func:`unit_collect.core.conventions.is_image`: uint8 ``(H, W[, C])``, at least 32x32): one
+  frame per chunk, so a random
   training read decodes exactly one small file. Default ``"lossless"`` = Blosc **lz4 level 5 with
   bit-shuffle** (Blosc's automatic block size; forcing larger blocks changed nothing measurable):
   ~1.5x smaller than raw, encodes ~3,000-3,500 frames/s, and gives ~3,500-4,000 random reads +
@@ -36,7 +37,6 @@ IMAGE_BLOCK_BYTES = 256 * 1024
 
 LOWDIM_CHUNK_BYTES = 64 * 1024
 LOWDIM_MAX_CHUNK_FRAMES = 8192
-MIN_IMAGE_PIXELS = 64 * 64
 
 #: Expected per-frame shape and dtype of the standard keys (any other key is free-form).
 STANDARD_KEYS: dict[str, tuple[tuple[int, ...], np.dtype]] = {
@@ -96,15 +96,6 @@ class JpegCodec(Codec):
 numcodecs.register_codec(JpegCodec)
 
 
-def is_image(frame_shape: tuple[int, ...], dtype: np.dtype) -> bool:
-    """True if per-frame arrays of this shape and dtype are stored as images (1-frame chunks)."""
-    if np.dtype(dtype) != np.uint8 or len(frame_shape) not in (2, 3):
-        return False
-    if len(frame_shape) == 3 and frame_shape[2] not in (1, 3, 4):
-        return False
-    return frame_shape[0] * frame_shape[1] >= MIN_IMAGE_PIXELS
-
-
 def image_compressor(name: str, *, jpeg_quality: int = 95) -> Codec:
     """The compressor for image arrays named by ``name`` (one of :data:`IMAGE_CODECS`)."""
     if name == "lossless":
@@ -127,7 +118,7 @@ def lowdim_compressor() -> Codec:
 
 def chunk_frames(frame_shape: tuple[int, ...], dtype: np.dtype) -> int:
     """Time-chunk length: 1 for images, about 64 KiB worth of frames otherwise."""
-    if is_image(frame_shape, dtype):
+    if cv.is_image(frame_shape, dtype):
         return 1
     frame_bytes = max(1, int(np.prod(frame_shape, dtype=np.int64)) * np.dtype(dtype).itemsize)
     return int(np.clip(LOWDIM_CHUNK_BYTES // frame_bytes, 1, LOWDIM_MAX_CHUNK_FRAMES))
@@ -137,7 +128,7 @@ def compressor_for(
     frame_shape: tuple[int, ...], dtype: np.dtype, image_codec: str, jpeg_quality: int
 ) -> Codec:
     """The compressor for a new array with this per-frame shape and dtype."""
-    if is_image(frame_shape, dtype):
+    if cv.is_image(frame_shape, dtype):
         if image_codec == "jpeg" and not (len(frame_shape) == 2 or frame_shape[2] in (1, 3)):
             return image_compressor("lossless")
         return image_compressor(image_codec, jpeg_quality=jpeg_quality)

@@ -1,234 +1,36 @@
-"""Whole-store operations: ``verify``, ``compact``, ``merge`` and ``info`` (and their pydantic reports).
+"""Whole-store operations: ``compact``, ``merge`` and ``info`` (and their pydantic reports); ``verify``
+is :mod:`unit_collect.core.store.verify`.
 
-They are reached through :class:`~unit_collect.core.store.EpisodeStore` methods and the
-``unit-collect store ...`` commands.
+They work on :class:`~unit_collect.core.store.table.ArrayTable` objects and are reached through
+:class:`~unit_collect.core.store.EpisodeStore` methods and the ``unit-collect store ...`` commands.
 """
 
 from __future__ import annotations
 
-import json
 import logging
-import math
 import os
 import shutil
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any
 
-import numcodecs
 import numpy as np
-import zarr
 from pydantic import BaseModel, Field
 
-from unit_collect.core.store.chunks import (
-    PARTIAL_SUFFIX,
-    ArrayHandle,
-    ChunkArray,
-    open_handle,
-    write_error,
-    write_file_atomic,
-)
+from unit_collect.core.store.chunks import ArrayHandle, ChunkArray, write_error
 from unit_collect.core.store.errors import (
     CorruptStoreError,
     FrameError,
     IncompatibleStoreError,
     StoreError,
-    count_noun,
 )
+from unit_collect.core.store.layout import RESERVED_ATTRS, ZARR_NAME
 from unit_collect.core.store.meta import EpisodeMeta
+from unit_collect.core.store.publish import exchange_dirs
 from unit_collect.core.store.schema import KeySpec
-
-if TYPE_CHECKING:
-    from unit_collect.core.store.store import EpisodeStore
+from unit_collect.core.store.table import ArrayTable
+from unit_collect.core.store.writer import EpisodeWriter
 
 logger = logging.getLogger(__name__)
-
-
-# ---------------------------------------------------------------------------------------- verify
-class Problem(BaseModel):
-    """One finding of :func:`verify_store`."""
-
-    severity: Literal["error", "warning"]
-    where: str = Field(
-        description="Array, chunk file or episode concerned, e.g. 'data/tactile_image/12.0.0.0'."
-    )
-    message: str
-
-
-class VerifyReport(BaseModel):
-    """Result of ``store.verify()``: ``ok`` is False when any problem is an error."""
-
-    path: str
-    ok: bool
-    n_episodes: int
-    n_frames: int
-    chunks_checked: int = Field(
-        description="Chunks decoded, or with decode=False (``--quick``) chunk files found on disk."
-    )
-    decoded: bool = Field(True, description="False for a quick check (chunk files listed, not decoded).")
-    problems: list[Problem] = Field(default_factory=list)
-
-    @property
-    def errors(self) -> list[Problem]:
-        return [p for p in self.problems if p.severity == "error"]
-
-    def summary(self) -> str:
-        """Human-readable lines for the CLI."""
-        head = "OK" if self.ok else f"{len(self.errors)} ERROR(S)"
-        lines = [
-            f"{head}: {self.path}: {count_noun(self.n_episodes, 'episode')}, "
-            f"{count_noun(self.n_frames, 'frame')}, "
-            f"{count_noun(self.chunks_checked, 'chunk')} "
-            f"{'decoded' if self.decoded else 'present (quick: not decoded)'}"
-        ]
-        lines += [f"  {p.severity}: {p.where}: {p.message}" for p in self.problems]
-        return "\n".join(lines)
-
-
-def _check_array(arr: ArrayHandle, n: int, decode: bool, native: bool, problems: list[Problem]) -> int:
-    """Length, presence of every committed chunk file and (with ``decode``) its contents, of one array;
-    returns the chunks checked."""
-    name = arr.name
-    if arr.shape[0] < n:
-        problems.append(
-            Problem(severity="error", where=name, message=f"has {arr.shape[0]} rows, committed {n}")
-        )
-        n = arr.shape[0]
-    elif arr.shape[0] > n:
-        problems.append(
-            Problem(
-                severity="warning",
-                where=name,
-                message=f"has {arr.shape[0] - n} uncommitted rows past {n} (a write in flight, or a crash: "
-                "the next open with mode='a' repairs it)",
-            )
-        )
-    if n == 0:
-        return 0
-    step = arr.chunks[0]
-    n_chunks = math.ceil(n / step)
-    if not isinstance(arr, ChunkArray):  # not plain zarr 2 time chunks: let zarr decode block by block
-        if not decode:
-            return 0
-        for c in range(n_chunks):
-            try:
-                arr.read_range(c * step, min(n, (c + 1) * step))
-            except Exception as exc:
-                problems.append(
-                    Problem(severity="error", where=f"{name} rows {c * step}..", message=str(exc))
-                )
-        return n_chunks
-    present = set(os.listdir(arr.array_dir))  # one listing instead of a stat per chunk
-    checked = 0
-    for c in range(n_chunks):
-        if arr.chunk_key(c) not in present:
-            # We write every chunk; other writers may skip chunks equal to the fill value.
-            severity: Literal["error", "warning"] = "error" if native else "warning"
-            problems.append(
-                Problem(
-                    severity=severity,
-                    where=f"{name}/{arr.chunk_key(c)}",
-                    message=f"chunk file is missing (reads as fill value {arr.fill_value})",
-                )
-            )
-            continue
-        checked += 1
-        if not decode:
-            continue
-        try:
-            arr.decode_chunk(c)
-        except CorruptStoreError as exc:
-            problems.append(Problem(severity="error", where=f"{name}/{arr.chunk_key(c)}", message=str(exc)))
-    return checked
-
-
-def verify_store(store: EpisodeStore, *, decode: bool = True) -> VerifyReport:
-    """Check episode ends, array lengths, metadata and (with ``decode``) every committed chunk."""
-    problems: list[Problem] = []
-    zdir = store.zarr_path
-    n = store.n_frames
-    ends = store.episode_ends
-    zarr_ends = np.asarray(store._root["meta/episode_ends"][:], dtype=np.int64)
-    if not np.array_equal(zarr_ends, ends):
-        problems.append(
-            Problem(
-                severity="warning",
-                where="meta/episode_ends",
-                message=f"{len(zarr_ends)} entries differ from the {len(ends)} committed episode records "
-                "(interrupted commit: the next open with mode='a' rewrites it)",
-            )
-        )
-    if len(ends) and ends.min() < 0:
-        problems.append(Problem(severity="error", where="meta/episode_ends", message="ends are negative"))
-    elif len(ends) and np.any(np.diff(ends) < 0):
-        problems.append(
-            Problem(severity="error", where="meta/episode_ends", message="ends are not non-decreasing")
-        )
-    if not store.keys and n:
-        problems.append(
-            Problem(severity="error", where="data", message=f"no arrays but {n} committed frames")
-        )
-    chunks = 0
-    for key in store.keys:
-        chunks += _check_array(store._arrays[key], n, decode, store.is_native, problems)
-    uuids = [m.uuid for m in store._metas]
-    dups = sorted({u for u in uuids if uuids.count(u) > 1})
-    if dups:
-        problems.append(
-            Problem(severity="error", where=".zattrs episodes", message=f"duplicate uuids {dups}")
-        )
-    for i, meta in enumerate(store._metas):
-        if meta.trim is not None and meta.trim[1] > (meta.n_frames or 0):
-            problems.append(
-                Problem(severity="error", where=f"episode {i}", message=f"trim {meta.trim} past its end")
-            )
-    for stream in store.raw_streams:
-        expected = store._raw_committed(stream)
-        for arr in store._raw_arrays[stream].values():
-            chunks += _check_array(arr, expected, decode, store.is_native, problems)
-        rends = np.asarray(store._root[f"raw/{stream}/meta/episode_ends"][:], dtype=np.int64)
-        want = np.cumsum([m.raw_samples.get(stream, 0) for m in store._metas]).astype(np.int64)
-        if not np.array_equal(rends, want):
-            problems.append(
-                Problem(
-                    severity="warning",
-                    where=f"raw/{stream}/meta/episode_ends",
-                    message="differs from the records",
-                )
-            )
-    writing = store.path / ".unit_collect_writing.json"
-    if writing.exists():
-        try:
-            pid = json.loads(writing.read_text()).get("pid")
-        except ValueError:
-            pid = None
-        problems.append(
-            Problem(
-                severity="warning",
-                where=str(writing),
-                message=f"a write by pid {pid} is in flight or was interrupted (mode='a' open recovers it)",
-            )
-        )
-    partial = sum(
-        1 for _d, dirs, files in os.walk(zdir) for f in [*dirs, *files] if f.endswith(PARTIAL_SUFFIX)
-    )
-    if partial:
-        problems.append(
-            Problem(
-                severity="warning",
-                where=str(zdir),
-                message=f"{partial} temporary files from interrupted writes",
-            )
-        )
-    ok = not any(p.severity == "error" for p in problems)
-    return VerifyReport(
-        path=str(zdir),
-        ok=ok,
-        n_episodes=store.n_episodes,
-        n_frames=n,
-        chunks_checked=chunks,
-        decoded=decode,
-        problems=problems,
-    )
 
 
 # ---------------------------------------------------------------------------------------- info
@@ -308,39 +110,35 @@ class StoreInfo(BaseModel):
 
 
 def dir_bytes(path: Path) -> int:
-    """Total size of the files under ``path``, bytes."""
-    return sum(os.path.getsize(os.path.join(d, f)) for d, _s, files in os.walk(path) for f in files)
+    """Total size of the files under ``path``, bytes (links count as their own small size)."""
+    return sum(os.lstat(os.path.join(d, f)).st_size for d, _s, files in os.walk(path) for f in files)
 
 
 def _array_info(arr: ArrayHandle, array_dir: Path) -> ArrayInfo:
-    try:
-        meta = json.loads((array_dir / ".zarray").read_text())
-        compressor = meta.get("compressor")
-    except (OSError, ValueError):
-        compressor = None
     return ArrayInfo(
         shape=list(arr.shape),
         dtype=str(arr.dtype),
         chunks=list(arr.chunks),
-        compressor=compressor,
+        compressor=arr.meta.get("compressor"),
         bytes_on_disk=dir_bytes(array_dir),
     )
 
 
-def store_info(store: EpisodeStore) -> StoreInfo:
+def store_info(table: ArrayTable) -> StoreInfo:
     """Gather :class:`StoreInfo` for a store."""
-    zdir = store.zarr_path
-    metas = store._metas
-    arrays = {k: _array_info(store._arrays[k], zdir / "data" / k) for k in store.keys}
+    zdir = table.zarr_dir
+    metas = table.metas
+    arrays = {k: _array_info(table.arrays[k], zdir / "data" / k) for k in table.keys}
     raw = {
-        s: {f: _array_info(a, zdir / "raw" / s / "data" / f) for f, a in store._raw_arrays[s].items()}
-        for s in store.raw_streams
+        s: {f: _array_info(a, zdir / "raw" / s / "data" / f) for f, a in table.raw_arrays[s].items()}
+        for s in table.raw_streams
     }
     total = dir_bytes(zdir)
     data_bytes = sum(a.bytes_on_disk for a in arrays.values())
+    n_frames = table.n_frames
     briefs = []
     for i, m in enumerate(metas):
-        sl = store.episode_slice(i)
+        sl = table.episode_slice(i)
         briefs.append(
             EpisodeBrief(
                 index=i,
@@ -355,22 +153,21 @@ def store_info(store: EpisodeStore) -> StoreInfo:
                 rate_hz=m.rate_hz,
             )
         )
-    reserved = {"unit_collect", "conventions", "episodes"}
     return StoreInfo(
         path=str(zdir),
-        native=store.is_native,
-        n_episodes=store.n_episodes,
-        n_active=len(store.active_episodes()),
+        native=table.native,
+        n_episodes=table.n_episodes,
+        n_active=sum(m.is_active for m in metas),
         n_deleted=sum(m.deleted for m in metas),
         n_rejected=sum(m.status == "rejected" for m in metas),
         n_recovered=sum(m.recovered for m in metas),
-        n_frames=store.n_frames,
+        n_frames=n_frames,
         bytes_on_disk=total,
-        bytes_per_frame=data_bytes / store.n_frames if store.n_frames else None,
+        bytes_per_frame=data_bytes / n_frames if n_frames else None,
         arrays=arrays,
         raw_streams=raw,
-        conventions=store.conventions,
-        attributes=sorted(k for k in store._attrs if k not in reserved),
+        conventions=table.attrs.get("conventions"),
+        attributes=sorted(k for k in table.attrs if k not in RESERVED_ATTRS),
         episodes=briefs,
     )
 
@@ -396,27 +193,11 @@ def _trimmed_meta(meta: EpisodeMeta, n_frames: int) -> dict[str, Any]:
     return data
 
 
-def _new_array_like(group: zarr.Group, name: str, src_dir: Path, rows: int, dst_dir: Path) -> ArrayHandle:
-    """An empty copy of the array at ``src_dir`` (same chunks, dtype, codecs) with ``rows`` rows."""
-    meta = json.loads((src_dir / ".zarray").read_text())
-    compressor = numcodecs.get_codec(meta["compressor"]) if meta.get("compressor") else None
-    filters = [numcodecs.get_codec(f) for f in (meta.get("filters") or [])] or None
-    created = group.create_array(
-        name,
-        shape=(rows, *meta["shape"][1:]),
-        chunks=tuple(meta["chunks"]),
-        dtype=np.dtype(meta["dtype"]),
-        compressors=compressor,
-        filters=filters,
-        fill_value=meta.get("fill_value"),
-    )
-    return open_handle(created, dst_dir, name)
-
-
 def _copy_rows(src: ArrayHandle, dst: ArrayHandle, ranges: list[tuple[int, int]]) -> None:
     """Copy row ranges of ``src`` into ``dst`` back to back (chunk files copied as-is when 1 row each)."""
     at = 0
-    files = isinstance(src, ChunkArray) and isinstance(dst, ChunkArray) and src.chunks[0] == 1
+    same = isinstance(src, ChunkArray) and isinstance(dst, ChunkArray) and src.chunks[0] == 1
+    files = same and src.meta.get("compressor") == dst.meta.get("compressor")
     for a, b in ranges:
         if files:
             for i in range(a, b):
@@ -429,76 +210,65 @@ def _copy_rows(src: ArrayHandle, dst: ArrayHandle, ranges: list[tuple[int, int]]
         at += b - a
 
 
-def compact_store(store: EpisodeStore, *, drop_rejected: bool) -> int:
-    """Rewrite ``store`` without deleted (and optionally rejected) episodes, trims applied."""
-    metas = store._metas
+def compact_store(table: ArrayTable, *, drop_rejected: bool) -> int:
+    """Rewrite a store without deleted (and optionally rejected) episodes, trims applied; returns how
+    many episodes were removed. The copy is built beside the store and swapped in atomically."""
+    metas = table.metas
     keep = [
         i for i, m in enumerate(metas) if not m.deleted and not (drop_rejected and m.status == "rejected")
     ]
     trimmed = any(metas[i].trim is not None for i in keep)
     removed = len(metas) - len(keep)
     if removed == 0 and not trimmed:
-        logger.info("compact: nothing to do in %s", store.zarr_path)
+        logger.info("compact: nothing to do in %s", table.zarr_dir)
         return 0
-    zdir = store.zarr_path
+    zdir = table.zarr_dir
     new_dir = zdir.with_name(zdir.name + ".compacting")
-    old_dir = zdir.with_name(zdir.name + ".old")
     shutil.rmtree(new_dir, ignore_errors=True)
-    slices = [store.episode_slice(i) for i in keep]
-    ranges = [(s.start, s.stop) for s in slices]
-    total = sum(b - a for a, b in ranges)
+    ranges = [(s.start, s.stop) for s in (table.episode_slice(i) for i in keep)]
+    new_metas = [EpisodeMeta.model_validate(_trimmed_meta(metas[i], metas[i].n_frames or 0)) for i in keep]
+    for m, (a, b) in zip(new_metas, ranges, strict=True):
+        m.n_frames = b - a
     try:
-        root = zarr.open_group(str(new_dir), mode="w-", zarr_format=2)
-        data = root.require_group("data")
-        for key in store.keys:
-            dst = _new_array_like(data, key, zdir / "data" / key, total, new_dir / "data" / key)
-            _copy_rows(store._arrays[key], dst, ranges)
-        new_metas = [
-            EpisodeMeta.model_validate(_trimmed_meta(metas[i], metas[i].n_frames or 0)) for i in keep
-        ]
-        for m, (a, b) in zip(new_metas, ranges, strict=True):
-            m.n_frames = b - a
-        ends = np.cumsum([b - a for a, b in ranges]).astype(np.int64)
-        meta_grp = root.require_group("meta")
-        arr = meta_grp.create_array(
-            "episode_ends", shape=(len(ends),), chunks=(65536,), dtype="int64", compressors=None
-        )
-        if len(ends):
-            arr[:] = ends
-        raw_grp = root.require_group("raw")
-        for stream in store.raw_streams:
-            counts = [m.raw_samples.get(stream, 0) for m in metas]
+        new = ArrayTable(table.dataset_dir, new_dir, "a", durable=table.durable)
+        new.create({k: v for k, v in table.attrs.items() if k != "episodes"})
+        for key in table.keys:
+            dst = new.add_array_like(f"data/{key}", table.arrays[key])
+            _copy_rows(table.arrays[key], dst, ranges)
+        for stream in table.raw_streams:
+            counts = table.raw_counts(stream)
             starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(int)
             rranges = [(int(starts[i]), int(starts[i] + counts[i])) for i in keep]
-            sgrp = raw_grp.require_group(stream)
-            sdata = sgrp.require_group("data")
-            for field, src in store._raw_arrays[stream].items():
-                rel = Path("raw", stream, "data", field)
-                dst = _new_array_like(sdata, field, zdir / rel, sum(b - a for a, b in rranges), new_dir / rel)
-                _copy_rows(src, dst, rranges)
-            rends = np.cumsum([b - a for a, b in rranges]).astype(np.int64)
-            rarr = sgrp.require_group("meta").create_array(
-                "episode_ends", shape=(len(rends),), chunks=(65536,), dtype="int64", compressors=None
-            )
-            if len(rends):
-                rarr[:] = rends
-        attrs = dict(store._attrs)
-        attrs["episodes"] = [m.to_json() for m in new_metas]
-        if store._durable:
-            os.sync()
-        write_file_atomic(new_dir / ".zattrs", json.dumps(attrs, indent=1).encode(), fsync=store._durable)
+            for name, src in table.raw_arrays[stream].items():
+                _copy_rows(src, new.add_array_like(f"raw/{stream}/data/{name}", src), rranges)
+        new.publish(new_metas)
     except OSError as exc:
         shutil.rmtree(new_dir, ignore_errors=True)
         raise write_error(exc, f"compacting {zdir} (the store is unchanged)") from exc
     except BaseException:
         shutil.rmtree(new_dir, ignore_errors=True)
         raise
-    # Swap in the new copy; a crash between the renames is undone by the next open (mode="a").
-    os.replace(zdir, old_dir)
-    os.replace(new_dir, zdir)
-    shutil.rmtree(old_dir, ignore_errors=True)
-    logger.info("compacted %s: removed %d episodes, %d frames kept", zdir, removed, total)
+    _swap_in(new_dir, zdir)
+    logger.info(
+        "compacted %s: removed %d episodes, %d frames kept", zdir, removed, sum(b - a for a, b in ranges)
+    )
     return removed
+
+
+def _swap_in(new_dir: Path, zdir: Path) -> None:
+    """Put the compacted copy in place of the store: one atomic exchange where the system has it (the
+    old copy then sits at the temporary name, deleted next), else two renames that a crash between
+    is undone by the next open (mode="a")."""
+    if not exchange_dirs(new_dir, zdir):
+        old_dir = (
+            zdir.with_name(ZARR_NAME + ".old")
+            if zdir.name == ZARR_NAME
+            else zdir.with_name(zdir.name + ".old")
+        )
+        os.replace(zdir, old_dir)
+        os.replace(new_dir, zdir)
+        new_dir = old_dir
+    shutil.rmtree(new_dir, ignore_errors=True)
 
 
 # ---------------------------------------------------------------------------------------- merge
@@ -512,16 +282,16 @@ class MergeReport(BaseModel):
     skipped_empty: int = Field(0, description="Episodes with no frames (possible in other tools' stores).")
 
 
-def check_mergeable(store: EpisodeStore, other: EpisodeStore) -> None:
+def check_mergeable(store: ArrayTable, other: ArrayTable) -> None:
     """Raise unless ``other``'s episodes can be appended to ``store``; reads only, writes nothing.
 
     Per-frame keys must match in name, shape and dtype (once both hold frames), and every raw stream
     both stores have must have the same fields. Either store may be open read-only, so a caller can
     check several sources against a destination, and against each other, before writing anything.
     """
-    if other.zarr_path.resolve() == store.zarr_path.resolve():
-        raise StoreError(f"cannot merge {store.zarr_path} into itself")
-    where = f"cannot merge {other.zarr_path} into {store.zarr_path}"
+    if other.zarr_dir.resolve() == store.zarr_dir.resolve():
+        raise StoreError(f"cannot merge {store.zarr_dir} into itself")
+    where = f"cannot merge {other.zarr_dir} into {store.zarr_dir}"
     try:
         other.check_complete()
     except CorruptStoreError as exc:
@@ -535,7 +305,7 @@ def check_mergeable(store: EpisodeStore, other: EpisodeStore) -> None:
                 f"(here: {_describe(mine)}; there: {_describe(theirs)})"
             )
     for stream in sorted(set(store.raw_streams) & set(other.raw_streams)):
-        mine, theirs = _raw_stream_specs(store, stream), _raw_stream_specs(other, stream)
+        mine, theirs = store.raw_stream_specs(stream), other.raw_stream_specs(stream)
         if mine != theirs:
             raise IncompatibleStoreError(
                 f"{where}: raw stream {stream!r} fields differ at {_differing(mine, theirs)} "
@@ -543,71 +313,61 @@ def check_mergeable(store: EpisodeStore, other: EpisodeStore) -> None:
             )
 
 
-def _raw_stream_specs(store: EpisodeStore, stream: str) -> dict[str, KeySpec]:
-    return {k: KeySpec(tuple(a.shape[1:]), np.dtype(a.dtype)) for k, a in store._raw_arrays[stream].items()}
-
-
 def _differing(mine: dict[str, KeySpec], theirs: dict[str, KeySpec]) -> list[str]:
     return sorted(set(mine) ^ set(theirs)) or [k for k in sorted(mine) if mine[k] != theirs.get(k)]
 
 
-def merge_store(store: EpisodeStore, other: EpisodeStore | str | os.PathLike) -> MergeReport:
-    """Append ``other``'s episodes to ``store`` (see :meth:`EpisodeStore.merge`)."""
-    from unit_collect.core.store.store import EpisodeStore
-
-    src = other if isinstance(other, EpisodeStore) else EpisodeStore.open(other, mode="r")
-    try:
-        check_mergeable(store, src)
-        report = MergeReport(source=str(src.zarr_path))
-        have = {m.uuid for m in store._metas}
-        for i, meta in enumerate(src._metas):
-            if meta.deleted:
-                report.skipped_deleted += 1
-                continue
-            sl = src.episode_slice(i)
-            if sl.stop == sl.start:  # nothing to store (other tools' stores may hold empty episodes)
-                report.skipped_empty += 1
-                continue
-            # A plain source's uuids come from its episodes' contents (EpisodeStore._content_uuids), so
-            # they identify the same episode in a copy of the source and in a re-run merge too.
-            if meta.uuid in have:
-                report.skipped_duplicates.append(meta.uuid)
-                continue
-            data = _trimmed_meta(meta, meta.n_frames or 0)
-            data.update(n_frames=None, raw_samples={})
-            if not src.is_native:
-                data["extra"] = {**data["extra"], "merged_from": str(src.zarr_path), "source_index": i}
-            try:
-                index = _copy_episode(src, i, store, EpisodeMeta.model_validate(data))
-            except FrameError as exc:
-                raise IncompatibleStoreError(f"cannot merge episode {i} of {src.zarr_path}: {exc}") from exc
-            if index is None:
-                report.skipped_empty += 1
-            else:
-                report.added.append(index)
-            have.add(meta.uuid)
-        logger.info("merged %d episodes from %s into %s", len(report.added), src.zarr_path, store.zarr_path)
-        return report
-    finally:
-        if src is not other:
-            src.close()
+def merge_store(store: ArrayTable, src: ArrayTable) -> MergeReport:
+    """Append ``src``'s episodes to ``store`` (see :meth:`EpisodeStore.merge`)."""
+    check_mergeable(store, src)
+    report = MergeReport(source=str(src.zarr_dir))
+    have = {m.uuid for m in store.metas}
+    for i, meta in enumerate(src.metas):
+        if meta.deleted:
+            report.skipped_deleted += 1
+            continue
+        sl = src.episode_slice(i)
+        if sl.stop == sl.start:  # nothing to store (other tools' stores may hold empty episodes)
+            report.skipped_empty += 1
+            continue
+        # A plain source's uuids come from its episodes' contents (adopt.content_uuids), so they
+        # identify the same episode in a copy of the source and in a re-run merge too.
+        if meta.uuid in have:
+            report.skipped_duplicates.append(meta.uuid)
+            continue
+        data = _trimmed_meta(meta, meta.n_frames or 0)
+        data.update(n_frames=None, raw_samples={})
+        if not src.native:
+            data["extra"] = {**data["extra"], "merged_from": str(src.zarr_dir), "source_index": i}
+        try:
+            index = _copy_episode(src, i, store, EpisodeMeta.model_validate(data))
+        except FrameError as exc:
+            raise IncompatibleStoreError(f"cannot merge episode {i} of {src.zarr_dir}: {exc}") from exc
+        if index is None:
+            report.skipped_empty += 1
+        else:
+            report.added.append(index)
+        have.add(meta.uuid)
+    logger.info("merged %d episodes from %s into %s", len(report.added), src.zarr_dir, store.zarr_dir)
+    return report
 
 
 MERGE_BLOCK_FRAMES = 64
 
 
-def _copy_episode(src: EpisodeStore, i: int, dst: EpisodeStore, meta: EpisodeMeta) -> int | None:
+def _copy_episode(src: ArrayTable, i: int, dst: ArrayTable, meta: EpisodeMeta) -> int | None:
     """Copy episode ``i`` of ``src`` (trimmed range, raw streams) into ``dst`` block by block, so
     memory stays bounded however long the episode; a crash mid-copy drops the partial copy."""
     sl = src.episode_slice(i)
-    with dst._begin(meta, flush_frames=MERGE_BLOCK_FRAMES, recoverable=False) as ep:
+    dst.writer = EpisodeWriter(dst, meta, flush_frames=MERGE_BLOCK_FRAMES, recoverable=False)
+    with dst.writer as ep:
         for start in range(sl.start, sl.stop, MERGE_BLOCK_FRAMES):
             stop = min(sl.stop, start + MERGE_BLOCK_FRAMES)
             block = {k: src.read_range(k, start, stop) for k in src.keys}
             for j in range(stop - start):
                 ep.append({k: v[j] for k, v in block.items()})
         for stream in src.raw_streams:
-            if src._metas[i].raw_samples.get(stream, 0) > 0:
+            if src.metas[i].raw_samples.get(stream, 0) > 0:
                 ep.extend_raw(stream, src.raw(stream, i))
     return ep.index  # None for an empty episode (nothing is stored)
 

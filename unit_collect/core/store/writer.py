@@ -9,10 +9,13 @@ Usage (a recorder at 10 Hz)::
 
 A clean exit commits the episode; an exception aborts it (nothing committed). ``commit()`` and
 ``abort()`` may also be called directly and are safe to call twice. Frames are buffered and written
-every ``flush_frames`` frames (raw samples at the same time); after each flush the progress record
+every ``flush_frames`` frames (raw samples at the same time), past the arrays' published length where
+no reader looks (:mod:`unit_collect.core.store.table`); after each flush the progress record
 (``<dataset>/.unit_collect_writing.json``) says how many frames are complete, so a writer killed
 mid-episode loses at most the frames since the last flush: the next ``open(mode="a")`` commits the rest
-as an episode with ``recovered=True``.
+as an episode with ``recovered=True``. The commit publishes the episode in one atomic step.
+
+:func:`write_episode` writes a whole episode at once (``EpisodeStore.add_episode``).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -28,27 +31,27 @@ from unit_collect.core import conventions as cv
 from unit_collect.core.store.errors import FrameError, StoreWriteError, WriterStateError
 from unit_collect.core.store.meta import EpisodeMeta
 from unit_collect.core.store.schema import KeySpec, coerce, coerce_block
-
-if TYPE_CHECKING:
-    from unit_collect.core.store.store import EpisodeStore
+from unit_collect.core.store.table import ArrayTable, store_write_failed
 
 logger = logging.getLogger(__name__)
 
 
 class EpisodeWriter:
-    """Appends frames of one episode to an :class:`EpisodeStore`; commit or abort to finish."""
+    """Appends frames of one episode to a store's :class:`ArrayTable`; commit or abort to finish."""
 
     def __init__(
-        self, store: EpisodeStore, meta: EpisodeMeta, *, flush_frames: int = 8, recoverable: bool = True
+        self, table: ArrayTable, meta: EpisodeMeta, *, flush_frames: int = 8, recoverable: bool = True
     ):
         if flush_frames < 1:
             raise ValueError(f"flush_frames must be >= 1, got {flush_frames}")
-        self._store = store
+        if table.dirty:
+            table.drop_staged()
+        self._store = table
         self.meta = meta
         self._flush_frames = int(flush_frames)
         # False for copies (merge): a crash drops the partial copy instead of recovering it.
         self._recoverable = recoverable
-        self._start = store.n_frames
+        self._start = table.n_frames
         self._specs: dict[str, KeySpec] | None = None
         self._buffer: list[dict[str, np.ndarray]] = []
         self._flushed = 0
@@ -61,7 +64,7 @@ class EpisodeWriter:
         self._index: int | None = None
         self._state = "open"  # open -> committed | aborted | failed
         # Recorded before anything is written, so a crash at any point is noticed by the next open.
-        store._write_progress(self._progress_record())
+        table.write_progress(self._progress_record())
 
     # ------------------------------------------------------------------ state
     @property
@@ -80,7 +83,7 @@ class EpisodeWriter:
         return self._index
 
     def _where(self) -> str:
-        return f"episode {self.meta.uuid} frame {self.n_frames} in {self._store.zarr_path}"
+        return f"episode {self.meta.uuid} frame {self.n_frames} in {self._store.zarr_dir}"
 
     def _require_open(self) -> None:
         if self._state != "open":
@@ -97,9 +100,9 @@ class EpisodeWriter:
         where = self._where()
         store = self._store
         if self._specs is None:
-            specs = store._schema_for(frame, where)
+            specs = store.schema_for(frame, where)
             rows = {k: coerce(k, frame[k], specs[k], where) for k in specs}
-            self._guard(lambda: store._ensure_arrays(specs))
+            self._guard(lambda: store.ensure_arrays(specs))
             self._specs = specs
         else:
             given, have = set(frame), set(self._specs)
@@ -153,12 +156,12 @@ class EpisodeWriter:
     def _raw_stream(self, stream: str, sample: Mapping[str, Any], where: str) -> dict[str, KeySpec]:
         """The field specs of ``stream``, creating the stream on its first sample."""
         if stream not in self._raw_specs:
-            specs = self._store._raw_specs(stream, sample, where)
-            self._guard(lambda: self._store._ensure_raw(stream, specs))
+            specs = self._store.raw_specs(stream, sample, where)
+            self._guard(lambda: self._store.ensure_raw(stream, specs))
             self._raw_specs[stream] = specs
             self._raw_buffer[stream] = []
             self._raw_flushed[stream] = 0
-            self._raw_start[stream] = self._store._raw_committed(stream)
+            self._raw_start[stream] = self._store.raw_committed(stream)
         return self._raw_specs[stream]
 
     def flush(self) -> None:
@@ -168,7 +171,7 @@ class EpisodeWriter:
         if self._buffer:
             block = {k: np.stack([r[k] for r in self._buffer]) for k in self._specs or {}}
             what = f"writing frames {self._flushed}..{self.n_frames - 1} of episode {self.meta.uuid}"
-            self._guard(lambda: store._write_rows(self._start + self._flushed, block, what))
+            self._guard(lambda: store.write_rows(self._start + self._flushed, block, what))
             self._flushed += len(self._buffer)
             self._buffer.clear()
         for stream, blocks in self._raw_buffer.items():
@@ -176,14 +179,15 @@ class EpisodeWriter:
                 continue
             block = {k: np.concatenate([b[k] for b in blocks]) for k in self._raw_specs[stream]}
             at = self._raw_start[stream] + self._raw_flushed[stream]
-            self._guard(lambda s=stream, b=block, a=at: store._write_raw_rows(s, a, b, f"writing raw {s!r}"))
+            self._guard(lambda s=stream, b=block, a=at: store.write_raw_rows(s, a, b, f"writing raw {s!r}"))
             self._raw_flushed[stream] += len(next(iter(block.values())))
             blocks.clear()
-        self._guard(lambda: store._write_progress(self._progress_record()))
+        self._guard(lambda: store.write_progress(self._progress_record()))
 
-    def _progress_record(self) -> dict[str, Any]:
-        """What the next open needs to recover this episode's flushed frames after a crash."""
-        return {
+    def _progress_record(self, final: EpisodeMeta | None = None) -> dict[str, Any]:
+        """What the next open needs to recover this episode's flushed frames after a crash (``final``:
+        the complete record at commit, so a crash during the publish still commits it whole)."""
+        record = {
             "kind": "live" if self._recoverable else "bulk",
             "uuid": self.meta.uuid,
             "pid": os.getpid(),
@@ -191,7 +195,11 @@ class EpisodeWriter:
             "frames": self._flushed,
             "raw": {s: {"start": self._raw_start[s], "samples": n} for s, n in self._raw_flushed.items()},
             "meta": self.meta.to_json(),
+            "arrays": self._store.pending_arrays,  # .zarray of arrays this write made (not published yet)
         }
+        if final is not None:
+            record["final"] = final.to_json()
+        return record
 
     def _guard(self, fn: Any) -> Any:
         """Run a write; on a disk error abort the episode and say that committed data is intact."""
@@ -200,7 +208,7 @@ class EpisodeWriter:
         except StoreWriteError as exc:
             message = (
                 f"{exc.strerror}; episode {self.meta.uuid} ({self.n_frames} frames) was not committed, "
-                f"the {self._store.n_episodes} committed episodes in {self._store.zarr_path} are intact"
+                f"the {self._store.n_episodes} committed episodes in {self._store.zarr_dir} are intact"
             )
             self._fail()
             raise type(exc)(exc.errno, message) from exc
@@ -208,7 +216,7 @@ class EpisodeWriter:
     def _fail(self) -> None:
         self._state = "failed"
         self._buffer.clear()
-        self._store._rollback_uncommitted()
+        self._store.rollback()
 
     # ------------------------------------------------------------------ finishing
     def commit(self) -> int | None:
@@ -220,24 +228,20 @@ class EpisodeWriter:
         if self.n_frames == 0:
             logger.warning("episode %s has no frames: nothing committed", self.meta.uuid)
             self._state = "committed"
-            self._store._write_progress(None)
+            self._store.rollback()  # arrays it made for its first frame go too
             return None
         self.flush()
         duration, rate = None, None
-        if self._first_ts is not None and self._last_ts is not None:
+        if self._first_ts is not None and self._last_ts is not None and self._last_ts >= self._first_ts:
             duration = self._last_ts - self._first_ts
             rate = (self.n_frames - 1) / duration if duration > 0 else None
-        data = self.meta.model_dump()
-        data.update(n_frames=self._flushed, raw_samples={s: n for s, n in self._raw_flushed.items() if n})
-        if duration is not None and duration >= 0:
-            data["duration_s"] = duration
-        if rate is not None:
-            data["rate_hz"] = rate
-        meta = EpisodeMeta.model_validate(data)
-        self._index = self._guard(lambda: self._store._commit(meta))
+        meta = with_counts(self.meta, self._flushed, self._raw_flushed, duration, rate)
+        if self._recoverable:
+            self._guard(lambda: self._store.write_progress(self._progress_record(final=meta)))
+        self._index = self._guard(lambda: self._store.commit(meta))
         self.meta = meta
         self._state = "committed"
-        self._store._write_progress(None)
+        self._store.write_progress(None)
         logger.info("committed episode %d (%s, %d frames)", self._index, meta.uuid, meta.n_frames)
         return self._index
 
@@ -247,7 +251,7 @@ class EpisodeWriter:
             return
         self._state = "aborted"
         self._buffer.clear()
-        self._store._rollback_uncommitted()
+        self._store.rollback()
         logger.info("aborted episode %s (%d frames dropped)", self.meta.uuid, self.n_frames)
 
     def __enter__(self) -> EpisodeWriter:
@@ -258,3 +262,84 @@ class EpisodeWriter:
             self.commit()
         else:
             self.abort()
+
+
+def measured_timing(timestamps: np.ndarray | None) -> tuple[float | None, float | None]:
+    """``(duration_s, rate_hz)`` from capture timestamps, or ``(None, None)`` if they cannot say."""
+    if timestamps is None or len(timestamps) < 2:
+        return (0.0, None) if timestamps is not None and len(timestamps) == 1 else (None, None)
+    duration = float(timestamps[-1] - timestamps[0])
+    if not np.isfinite(duration) or duration <= 0:
+        return None, None
+    return duration, (len(timestamps) - 1) / duration
+
+
+def with_counts(
+    meta: EpisodeMeta,
+    n_frames: int,
+    raw_counts: Mapping[str, int],
+    duration: float | None,
+    rate: float | None,
+    **updates: Any,
+) -> EpisodeMeta:
+    """``meta`` with the store-measured fields filled in (validated again, e.g. the trim range)."""
+    data = meta.model_dump()
+    data.update(n_frames=n_frames, raw_samples={s: n for s, n in raw_counts.items() if n}, **updates)
+    if duration is not None:
+        data["duration_s"] = duration
+    if rate is not None:
+        data["rate_hz"] = rate
+    return EpisodeMeta.model_validate(data)
+
+
+def write_episode(
+    table: ArrayTable,
+    meta: EpisodeMeta,
+    arrays: Mapping[str, Any],
+    raw: Mapping[str, Mapping[str, Any]] | None = None,
+) -> int:
+    """Write a whole episode (``(T, ...)`` arrays per key, ``(S, ...)`` fields per raw stream), stage it
+    and commit it; returns its index. An interrupted call commits nothing."""
+    where = f"episode {meta.uuid} for {table.zarr_dir}"
+    if not arrays:
+        raise FrameError(f"{where}: no arrays given")
+    blocks = {k: np.asarray(v) for k, v in arrays.items()}
+    lengths = {k: (v.shape[0] if v.ndim else -1) for k, v in blocks.items()}
+    n = next(iter(lengths.values()))
+    if n < 1 or any(v != n for v in lengths.values()):
+        raise FrameError(f"{where}: every array needs the same number of frames >= 1, got {lengths}")
+    specs = table.schema_for({k: v[0] for k, v in blocks.items()}, where)
+    block = {k: coerce_block(k, blocks[k], specs[k], where) for k in specs}
+    raw_blocks = {s: {f: np.asarray(v) for f, v in fields.items()} for s, fields in (raw or {}).items()}
+    raw_specs = {}
+    for stream, fields in raw_blocks.items():
+        counts = {f: (v.shape[0] if v.ndim else -1) for f, v in fields.items()}
+        if len(set(counts.values())) != 1 or min(counts.values()) < 0:
+            raise FrameError(f"{where}: raw stream {stream!r} fields need the same length, got {counts}")
+        if next(iter(counts.values())) > 0:
+            raw_specs[stream] = table.raw_specs(stream, {f: v[0] for f, v in fields.items()}, where)
+    raw_rows = {
+        s: {f: coerce_block(f"{s}/{f}", raw_blocks[s][f], spec[f], where) for f in spec}
+        for s, spec in raw_specs.items()
+    }
+    if table.dirty:
+        table.drop_staged()
+    start = table.n_frames
+    table.write_progress({"kind": "bulk", "uuid": meta.uuid, "start": start, "pid": os.getpid()})
+    try:
+        table.ensure_arrays(specs)
+        table.write_rows(start, block, f"writing episode {meta.uuid} to {table.zarr_dir}")
+        raw_counts = {}
+        for stream, rblock in raw_rows.items():
+            table.ensure_raw(stream, raw_specs[stream])
+            table.write_raw_rows(stream, table.raw_committed(stream), rblock, f"writing raw {stream!r}")
+            raw_counts[stream] = len(next(iter(rblock.values())))
+        duration, rate = measured_timing(block.get(cv.TIMESTAMP_KEY))
+        index = table.commit(with_counts(meta, n, raw_counts, duration, rate))
+    except BaseException as exc:
+        table.rollback()
+        if isinstance(exc, StoreWriteError):
+            raise store_write_failed(exc, table.n_episodes) from exc
+        raise
+    table.write_progress(None)
+    return index
