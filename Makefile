@@ -3,11 +3,14 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+# zarr-python 2.x for the peers'-view tests (tests/peers/): it cannot be installed beside zarr 3.
+PEERS  := $(VENV)/peers
+PEERS_STAMP := $(PEERS)/.installed
 CHROMIUM ?= /usr/bin/chromium
 
 .PHONY: install demo test lint bench clean
 
-install: $(STAMP)
+install: $(STAMP) $(PEERS_STAMP)
 
 # Re-installs only when the dependency declarations change (idempotent and fast otherwise).
 $(STAMP): pyproject.toml constraints.txt
@@ -16,6 +19,11 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install -q -c constraints.txt -e ".[all,dev]"
 	@bash .ci/ensure-browsers
 	@touch $(STAMP)
+
+$(PEERS_STAMP): tests/peers/constraints.txt
+	@test -x $(PEERS)/bin/python || $(PYTHON) -m venv $(PEERS)
+	$(PEERS)/bin/python -m pip install -q -c tests/peers/constraints.txt "zarr>=2.18,<3" numcodecs numpy
+	@touch $(PEERS_STAMP)
 
 demo: install
 	$(BIN)/unit-collect demo

@@ -1,5 +1,7 @@
 """Crash safety: a writer killed with SIGKILL at random moments never loses a committed episode and never
-leaves a store that does not open, verify and read back exactly what was written."""
+leaves a store that does not open, verify and read back exactly what was written; and BEFORE any repair,
+at every such moment, zarr-python 2.x reading it as diffusion_policy's ReplayBuffer does (the peers'
+view, tests/peers/peer_reader.py) opens it and sees exactly the committed episodes."""
 
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ import numpy as np
 import pytest
 import zarr
 from crash_writer import RAW_PER_FRAME, stacked
+from peer_view import PeerReader, assert_peer_sees, our_view
 
 from unit_collect.core.store import EpisodeStore
 
@@ -30,8 +33,14 @@ def _wait_for_line(path: Path, timeout_s: float) -> None:
         time.sleep(0.01)
 
 
-def _check_store(dataset: Path, committed: dict[str, dict]) -> dict[str, int]:
-    """Repair (append-mode open), verify, and compare every episode with what its writer wrote."""
+def _check_store(dataset: Path, committed: dict[str, dict], peer: PeerReader) -> dict[str, int]:
+    """The peers' view before any repair; then repair (append-mode open), verify, and compare every
+    episode with what its writer wrote."""
+    with EpisodeStore.open(dataset) as before:  # read-only: repairs nothing
+        assert_peer_sees(peer, dataset, our_view(before))
+        assert set(committed) <= {m.uuid for m in before.episode_metas()}, (
+            "a committed episode is not visible"
+        )
     EpisodeStore.open(dataset, mode="a", durable=False).close()
     store = EpisodeStore.open(dataset)
     report = store.verify()
@@ -70,6 +79,7 @@ def test_sigkill_at_random_points_never_loses_committed_episodes(tmp_path: Path)
     )
     assert helper.stdin is not None and helper.stdout is not None
     rng = random.Random(20261212)
+    peer = PeerReader()
     committed: dict[str, dict] = {}
     start = time.monotonic()
     rounds = 0
@@ -93,11 +103,12 @@ def test_sigkill_at_random_points_never_loses_committed_episodes(tmp_path: Path)
                 for line in report.read_text().splitlines():
                     rec = json.loads(line)
                     committed[rec["uuid"]] = rec
-            stats = _check_store(dataset, committed)
+            stats = _check_store(dataset, committed, peer)
             rounds += 1
     finally:
         helper.kill()
         helper.wait(10)
+        peer.close()
     assert rounds >= 12, f"only {rounds} kill rounds fitted in {TIME_BUDGET_S} s"
     assert committed, "no writer committed anything before being killed: the test exercised nothing"
     print(f"{rounds} kills, {len(committed)} committed episodes reported, final store {stats}")
@@ -118,23 +129,41 @@ time.sleep(60)
 """
 
 
-def test_killed_live_episode_is_recovered_up_to_the_last_flush(tmp_path: Path) -> None:
+@pytest.mark.parametrize("committed_before", [0, 2])
+def test_killed_live_episode_is_recovered_up_to_the_last_flush(tmp_path: Path, committed_before: int) -> None:
+    """A writer paused mid-episode (frames flushed, arrays and a raw stream perhaps new): peers and our
+    readers see the committed episodes only, during the write and after a SIGKILL, until a repair
+    recovers the flushed frames."""
     dataset = tmp_path / "ds"
-    EpisodeStore.create(dataset, durable=False).close()
+    with EpisodeStore.create(dataset, durable=False) as store:
+        for seq in range(committed_before):
+            store.add_episode(stacked(6, seq, 3 + seq), raw={"mocap": {"k": np.arange(2)}})
     code = RECOVERY_WRITER.format(here=str(HELPER.parent), dataset=str(dataset))
     child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    peer = PeerReader()
     try:
         assert child.stdout is not None and child.stdout.readline().strip() == "flushed"
-        reader = EpisodeStore.open(dataset)  # a reader meanwhile sees no episode and no damage
-        assert reader.n_episodes == 0 and reader.verify().ok
-    finally:
+        with EpisodeStore.open(dataset) as reader:  # meanwhile: the committed episodes, no damage
+            assert reader.n_episodes == committed_before and reader.verify().clean
+            expected = our_view(reader)
+        assert_peer_sees(peer, dataset, expected)
+        assert len(expected["episode_ends"]) == committed_before
         child.send_signal(signal.SIGKILL)
         child.wait(10)
+        assert_peer_sees(peer, dataset, expected)  # killed, not repaired: still exactly the committed ones
+        with EpisodeStore.open(dataset) as reader:
+            assert reader.verify().exit_code == 3  # the interrupted write is reported (a warning)
+    finally:
+        child.kill()
+        child.wait(10)
     with EpisodeStore.open(dataset, mode="a") as store:
-        assert store.n_episodes == 1
-        meta = store.episode_meta(0)
+        assert store.n_episodes == committed_before + 1
+        assert_peer_sees(peer, dataset, our_view(store))
+        peer.close()
+        meta = store.episode_meta(committed_before)
         assert meta.recovered and meta.n_frames == 4 and meta.object == "ball"
         assert meta.rate_hz == pytest.approx(10.0)
+        start = store.episode_range(committed_before).start
         for key, arr in stacked(7, 3, 4).items():
-            np.testing.assert_array_equal(store.read_range(key, 0, 4), arr)
-        assert store.verify().ok
+            np.testing.assert_array_equal(store.read_range(key, start, start + 4), arr)
+        assert store.verify().clean
