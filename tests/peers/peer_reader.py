@@ -44,7 +44,9 @@ def view(path: str) -> dict:
     rows = {}
     for key, arr in root["data"].arrays():
         starts = [0, *ends[:-1].tolist()]
-        rows[key] = [hashlib.sha256(arr[s:e].tobytes()).hexdigest() for s, e in zip(starts, ends.tolist())]
+        rows[key] = [
+            hashlib.sha256(arr[s:e].tobytes()).hexdigest() for s, e in zip(starts, ends.tolist(), strict=True)
+        ]
     copy = zarr.MemoryStore()
     mem = zarr.group(store=copy)
     zarr.copy_store(root.store, copy, source_path="/meta", dest_path="/meta")

@@ -51,7 +51,10 @@ def our_view(store: EpisodeStore) -> dict[str, Any]:
     ends = store.episode_ends.tolist()
     starts = [0, *ends[:-1]]
     rows = {
-        key: [hashlib.sha256(store.read_range(key, s, e).tobytes()).hexdigest() for s, e in zip(starts, ends)]
+        key: [
+            hashlib.sha256(store.read_range(key, s, e).tobytes()).hexdigest()
+            for s, e in zip(starts, ends, strict=True)
+        ]
         for key in store.keys
     }
     return {"episode_ends": ends, "rows": rows}
