@@ -52,3 +52,21 @@ def test_bench_loader_reports_rows_for_each_worker_count() -> None:
     (row,) = result.rows
     assert row.num_workers == 0 and row.samples == 16 and row.samples_per_s > 0
     assert not Path(result.dataset).exists()  # the temporary store is removed
+
+
+def test_a_missing_chunk_stops_the_loader_naming_it(store_path: Path) -> None:
+    """Never an all-zero image: the dataset and the DataLoader (in a worker too) raise naming the chunk."""
+    import pytest
+
+    from unit_collect.core.store import CorruptStoreError
+
+    (store_path / "replay_buffer.zarr" / "data" / "cam_wrist" / "13.0.0.0").unlink()
+    ds = TactileDataset(store_path, side="all", keys=["label", "cam_wrist"], image_hw=None)
+    named = r"chunk file data/cam_wrist/13\.0\.0\.0 is missing .*frame 13 of data/cam_wrist"
+    with pytest.raises(CorruptStoreError, match=named):
+        ds[13]
+    assert ds[12]["label"].item() == 12
+    for workers in (0, 1):
+        loader = make_dataloader(ds, batch_size=8, shuffle=False, num_workers=workers, **_CTX)
+        with pytest.raises(CorruptStoreError, match=named):
+            list(loader)

@@ -666,6 +666,7 @@ class ArrayTable:
             zarr_written = any(isinstance(a, ZarrArray) for a in self.arrays.values())
             self.drop_staged()
             self.load()
+            self.drop_unpublished_folders()
             if zarr_written:  # zarr cannot stage: its arrays grew in place, shrink them back
                 self.publish()
             self.write_progress(None)
