@@ -11,7 +11,8 @@ from typing import Any
 from unit_collect.core.store.errors import EpisodeNotFoundError
 from unit_collect.core.store.layout import RESERVED_ATTRS
 from unit_collect.core.store.meta import STORE_MANAGED_FIELDS, EpisodeMeta
-from unit_collect.core.store.table import ArrayTable, EpisodeId
+from unit_collect.core.store.reads import EpisodeId
+from unit_collect.core.store.table import ArrayTable
 
 logger = logging.getLogger(__name__)
 

@@ -79,8 +79,9 @@ from unit_collect.core.store.maintenance import (
     store_info,
 )
 from unit_collect.core.store.meta import EpisodeMeta
+from unit_collect.core.store.reads import EpisodeId
 from unit_collect.core.store.schema import KeySpec
-from unit_collect.core.store.table import ArrayTable, EpisodeId
+from unit_collect.core.store.table import ArrayTable
 from unit_collect.core.store.verify import VerifyReport, verify_store
 from unit_collect.core.store.writer import EpisodeWriter, write_episode
 
