@@ -15,9 +15,7 @@ from pathlib import Path
 
 import typer
 
-EXIT_PROBLEMS = 1
 EXIT_BAD_INPUT = 2
-EXIT_WARNINGS = 3
 
 DatasetArg = typer.Argument(..., help="Dataset directory (holds replay_buffer.zarr) or the .zarr itself.")
 
