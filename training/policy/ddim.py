@@ -102,10 +102,10 @@ class DDIMScheduler:
             x0 = (sample - (1.0 - ab_t).sqrt() * eps) / ab_t.sqrt()
         else:
             x0 = model_output
+            # From the unclipped prediction, as diffusers' DDIM (which Diffusion Policy uses) does.
+            eps = (sample - ab_t.sqrt() * x0) / (1.0 - ab_t).sqrt()
         if self.config.clip_sample:
             x0 = x0.clamp(-1.0, 1.0)
-        if self.config.prediction == "sample":
-            eps = (sample - ab_t.sqrt() * x0) / (1.0 - ab_t).sqrt()
         variance = (1.0 - ab_prev) / (1.0 - ab_t) * (1.0 - ab_t / ab_prev)
         std = self.config.eta * variance.clamp(min=0).sqrt()
         direction = (1.0 - ab_prev - std**2).clamp(min=0).sqrt() * eps
