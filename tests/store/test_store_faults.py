@@ -225,3 +225,25 @@ def test_a_48x48_key_is_an_image_to_the_store_and_the_loader(dataset: Path) -> N
     ds = TactileDataset(dataset, side="all", image_hw=(16, 16))
     assert ds.image_keys == ["thumb"]
     assert tuple(ds[0]["thumb"].shape) == (3, 16, 16) and float(ds[0]["thumb"].max()) == pytest.approx(0.2)
+
+
+def test_without_symbolic_links_the_store_publishes_file_by_file(dataset: Path, monkeypatch, peer) -> None:
+    """FAT/exFAT have no links: the store still records, commits, edits and reopens (plain files)."""
+
+    def no_links(*args: object, **kwargs: object) -> None:
+        raise OSError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(os, "symlink", no_links)
+    with EpisodeStore.create(dataset, durable=False) as store:
+        with store.begin_episode(flush_frames=2) as ep:
+            for i in range(3):
+                ep.append(frame(0, i))
+        store.add_episode(episode_arrays(1, 2))
+        store.relabel(1, notes="kept")
+    zdir = dataset / "replay_buffer.zarr"
+    assert not any(p.is_symlink() for p in zdir.rglob("*"))
+    with EpisodeStore.open(dataset, mode="a", durable=False) as store:
+        check_episode(store, 0, 0, 3)
+        check_episode(store, 1, 1, 2)
+        assert store.episode_meta(1).notes == "kept" and store.verify().clean
+        assert_peer_sees(peer, dataset, our_view(store))
