@@ -308,4 +308,5 @@ def test_bench_jobs_measures_each_executor_against_the_direct_run(
         assert timing.first_step_s > 0 and timing.cancel_s > 0 and len(timing.cancel_samples) == 1
     slurm = result.executors[1]
     assert slurm.overhead_first_step_s == round(slurm.first_step_s - result.direct.first_step_s, 3)
+    assert slurm.running_s > 0 and len(slurm.running_samples) == 1
     assert "slurm" in result.report() and list(tmp_path.glob("bench-jobs-*")) == []  # cleaned up

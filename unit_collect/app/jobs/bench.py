@@ -2,11 +2,11 @@
 
 For every executor named, ``repeats`` times (interleaved with the baseline): a tiny pretraining (the
 real ``unit-collect train``, one step logged at a time, never reaching its end) is submitted through a
-:class:`JobQueue` on that executor; measured are the seconds from ``submit`` to its first
-``metrics.jsonl`` line (its first training step) and from ``cancel`` to the queue showing it ended. The
-baseline, in the same run, is the same command started directly as a subprocess (first step) and sent
-SIGTERM (its exit): the difference is the executor's overhead (for SLURM: sbatch, the scheduler, srun,
-and the queue's squeue polling).
+:class:`JobQueue` on that executor. Measured: the seconds from ``submit`` to the queue showing it
+running (for a cluster: sbatch, the scheduler and the queue's squeue polling, free of the trainer's own
+start-up), to its first ``metrics.jsonl`` line (its first training step), and from ``cancel`` to the
+queue showing it ended. The baseline, in the same run, is the same command started directly as a
+subprocess (first step) and sent SIGTERM (its exit): the difference is the executor's overhead.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from training.rundir import RunDir
 from unit_collect.app.jobs.configs import build_job_config
 from unit_collect.app.jobs.executor import Executor, default_train_command
 from unit_collect.app.jobs.queue import JobQueue
-from unit_collect.app.jobs.records import TERMINAL
+from unit_collect.app.jobs.records import TERMINAL, JobState
 from unit_collect.app.jobs.settings import load_settings, make_executor
 from unit_collect.core.conventions import TACTILE_KEY, TIMESTAMP_KEY
 from unit_collect.core.store import EpisodeMeta, EpisodeStore
@@ -50,6 +50,8 @@ class Timing(BaseModel):
 
 class ExecutorTiming(Timing):
     executor: str
+    running_s: float = Field(description="Submit -> the queue shows the job running (median).")
+    running_samples: list[float]
     overhead_first_step_s: float = Field(description="first_step_s minus the direct run's.")
     overhead_cancel_s: float = Field(description="cancel_s minus the direct run's.")
 
@@ -65,12 +67,13 @@ class JobsBench(BaseModel):
     def report(self) -> str:
         rows = [
             f"bench jobs ({self.date}, {self.host}, {self.cpus} CPUs, median of {self.repeats}): seconds",
-            f"{'':10s} {'submit->1st step':>17s} {'overhead':>9s} {'cancel->end':>12s} {'overhead':>9s}",
-            f"{'direct':10s} {self.direct.first_step_s:17.2f} {'':>9s} {self.direct.cancel_s:12.2f}",
+            f"{'':8s} {'submit->running':>16s} {'submit->1st step':>17s} {'overhead':>9s} "
+            f"{'cancel->end':>12s} {'overhead':>9s}",
+            f"{'direct':8s} {'':>16s} {self.direct.first_step_s:17.2f} {'':>9s} {self.direct.cancel_s:12.2f}",
         ]
         for e in self.executors:
             rows.append(
-                f"{e.executor:10s} {e.first_step_s:17.2f} {e.overhead_first_step_s:+9.2f} "
+                f"{e.executor:8s} {e.running_s:16.2f} {e.first_step_s:17.2f} {e.overhead_first_step_s:+9.2f} "
                 f"{e.cancel_s:12.2f} {e.overhead_cancel_s:+9.2f}"
             )
         return "\n".join(rows)
@@ -144,17 +147,20 @@ def _queued(
     queue.start()
     try:
         job = queue.submit("pretrain", _config(dataset), dataset=dataset, name="bench")
-        first = _wait(f"the {executor.name} job's first step", lambda: _logged(Path(job.run_dir)))
+        running = _wait(
+            f"the {executor.name} job running", lambda: queue.get(job.id).state == JobState.RUNNING
+        )
+        first = running + _wait(f"the {executor.name} job's first step", lambda: _logged(Path(job.run_dir)))
         t0 = time.monotonic()
         queue.cancel(job.id)
         _wait(f"the {executor.name} job's end", lambda: queue.get(job.id).state in TERMINAL)
-        return first, time.monotonic() - t0
+        return first, time.monotonic() - t0, running
     finally:
         queue.close()
 
 
-def _timing(samples: list[tuple[float, float]]) -> dict:
-    firsts, cancels = [round(a, 3) for a, _ in samples], [round(b, 3) for _, b in samples]
+def _timing(samples: list[tuple[float, ...]]) -> dict:
+    firsts, cancels = [round(s[0], 3) for s in samples], [round(s[1], 3) for s in samples]
     return {
         "first_step_s": round(statistics.median(firsts), 3),
         "cancel_s": round(statistics.median(cancels), 3),
@@ -184,7 +190,7 @@ def bench_jobs(
         # Interleaved (direct, then each executor, repeats times) so that a change in the machine's
         # load during the run weighs on all of them alike.
         direct: list[tuple[float, float]] = []
-        queued: dict[str, list[tuple[float, float]]] = {e.name: [] for e in made}
+        queued: dict[str, list[tuple[float, float, float]]] = {e.name: [] for e in made}
         for i in range(repeats):
             direct.append(_direct(command or default_train_command(), dataset, root / f"direct-{i}"))
             for executor in made:
@@ -196,9 +202,12 @@ def bench_jobs(
         for executor in made:
             samples = queued[executor.name]
             t = _timing(samples)
+            running = [round(s[2], 3) for s in samples]
             timings.append(
                 ExecutorTiming(
                     executor=executor.name,
+                    running_s=round(statistics.median(running), 3),
+                    running_samples=running,
                     overhead_first_step_s=round(t["first_step_s"] - base["first_step_s"], 3),
                     overhead_cancel_s=round(t["cancel_s"] - base["cancel_s"], 3),
                     **t,
