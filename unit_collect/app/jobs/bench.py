@@ -142,19 +142,27 @@ def _direct(command: list[str], dataset: Path, out: Path) -> tuple[float, float]
 
 def _queued(
     executor: Executor, command: list[str] | None, folder: Path, dataset: Path
-) -> tuple[float, float]:
+) -> tuple[float, float, float]:
+    """(submit -> first step, cancel -> end, submit -> running) of one job through a queue on ``executor``."""
     queue = JobQueue(folder / "jobs.sqlite", folder / "runs", executor=executor, command=command, poll_s=0.05)
     queue.start()
     try:
         job = queue.submit("pretrain", _config(dataset), dataset=dataset, name="bench")
-        running = _wait(
-            f"the {executor.name} job running", lambda: queue.get(job.id).state == JobState.RUNNING
-        )
-        first = running + _wait(f"the {executor.name} job's first step", lambda: _logged(Path(job.run_dir)))
-        t0 = time.monotonic()
-        queue.cancel(job.id)
-        _wait(f"the {executor.name} job's end", lambda: queue.get(job.id).state in TERMINAL)
-        return first, time.monotonic() - t0, running
+        try:
+            running = _wait(
+                f"the {executor.name} job running", lambda: queue.get(job.id).state == JobState.RUNNING
+            )
+            first = running + _wait(
+                f"the {executor.name} job's first step", lambda: _logged(Path(job.run_dir))
+            )
+            t0 = time.monotonic()
+            queue.cancel(job.id)
+            _wait(f"the {executor.name} job's end", lambda: queue.get(job.id).state in TERMINAL)
+            return first, time.monotonic() - t0, running
+        finally:
+            if queue.get(job.id).state not in TERMINAL:  # a failed measurement leaves no job behind
+                queue.cancel(job.id)
+                queue.wait(job.id, 60)
     finally:
         queue.close()
 
