@@ -10,6 +10,7 @@ from typing import Any
 import typer
 
 from unit_collect.app.cli.options import parse_size
+from unit_collect.app.cli.submit import CONFIG_HELP, ExecutorName
 
 
 def run_server(*, host: str, token: str | None, **fields: Any) -> None:
@@ -24,6 +25,8 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
 
     import uvicorn
 
+    from unit_collect.app.jobs.executor import ExecutorError
+    from unit_collect.app.jobs.settings import load_settings, make_executor
     from unit_collect.app.service.app import create_app
     from unit_collect.app.service.datasets import DataDirError, check_data_dir
     from unit_collect.app.service.settings import ServiceSettings, UnsafeSettings, is_loopback
@@ -38,7 +41,9 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
         raise typer.Exit(2) from exc
     try:
         check_data_dir(settings.data_dir, settings.datasets_dir)  # before anything is created in it
-    except DataDirError as exc:
+        # The executor's config, checked before anything listens (the app builds its own from it).
+        make_executor(settings.executor, load_settings(settings.executor_config), slots=settings.slots)
+    except (DataDirError, ExecutorError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
     port = settings.port
@@ -112,6 +117,16 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         sim_render_size: str | None = typer.Option(
             None, help="Simulated Mini render size HxW, e.g. 120x160 (faster than 240x320 on a busy CPU)."
         ),
+        executor: ExecutorName = typer.Option(
+            ExecutorName.local,
+            envvar="UNIT_COLLECT_EXECUTOR",
+            help="Where training jobs run: local (subprocesses) or slurm (docs/cluster.md).",
+        ),
+        executor_config: Path | None = typer.Option(
+            None,
+            envvar="UNIT_COLLECT_EXECUTOR_CONFIG",
+            help=CONFIG_HELP,
+        ),
     ) -> None:
         """Start the dashboard: REST API, live view, 3D viewer and the training job queue."""
         run_server(
@@ -126,6 +141,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             job_slots=job_slots,
             gpus=gpu,
             sim_render_size=parse_size(sim_render_size),
+            executor=executor.value,
+            executor_config=executor_config,
         )
 
     @bench.command("dashboard")
