@@ -46,7 +46,7 @@ def test_episode_list_frames_and_series(client: TestClient) -> None:
 
 def test_labels_trim_delete_undo_persist(client: TestClient, data_dir) -> None:
     label = {
-        "object": "<b>nut</b>",
+        "object": "<b onclick='x()'>nut",  # markup is kept as text ("/" is never part of a name)
         "tags": ["slip", "edge"],
         "notes": "pressed <script>x</script>",
         "class_label": 3,
@@ -55,7 +55,9 @@ def test_labels_trim_delete_undo_persist(client: TestClient, data_dir) -> None:
     }
     body = client.patch(f"{EP}/1", json=label).json()
     assert (
-        body["object"] == "<b>nut</b>" and body["status"] == "rejected" and body["invalid_spans"] == [[2, 5]]
+        body["object"] == "<b onclick='x()'>nut"
+        and body["status"] == "rejected"
+        and body["invalid_spans"] == [[2, 5]]
     )
     assert client.post(f"{EP}/1/trim", json={"start": 2, "stop": 9}).json()["n_frames"] == 7
     assert client.delete(f"{EP}/1").json()["deleted"] is True
@@ -73,7 +75,7 @@ def test_labels_trim_delete_undo_persist(client: TestClient, data_dir) -> None:
         ("post", f"{EP}/0/trim", {"start": 5, "stop": 99}, 422, "need 0 <= start < stop <= 12"),
         ("post", f"{EP}/0/trim", {"start": 5, "stop": 5}, 422, "must be greater than start"),
         ("patch", f"{EP}/0", {}, 422, "at least one field"),
-        ("patch", f"{EP}/0", {"uuid": "x"}, 422, "Extra inputs are not permitted"),
+        ("patch", f"{EP}/0", {"uuid": "x"}, 422, "is not a field of this request"),
         ("patch", f"{EP}/0", {"invalid_spans": [[3, 40]]}, 422, "invalid span (3, 40)"),
         ("patch", f"{EP}/0", {"status": "maybe"}, 422, "status"),
         ("get", f"{EP}/99", None, 404, "out of range"),
@@ -174,9 +176,9 @@ def test_stores_outside_datasets_dir_get_a_warning_and_a_health_hint(tmp_path, c
     ("method", "path", "content", "status", "loc", "msg"),
     [
         # EpisodeLabels allowed null here and the store then refused it with pydantic's raw dump.
-        ("patch", f"{EP}/0", '{"notes": null}', 422, "body.notes", "valid string"),
-        ("patch", f"{EP}/0", '{"tags": null}', 422, "body.tags", "valid list"),
-        ("patch", f"{EP}/0", '{"invalid_spans": null}', 422, "body.invalid_spans", "valid list"),
+        ("patch", f"{EP}/0", '{"notes": null}', 422, "body.notes", "must be text"),
+        ("patch", f"{EP}/0", '{"tags": null}', 422, "body.tags", "must be a list"),
+        ("patch", f"{EP}/0", '{"invalid_spans": null}', 422, "body.invalid_spans", "must be a list"),
         ("patch", f"{EP}/0", '{"notes": x}', 422, "body", "malformed JSON at position 10"),
         ("patch", f"{EP}/0", "[" * 50_000 + "]" * 50_000, 400, "body", "nested too deep"),
         (

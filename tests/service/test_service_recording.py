@@ -92,6 +92,12 @@ def _wait_idle(proc: ServerProcess, timeout_s: float = 30.0) -> dict:
 def test_one_recording_across_clients_survives_a_viewer_dropping(server) -> None:
     proc, data = server
     ws_url = proc.base.replace("http://", "ws://") + "/ws/live"
+    # Selecting a dataset that does not exist is a 404 and creates nothing (a typo must not make a store).
+    code, detail = _refused(proc.post_json, "/api/recording/select", {"dataset": "rec", "object": "ball"})
+    assert code == 404 and "no dataset 'rec'" in detail and "create it first" in detail
+    code, _ = _refused(proc.post_json, "/api/recording/start", {"dataset": "rec", "countdown_s": 0})
+    assert code == 404 and not (data / "datasets" / "rec").exists()
+    proc.post_json("/api/datasets", {"name": "rec"})  # creating is its own request
     status = proc.post_json("/api/recording/select", {"dataset": "rec", "object": "ball"})
     assert status["dataset"] == "rec" and status["health"]["state"] == "idle"
     started = proc.post_json("/api/recording/start", {"countdown_s": 0})
@@ -99,6 +105,9 @@ def test_one_recording_across_clients_survives_a_viewer_dropping(server) -> None
     with pytest.raises(urllib.error.HTTPError) as second:  # another browser tries to record too
         proc.post_json("/api/recording/start", {"countdown_s": 0})
     assert second.value.code == 409 and "one recording at a time" in json.loads(second.value.read())["detail"]
+    # The same from a page that names the dataset it shows: about the recording, not "switching dataset".
+    code, detail = _refused(proc.post_json, "/api/recording/start", {"dataset": "rec", "object": "ball"})
+    assert code == 409 and "one recording at a time" in detail and "switching" not in detail
 
     frames = asyncio.run(_frames(ws_url, 3))
     header, jpeg = frames[-1]

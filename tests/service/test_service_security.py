@@ -147,3 +147,41 @@ def test_serve_on_all_interfaces_generates_and_requires_a_token(tmp_path: Path) 
             urllib.request.urlopen(server.base + "/api/health", timeout=10)
         assert refused.value.code == 401
         assert server.get_json("/api/health")["auth_required"] is True  # with the token: fine
+
+
+@pytest.mark.parametrize(
+    "headers",
+    [
+        {"Origin": "null"},  # a sandboxed iframe, a data: URL, a local file
+        {"Origin": "NULL"},
+        {"Origin": "http://127.0.0.1:9999"},  # another port of this machine is another origin
+        {"Sec-Fetch-Site": "cross-site"},
+        {"Sec-Fetch-Site": "same-site"},  # e.g. a page on another port; the browser says so itself
+    ],
+)
+def test_foreign_pages_can_neither_change_state_nor_open_websockets(
+    client: TestClient, data_dir: Path, headers: dict[str, str]
+) -> None:
+    for path in ("/api/recording/stop", "/api/datasets", "/api/jobs/x/cancel"):
+        response = client.post(path, headers=headers, json={"name": "never"})
+        assert response.status_code == 403, (path, response.text)
+        assert "cross-origin" in response.json()["detail"]
+    assert (
+        client.patch("/api/datasets/ds/episodes/0", headers=headers, json={"notes": "x"}).status_code == 403
+    )
+    local = {"Host": "127.0.0.1"}
+    for path in ("/ws/live", "/ws/jobs/x", "/viewer"):
+        with (
+            pytest.raises(WebSocketDenialResponse) as info,
+            client.websocket_connect(path, headers={**local, **headers}),
+        ):
+            pass
+        assert info.value.status_code == 403, path
+    assert not (data_dir / "datasets" / "never").exists()
+
+
+def test_own_pages_still_work(client: TestClient) -> None:
+    own = {"Origin": "http://127.0.0.1", "Sec-Fetch-Site": "same-origin"}
+    assert client.post("/api/recording/stop", headers=own).status_code == 503  # no sensor: not refused
+    reads = client.get("/api/health", headers={"Sec-Fetch-Site": "cross-site"})
+    assert reads.status_code == 200  # reading is fine: the browser keeps another page from seeing it

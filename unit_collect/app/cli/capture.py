@@ -115,12 +115,18 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             open_rig,
             rig_layout,
         )
+        from unit_collect.core.names import InvalidName, check_label
         from unit_collect.core.store import EpisodeMeta, EpisodeStore, NotAStoreError, StoreError
 
         try:
             render_size = parse_size(sim_render_size)
         except typer.BadParameter as e:
             raise fail(f"--sim-render-size: {e.message}") from None
+        try:  # the names rule of the dashboard: one validation everywhere
+            object_name = check_label(object_name, "--object")
+            operator = check_label(operator, "--operator") if operator is not None else None
+        except InvalidName as e:
+            raise fail(str(e)) from None
         try:
             config = RecorderConfig(
                 rate_hz=rate,

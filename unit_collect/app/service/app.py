@@ -17,7 +17,7 @@ from fastapi.staticfiles import StaticFiles
 from unit_collect.app.service import errors, viewer_proxy
 from unit_collect.app.service.context import ServiceContext
 from unit_collect.app.service.routes import datasets, episodes, health, jobs, live, recording, splits, viewer
-from unit_collect.app.service.security import AccessControl
+from unit_collect.app.service.security import AccessControl, BodyLimit
 from unit_collect.app.service.settings import ServiceSettings
 from webapp import STATIC_DIR
 
@@ -54,7 +54,8 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         responses={400: {"model": errors.ErrorResponse}, 422: {"model": errors.ErrorResponse}},
     )
     app.state.settings = settings
-    app.add_middleware(AccessControl, settings=settings)
+    app.add_middleware(BodyLimit)
+    app.add_middleware(AccessControl, settings=settings)  # outermost: refuses before the body is read
     errors.install(app)
     for module in (health, datasets, episodes, recording, splits, jobs, viewer, live, viewer_proxy):
         app.include_router(module.router)

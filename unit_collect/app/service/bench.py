@@ -211,6 +211,8 @@ def _poll_api(server: ServerProcess, stop: threading.Event, out: list[float], pe
 def measure_under_load(server: ServerProcess, duration_s: float, n_viewers: int) -> dict:
     """API latencies and recording health while recording, training and serving ``n_viewers``."""
     # A short episode to train on, then the episode that records during the measurement.
+    for name in ("bench-train", "bench"):  # selecting never creates a dataset: that is its own request
+        server.post_json("/api/datasets", {"name": name})
     server.post_json("/api/recording/select", {"dataset": "bench-train", "object": "ball"})
     server.post_json("/api/recording/start", {"countdown_s": 0, "duration_s": 3.0})
     deadline = time.monotonic() + 60

@@ -60,18 +60,19 @@ class DatasetRegistry:
         """Directory of dataset ``name`` (refuses names that would leave the data directory)."""
         return safe_child(self.root, name)
 
-    def existing_path(self, name: str) -> Path:
+    def existing_path(self, name: str, missing: str = "") -> Path:
+        """Directory of dataset ``name``; 404 when there is none (``missing``: what to do then)."""
         path = self.path(name)
         if not (path / ZARR_NAME).is_dir():
-            raise NotFound(f"no dataset {name!r} in {self.root}")
+            raise NotFound(f"no dataset {name!r} in {self.root}" + (f": {missing}" if missing else ""))
         return path
 
-    def get(self, name: str) -> EpisodeStore:
-        """The dataset's store, opened for writing on first use."""
+    def get(self, name: str, missing: str = "") -> EpisodeStore:
+        """The dataset's store, opened for writing on first use (404 naming ``missing`` when none)."""
         with self._guard:
             store = self._stores.get(name)
             if store is None:
-                store = EpisodeStore.open(self.existing_path(name), mode="a")
+                store = EpisodeStore.open(self.existing_path(name, missing), mode="a")
                 self._stores[name] = store
             return store
 

@@ -8,6 +8,7 @@ names the error class but carries no traceback.
 from __future__ import annotations
 
 import logging
+import re
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -15,11 +16,13 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match, Mount
 
 from hardware.errors import DeviceNotFound, HardwareError
 from training.config import ConfigError
 from unit_collect.app.jobs import JobError, UnknownJob
 from unit_collect.app.service.paths import UnsafePath
+from unit_collect.core.names import PATH_NAME_HELP, PATH_NAME_PATTERN
 
 logger = logging.getLogger(__name__)
 
@@ -96,22 +99,77 @@ def _status_table() -> list[tuple[type[BaseException], int]]:
     return table
 
 
+#: Pydantic's phrases, in the dashboard's words (first match wins; applied to every message).
+_WORDS: list[tuple[re.Pattern[str], str]] = [
+    (re.compile(p), r)
+    for p, r in [
+        (r"^(Value error|Assertion failed), ", ""),
+        (r"^Field required$", "required"),
+        (r"^Extra inputs are not permitted$", "is not a field of this request (check its spelling)"),
+        (r"^String should have at least 1 character$", "must not be empty"),
+        (r"^String should have at most (\d+) characters?$", r"is too long (at most \1 characters)"),
+        (r"^List should have at most (\d+) items? after validation, not (\d+)$", r"has \2 items, at most \1"),
+        (r"^Input should be a valid integer.*$", "must be a whole number"),
+        (r"^Input should be a valid string$", "must be text"),
+        (r"^Input should be a valid number.*$", "must be a number"),
+        (r"^Input should be a valid boolean.*$", "must be true or false"),
+        (r"^Input should be a valid list$", "must be a list"),
+        (r"^Input should be (an? |)", "must be "),
+    ]
+]
+#: pattern -> what it asks for, for "String should match pattern '...'" (the regex means nothing to a user).
+_PATTERN_WORDS = {PATH_NAME_PATTERN: f"use {PATH_NAME_HELP}"}
+
+
+def in_words(error: dict[str, Any]) -> str:
+    """The message of one pydantic error as the dashboard says it (no regex, no "Value error,")."""
+    msg = str(error.get("msg", ""))
+    if error.get("type") == "string_pattern_mismatch":
+        pattern = str((error.get("ctx") or {}).get("pattern", ""))
+        return _PATTERN_WORDS.get(pattern, "is not in a form this field accepts")
+    for regex, replacement in _WORDS:
+        if regex.search(msg):
+            return regex.sub(replacement, msg, count=1)
+    return msg
+
+
+def _is_branch(part: Any) -> bool:
+    """A union branch pydantic puts into ``loc`` (``constrained-int``, ``function-after[...]``)."""
+    return isinstance(part, str) and ("[" in part or part in _BRANCH_NAMES)
+
+
+_BRANCH_NAMES = frozenset(
+    {"int", "str", "float", "bool", "list", "dict", "constrained-int", "constrained-str"}
+)
+
+
 def _loc(loc: tuple[Any, ...] | list[Any]) -> str:
-    return ".".join(str(p) for p in loc)
+    return ".".join(str(p) for p in loc if not _is_branch(p))
 
 
 def _problem(error: dict[str, Any], prefix: tuple[Any, ...] = ()) -> dict[str, str]:
     """One ``{"loc", "msg"}`` of a pydantic error. Malformed JSON reports ``(body, offset)``: the offset
     is a character position in the body, not a field, so it goes into the message."""
     loc = tuple(error.get("loc", ()))
-    msg = str(error.get("msg", ""))
     if error.get("type") == "json_invalid" and len(loc) == 2 and isinstance(loc[1], int):
         reason = (error.get("ctx") or {}).get("error")
         return {
             "loc": _loc(loc[:1]),
             "msg": f"malformed JSON at position {loc[1]}" + (f": {reason}" if reason else ""),
         }
-    return {"loc": _loc(prefix + loc), "msg": msg}
+    return {"loc": _loc(prefix + loc), "msg": in_words(error)}
+
+
+def _problems(errors: list[Any], prefix: tuple[Any, ...] = ()) -> list[dict[str, str]]:
+    """One problem per field: the branches of a union that all failed become one "or" message
+    (``class_label: must be a whole number or must be text``)."""
+    merged: dict[str, list[str]] = {}
+    for error in errors:
+        problem = _problem(dict(error), prefix)
+        messages = merged.setdefault(problem["loc"], [])
+        if problem["msg"] not in messages:
+            messages.append(problem["msg"])
+    return [{"loc": loc, "msg": " or ".join(msgs)} for loc, msgs in merged.items()]
 
 
 def _summary(problems: list[dict[str, str]]) -> str:
@@ -120,14 +178,14 @@ def _summary(problems: list[dict[str, str]]) -> str:
 
 def validation_body(exc: RequestValidationError) -> dict[str, Any]:
     """A readable 422 body: one line per bad field, e.g. ``body.config.trainer.steps: ...``."""
-    problems = [_problem(e) for e in exc.errors()]
+    problems = _problems(list(exc.errors()))
     return {"detail": f"invalid request: {_summary(problems)}", "errors": problems}
 
 
 def invalid_fields(exc: ValidationError, prefix: tuple[Any, ...] = ("body",)) -> Invalid:
     """A 422 :class:`Invalid` for a pydantic error raised past the request parsing (e.g. by the store's
     metadata model): the same ``errors`` list as a request body error, never pydantic's raw dump."""
-    problems = [_problem(dict(e), prefix) for e in exc.errors()]
+    problems = _problems(list(exc.errors()), prefix)
     return Invalid(f"invalid request: {_summary(problems)}", errors=problems)
 
 
@@ -142,10 +200,49 @@ def invalid_config(exc: ConfigError, prefix: str = "body.config") -> Invalid:
         for line in rest.splitlines():
             loc, sep, msg = line.strip().partition(": ")
             if sep:
-                problems.append({"loc": f"{prefix}.{loc}" if loc != "<root>" else prefix, "msg": msg})
+                words = in_words({"msg": msg})
+                problems.append({"loc": f"{prefix}.{loc}" if loc != "<root>" else prefix, "msg": words})
     if not problems:
         problems = [{"loc": prefix, "msg": text}]
     return Invalid(f"invalid job config: {_summary(problems)}", errors=problems)
+
+
+METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
+STATIC_METHODS = "GET, HEAD"
+
+
+def allowed_methods(app: FastAPI, path: str) -> list[str]:
+    """The methods the API's routes answer on ``path`` (the static pages' mount left out)."""
+    allowed = []
+    for method in METHODS:
+        scope = {"type": "http", "path": path, "method": method, "root_path": ""}
+        for route in app.router.routes:
+            if isinstance(route, Mount) and route.path == "":  # the static pages under "/"
+                continue
+            if route.matches(scope)[0] == Match.FULL:
+                allowed.append(method)
+                break
+    return allowed
+
+
+def _method_not_allowed(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    """A 405 with ``Allow``; a method on an API path that does not exist at all is a 404.
+
+    Without this the static pages mounted at ``/`` answer any unknown method with a bare 405 (no
+    ``Allow``), even on ``/api`` paths that exist with other methods."""
+    path = request.url.path
+    if not path.startswith(("/api/", "/ws/")):
+        allow = STATIC_METHODS
+    else:
+        methods = allowed_methods(request.app, path)
+        if not methods:
+            detail = str(exc.detail) if exc.status_code == 404 and exc.detail != "Not Found" else ""
+            return JSONResponse(
+                status_code=404, content={"detail": detail or f"no API path {path}", "errors": []}
+            )
+        allow = ", ".join(methods)
+    detail = f"{request.method} is not allowed on {path}: use {allow}"
+    return JSONResponse(status_code=405, content={"detail": detail, "errors": []}, headers={"Allow": allow})
 
 
 def install(app: FastAPI) -> None:
@@ -158,6 +255,10 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        # The static pages' mount answers what no API route matched: 405 for a method it does not
+        # serve, 404 for a GET of an API path that has only other methods. Both get the API's answer.
+        if exc.status_code == 405 or (exc.status_code == 404 and request.url.path.startswith("/api/")):
+            return _method_not_allowed(request, exc)
         detail = str(exc.detail)
         errors: list[dict[str, Any]] = []
         if exc.status_code == 400 and detail == BODY_PARSE_DETAIL:

@@ -9,15 +9,13 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from unit_collect.app.jobs import JobRecord
 from unit_collect.app.recorder import RecorderStatus
 from unit_collect.app.service.paths import SafeName
+from unit_collect.core.names import Label, ObjectName, Tag
 
 Text = str  # free text; the page always shows it escaped (textContent), never as HTML
-#: The pressed object's name: the same rule for Record, Select and an edit on the Episodes page.
-ObjectName = Annotated[Text, Field(min_length=1, max_length=200)]
-#: One tag (tags are short words: "slip", "edge", "session-a").
-Tag = Annotated[Text, Field(min_length=1, max_length=100)]
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
-#: A class label: an integer that fits int64 (what training stores it as), or a name.
-ClassLabel = Annotated[int, Field(ge=INT64_MIN, le=INT64_MAX)] | Annotated[Text, Field(max_length=200)]
+#: A class label: an integer that fits int64 (what training stores it as; strict: ``true`` is not 1),
+#: or a name (the label rule of unit_collect.core.names).
+ClassLabel = Annotated[int, Field(strict=True, ge=INT64_MIN, le=INT64_MAX)] | Label
 
 
 class _Body(BaseModel):
@@ -128,7 +126,7 @@ class EpisodeLabels(_Body):
         description="(start, stop) stored-frame ranges whose pose is not trusted; merged when they overlap.",
         json_schema_extra={"default": None},
     )
-    split_group: Text | None = Field(None, max_length=200)
+    split_group: Label | None = None
 
     @field_validator("invalid_spans")
     @classmethod
@@ -184,7 +182,7 @@ class RecordingStart(_Body):
     object: ObjectName | None = Field(None, description="Defaults to the selected one.")
     countdown_s: float = Field(3.0, ge=0, le=30)
     duration_s: float | None = Field(None, gt=0, le=3600, description="Stop by itself after this long.")
-    operator: Text | None = Field(None, max_length=200)
+    operator: Label | None = None
     notes: Text = Field("", max_length=10_000)
     tags: list[Tag] = Field(default_factory=list, max_length=50)
 

@@ -14,8 +14,10 @@ from typing import Annotated
 from fastapi import Path as PathParam
 from pydantic import StringConstraints
 
-NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
-NAME_HELP = "1-64 characters: letters, digits, '_', '.', '-'; not starting with '.' or a separator"
+from unit_collect.core.names import PATH_NAME_HELP, PATH_NAME_PATTERN
+
+NAME_PATTERN = PATH_NAME_PATTERN  # the one rule: unit_collect.core.names
+NAME_HELP = PATH_NAME_HELP
 _NAME_RE = re.compile(NAME_PATTERN)
 
 # For request bodies (pydantic) and path parameters (FastAPI) respectively.
@@ -38,3 +40,18 @@ def safe_child(root: Path, name: str, *, suffix: str = "") -> Path:
     if not child.is_relative_to(root_resolved) or child == root_resolved:
         raise UnsafePath(f"{name!r} resolves outside {root}")
     return root / f"{name}{suffix}"
+
+
+def confined_path(value: Path, roots: list[Path], *, base: Path) -> Path:
+    """``value`` (a path typed in a browser form) resolved, when it lies inside one of ``roots``.
+
+    A relative path is taken relative to ``base`` (one of the roots). Symlinks are followed before the
+    check, so a link planted in a root that points elsewhere is refused too. Raises :class:`UnsafePath`.
+    """
+    path = (base / value) if not value.is_absolute() else value
+    resolved = path.resolve()
+    for root in roots:
+        if resolved.is_relative_to(root.resolve()):
+            return resolved
+    shown = " or ".join(str(r) for r in roots)
+    raise UnsafePath(f"{value} is outside {shown}: put the file there and give its name")

@@ -70,7 +70,11 @@ class Rig:
         if self.sensor is not None:
             name = self._first_fitting_dataset()
             try:
-                self.select(name, self.object_name or devices.default_object(self.settings.sensor))
+                self.select(
+                    name,
+                    self.object_name or devices.default_object(self.settings.sensor),
+                    create=name == DEFAULT_DATASET,
+                )
             except StoreError as exc:  # e.g. another process records into it: pick one on the page
                 logger.warning("not recording into %r: %s", name, exc)
 
@@ -123,8 +127,12 @@ class Rig:
 
     # --- recording ------------------------------------------------------------------------------------------
 
-    def select(self, dataset: str, object_name: str) -> None:
-        """Record into ``dataset`` (created when missing), for ``object_name``; only while idle."""
+    def select(self, dataset: str, object_name: str, *, create: bool = False) -> None:
+        """Record into ``dataset``, for ``object_name``; only while idle.
+
+        An unknown dataset is a 404, never created here (a typo must not make a store): creating is its
+        own action (``POST /api/datasets``). Only the server's start-up choice passes ``create``.
+        """
         with self._lock:
             if self.sensor is None:
                 raise Unavailable(f"cannot record: {self.sensor_error or 'no sensor'}")
@@ -133,7 +141,10 @@ class Rig:
             self.object_name = object_name
             if dataset == self.dataset and self.recorder is not None:
                 return
-            store = self.datasets.get_or_create(dataset)
+            if create:
+                store = self.datasets.get_or_create(dataset)
+            else:
+                store = self.datasets.get(dataset, missing="create it first (New… on the Collect page)")
             self._close_recorder()
             recorder = Recorder(store, self.sensor, self.mocap, self.recorder_config())
             recorder.connect()
@@ -148,6 +159,9 @@ class Rig:
     def start(self, request: RecordingStart) -> RecordingStatus:
         """Start an episode (after the countdown); 409 when one is already running."""
         with self._lock:
+            busy = self.recorder is not None and self.recorder.state != "idle"
+            if busy:  # before any switch of dataset: the answer is about the recording, not the dataset
+                raise Conflict(f"already {self.recorder.state}: one recording at a time across all browsers")
             if request.dataset is not None or request.object is not None:
                 self.select(
                     request.dataset or self.dataset or DEFAULT_DATASET,

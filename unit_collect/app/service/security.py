@@ -8,8 +8,13 @@ forget it.
   working, images, WebSockets and the 3D view's iframe included, without the token in every link.
 - Without a token (loopback only) the ``Host`` header must name this machine, which stops DNS-rebinding
   pages from reaching the rig through the browser.
-- Always: a request that says it comes from another origin (``Origin`` header) may not change state or
-  open a WebSocket (no cross-site form posts, no cross-site WebSocket hijacking).
+- Always: a request that says it comes from another origin may not change state or open a WebSocket
+  (no cross-site form posts, no cross-site WebSocket hijacking). Another origin is an ``Origin`` header
+  naming another host and port, ``Origin: null`` (what a sandboxed iframe, a ``data:`` page or a local
+  file sends: it never names this dashboard), or ``Sec-Fetch-Site: cross-site`` / ``same-site`` (the
+  browser's own word that the page is not ours; another port of this machine is "same-site").
+- Request bodies are capped (:class:`BodyLimit`): a body larger than the cap is refused with 413 before
+  it is read, whether it announces its length or not.
 
 Static files (the page itself holds no data) are served without a token.
 """
@@ -31,6 +36,11 @@ logger = logging.getLogger(__name__)
 COOKIE_NAME = "unit_collect_token"
 PROTECTED_PREFIXES = ("/api", "/ws", "/viewer")
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+#: ``Sec-Fetch-Site`` values that say the request was made by a page of another origin.
+FOREIGN_FETCH_SITES = frozenset({"cross-site", "same-site"})
+#: The largest request body the API takes: a job config, labels with 1,000 spans and 10,000 characters of
+#: notes are far below it.
+MAX_BODY_BYTES = 1024 * 1024
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
@@ -114,10 +124,10 @@ class AccessControl:
     def _check(self, scope: Scope) -> tuple[int, str] | None:
         headers = _headers(scope)
         host = headers.get("host", "")
-        origin = headers.get("origin")
         unsafe = scope["type"] == "websocket" or scope.get("method", "GET") not in SAFE_METHODS
-        if origin and unsafe and origin != "null" and urlsplit(origin).netloc != host:
-            return 403, f"cross-origin request from {origin} refused"
+        foreign = foreign_origin(headers)
+        if unsafe and foreign is not None:
+            return 403, f"cross-origin request from {foreign} refused"
         if not scope.get("path", "").startswith(PROTECTED_PREFIXES):
             return None
         if self.token is None:
@@ -128,6 +138,78 @@ class AccessControl:
         if not self._valid(token):
             return 401, "missing or wrong access token (Authorization: Bearer TOKEN or ?token=TOKEN)"
         return None
+
+
+def foreign_origin(headers: dict[str, str]) -> str | None:
+    """Who made the request, when that is a page of another origin than the one ``Host`` names; else None.
+
+    ``Origin: null`` counts as foreign: browsers send it from sandboxed iframes and opaque origins, which
+    are never this dashboard's own pages.
+    """
+    host = headers.get("host", "").lower()
+    origin = headers.get("origin")
+    if origin is not None:
+        if origin.strip().lower() == "null":
+            return "an opaque origin (Origin: null, e.g. a sandboxed frame)"
+        if urlsplit(origin).netloc.lower() != host:
+            return origin
+    site = headers.get("sec-fetch-site", "").lower()
+    if site in FOREIGN_FETCH_SITES:
+        return f"a {site} page (Sec-Fetch-Site)"
+    return None
+
+
+class BodyLimit:
+    """ASGI middleware: request bodies above ``max_bytes`` get 413 before they are read.
+
+    A ``Content-Length`` above the cap is refused at once; a body without one (chunked) is read up to the
+    cap and refused as soon as it goes past it. The app sees the body as usual when it fits.
+    """
+
+    def __init__(self, app: ASGIApp, max_bytes: int = MAX_BODY_BYTES) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope.get("method") in SAFE_METHODS:
+            await self.app(scope, receive, send)
+            return
+        length = _headers(scope).get("content-length")
+        if length is not None:
+            if not length.isdigit() or int(length) > self.max_bytes:
+                await self._refuse(scope, send)
+                return
+            await self.app(scope, receive, send)  # the server delivers at most Content-Length bytes
+            return
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":  # the client went away
+                return
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > self.max_bytes:
+                await self._refuse(scope, send)
+                return
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        replayed = False
+
+        async def replay() -> Message:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+    async def _refuse(self, scope: Scope, send: Send) -> None:
+        detail = f"the request body is larger than {self.max_bytes / 2**20:g} MiB, the most this API takes"
+        logger.info("refused %s %s: %s", scope.get("method"), scope.get("path"), detail)
+        await send_refusal(scope, send, 413, detail)
 
 
 async def send_refusal(scope: Scope, send: Send, status: int, detail: str) -> None:

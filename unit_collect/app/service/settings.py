@@ -69,6 +69,11 @@ class ServiceSettings(BaseSettings):
     live_jpeg_quality: int = Field(80, ge=10, le=100, description="JPEG quality of live frames.")
     target_minutes: float = Field(20.0, gt=0, description="Minutes of contact to record per object.")
     cancel_grace_s: float = Field(10.0, gt=0, description="Seconds between SIGTERM and SIGKILL on cancel.")
+    weights_dir: Path | None = Field(
+        None,
+        description="Folder of model files a job form may name (e.g. an LPIPS checkpoint); default "
+        "DATA_DIR/weights. A path typed in a form must lie in it or in the data directory.",
+    )
 
     @field_validator("sensor", "mocap")
     @classmethod
@@ -107,3 +112,8 @@ class ServiceSettings(BaseSettings):
     @property
     def jobs_db(self) -> Path:
         return self.data_dir / "jobs.sqlite"
+
+    @property
+    def weights_folder(self) -> Path:
+        """Where model files named in a job form are looked up (``weights_dir``, else DATA_DIR/weights)."""
+        return self.weights_dir if self.weights_dir is not None else self.data_dir / "weights"

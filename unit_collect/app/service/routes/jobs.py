@@ -10,14 +10,16 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse
+from pydantic import BaseModel
 
 from training.config import ConfigError
 from training.rundir import RunDir
 from unit_collect.app.jobs import JOB_KINDS, TERMINAL, JobKind, JobQueue, JobState, build_job_config
-from unit_collect.app.service.deps import DatasetsDep, JobsDep
-from unit_collect.app.service.errors import Conflict, NotFound, invalid_config
+from unit_collect.app.service.deps import DatasetsDep, JobsDep, SettingsDep
+from unit_collect.app.service.errors import Conflict, Invalid, NotFound, invalid_config
 from unit_collect.app.service.models import JobCreate, JobKindInfo, JobOut, LogChunk, MetricsChunk
-from unit_collect.app.service.paths import NAME_PATTERN, JobId, safe_child
+from unit_collect.app.service.paths import NAME_PATTERN, JobId, UnsafePath, confined_path, safe_child
+from unit_collect.app.service.settings import ServiceSettings
 
 logger = logging.getLogger(__name__)
 
@@ -26,6 +28,8 @@ router = APIRouter(tags=["jobs"])
 Offset = Annotated[int, Query(ge=0, le=2**53, description="Byte offset returned by the previous call.")]
 ImageName = Annotated[str, Query(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}\.png$")]
 STREAM_PERIOD_S = 0.5
+#: Config paths the service sets itself from checked names (the dataset, the representation).
+SERVICE_SET_PATHS = frozenset({"data.dataset", "representation", "other_dataset"})
 _PENDING = frozenset({JobState.QUEUED, JobState.RUNNING})
 
 
@@ -66,7 +70,7 @@ def list_jobs(jobs: JobsDep) -> list[JobOut]:
 
 
 @router.post("/api/jobs", response_model=JobOut, status_code=201)
-def create_job(body: JobCreate, jobs: JobsDep, datasets: DatasetsDep) -> JobOut:
+def create_job(body: JobCreate, jobs: JobsDep, datasets: DatasetsDep, settings: SettingsDep) -> JobOut:
     """Validate the config against the training config model, write it to the run dir and queue the job."""
     dataset = datasets.existing_path(body.dataset)
     representation = after = None
@@ -82,6 +86,7 @@ def create_job(body: JobCreate, jobs: JobsDep, datasets: DatasetsDep) -> JobOut:
         )
     except ConfigError as exc:
         raise invalid_config(exc) from exc
+    config = confine_form_paths(config, settings)
     record = jobs.submit(body.kind, config, dataset=dataset.resolve(), name=body.name, depends_on=after)
     return job_out(jobs, record.id)
 
@@ -192,3 +197,47 @@ def _representation(jobs: JobQueue, job_id: str) -> tuple[Path, str | None]:
             f"pretraining job {job_id} is {job.state.value}; resume it first or pick another representation"
         )
     return Path(job.run_dir).resolve(), (job.id if job.state in _PENDING else None)
+
+
+def confine_form_paths(config: BaseModel, settings: ServiceSettings) -> BaseModel:
+    """``config`` with every path that came from the form (e.g. ``loss.lpips_path``) resolved inside the
+    weights folder or the data directory; a path elsewhere, or a file that is not there, is a 422 on its
+    field. A relative path is a name in the weights folder. The dataset and representation paths are the
+    service's own (from checked names) and are left alone."""
+    data = config.model_dump(mode="python")
+    roots = [settings.weights_folder, settings.data_dir]
+    problems = []
+    for dotted, value in _paths_of(config):
+        if dotted in SERVICE_SET_PATHS:
+            continue
+        loc = f"body.config.{dotted}"
+        try:
+            resolved = confined_path(value, roots, base=settings.weights_folder)
+        except UnsafePath as exc:
+            problems.append({"loc": loc, "msg": str(exc)})
+            continue
+        if not resolved.is_file():
+            problems.append({"loc": loc, "msg": f"no file {resolved} (put it in {settings.weights_folder})"})
+            continue
+        node = data
+        *parents, last = dotted.split(".")
+        for part in parents:
+            node = node[part]
+        node[last] = resolved
+    if problems:
+        raise Invalid(
+            f"invalid job config: {'; '.join(p['loc'] + ': ' + p['msg'] for p in problems)}", problems
+        )
+    return type(config).model_validate(data)
+
+
+def _paths_of(model: BaseModel, prefix: str = "") -> list[tuple[str, Path]]:
+    """``(dotted field, value)`` of every field of ``model`` and its sections that holds a path."""
+    out: list[tuple[str, Path]] = []
+    for name in type(model).model_fields:
+        value = getattr(model, name)
+        if isinstance(value, BaseModel):
+            out += _paths_of(value, f"{prefix}{name}.")
+        elif isinstance(value, Path):
+            out.append((f"{prefix}{name}", value))
+    return out
