@@ -8,7 +8,7 @@ from pathlib import Path
 
 import schemathesis
 from hypothesis import HealthCheck, settings
-from schemathesis.specs.openapi.checks import response_schema_conformance
+from schemathesis.specs.openapi.checks import response_schema_conformance, status_code_conformance
 from service_helpers import make_dataset
 
 from unit_collect.app.service.app import create_app
@@ -33,3 +33,22 @@ def test_api_never_fails_with_a_server_error(case: schemathesis.Case) -> None:
         assert "detail" in response.json(), f"{where}: error without a JSON detail: {response.text[:200]}"
     else:
         case.validate_response(response, checks=[response_schema_conformance])
+    # Every status the server answers is one the schema documents for that operation.
+    case.validate_response(response, checks=[status_code_conformance])
+
+
+def test_openapi_schema_is_valid() -> None:
+    from openapi_spec_validator import validate
+
+    validate(_APP.openapi())
+
+
+def test_span_items_say_their_type() -> None:
+    spans = _APP.openapi()["components"]["schemas"]["EpisodeInfo"]["properties"]["invalid_spans"]
+    assert spans["items"] == {
+        "type": "array",
+        "items": {"type": "integer", "minimum": 0},
+        "minItems": 2,
+        "maxItems": 2,
+        "description": "(start, stop) stored frames, stop exclusive",
+    }

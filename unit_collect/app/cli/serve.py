@@ -25,8 +25,10 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
 
     from unit_collect.app.service.app import create_app
     from unit_collect.app.service.datasets import DataDirError, check_data_dir
+    from unit_collect.app.service.logs import limit_repeats
     from unit_collect.app.service.settings import ServiceSettings, UnsafeSettings, is_loopback
 
+    limit_repeats()
     if token is None and not is_loopback(host):
         token = secrets.token_urlsafe(24)
         typer.echo(f"binding {host}: generated access token {token}")

@@ -40,6 +40,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         app.state.ctx = ctx
         try:
             await ctx.live.start()
+            ctx.start_devices()
             logger.info("dashboard ready (data directory %s)", settings.data_dir.resolve())
             yield
         finally:
@@ -51,7 +52,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         version="0.1.0",
         description=API_DESCRIPTION,
         lifespan=lifespan,
-        responses={400: {"model": errors.ErrorResponse}, 422: {"model": errors.ErrorResponse}},
+        responses=errors.responses(*errors.COMMON_ERRORS),
     )
     app.state.settings = settings
     app.add_middleware(BodyLimit)

@@ -17,6 +17,12 @@ import cv2
 import numpy as np
 from pydantic import ValidationError
 
+from unit_collect.app.recorder import (
+    TAG_CLOCK_JUMP,
+    TAG_MOCAP_RESTARTED,
+    TAG_MOCAP_SILENT,
+    TAG_SENSOR_DISCONNECTED,
+)
 from unit_collect.app.service.errors import Conflict, Invalid, NotFound, invalid_fields
 from unit_collect.app.service.models import DatasetInfo, EpisodeInfo, EpisodeSeries, ObjectMinutes
 from unit_collect.app.service.paths import safe_child
@@ -117,6 +123,14 @@ class DatasetRegistry:
             except ValueError as exc:
                 raise Invalid(str(exc)) from exc
 
+    def release(self, name: str) -> None:
+        """Close dataset ``name``'s store (its writer lock goes), e.g. before it is moved to the trash."""
+        with self._guard:
+            store = self._stores.pop(name, None)
+            self._locks.pop(name, None)
+        if store is not None:
+            store.close()
+
     def close(self) -> None:
         """Release every store's writer lock. Safe twice."""
         with self._guard:
@@ -157,11 +171,21 @@ class DatasetRegistry:
     def episodes(self, name: str) -> list[EpisodeInfo]:
         store = self.get(name)
         has_pose = POSE6D_KEY in store.keys
-        return [episode_info(i, m, has_pose) for i, m in enumerate(store.episode_metas())]
+        valid = store.read_range(POSE_VALID_KEY, 0, store.n_frames) if POSE_VALID_KEY in store.keys else None
+        return [
+            episode_info(i, m, has_pose, _valid_fraction(valid, store.episode_range(i), m))
+            for i, m in enumerate(store.episode_metas())
+        ]
 
     def episode(self, name: str, index: int) -> EpisodeInfo:
         store = self.get(name)
-        return episode_info(index, store.episode_meta(index), POSE6D_KEY in store.keys)
+        meta = store.episode_meta(index)
+        full = store.episode_range(index)
+        valid = (
+            store.read_range(POSE_VALID_KEY, full.start, full.stop) if POSE_VALID_KEY in store.keys else None
+        )
+        fraction = _valid_fraction(valid, slice(0, full.stop - full.start), meta)
+        return episode_info(index, meta, POSE6D_KEY in store.keys, fraction)
 
     def frame_jpeg(
         self, name: str, index: int, frame: int, *, quality: int = 85, max_width: int = 320
@@ -223,7 +247,9 @@ def check_data_dir(data_dir: Path, datasets_dir: Path) -> None:
             f"{data_dir} is a dataset, not a data directory: use --data {data_dir.parent.parent} when it "
             f"lies in {data_dir.parent.parent}/datasets/, or move it into DIR/datasets/{data_dir.name}"
         )
-    stores = sorted(p.name for p in data_dir.iterdir() if (p / ZARR_NAME).is_dir())
+    stores = sorted(
+        p.name for p in data_dir.iterdir() if (p / ZARR_NAME).is_dir() and not p.name.startswith(".")
+    )
     if not stores:
         return
     shown = ", ".join(stores[:5]) + (", ..." if len(stores) > 5 else "")
@@ -277,7 +303,48 @@ def kept_duration(meta: EpisodeMeta) -> float | None:
     return meta.duration_s * (_kept_frames(meta) - 1) / (meta.n_frames - 1)
 
 
-def episode_info(index: int, meta: EpisodeMeta, has_pose: bool) -> EpisodeInfo:
+#: Where an episode's metadata keeps whether it was reviewed (the store's status has valid/rejected only).
+REVIEWED_EXTRA = "reviewed"
+#: Tags the recorder sets itself: facts about the recording, kept when a user edits the tags.
+QUALITY_TAGS = frozenset({TAG_SENSOR_DISCONNECTED, TAG_CLOCK_JUMP, TAG_MOCAP_SILENT, TAG_MOCAP_RESTARTED})
+
+
+def review_of(meta: EpisodeMeta) -> str:
+    """unreviewed, accepted or rejected (rejected is the store's status; accepted is a reviewed valid one)."""
+    if meta.status == "rejected":
+        return "rejected"
+    return "accepted" if meta.extra.get(REVIEWED_EXTRA) else "unreviewed"
+
+
+def review_fields(meta: EpisodeMeta, review: str) -> dict[str, object]:
+    """The store fields that set ``review``: its status, and the reviewed flag in ``extra``."""
+    extra = {**meta.extra, REVIEWED_EXTRA: review != "unreviewed"}
+    return {"status": "rejected" if review == "rejected" else "valid", "extra": extra}
+
+
+def frames_lost(meta: EpisodeMeta) -> dict[str, int]:
+    """Frames lost while recording, by cause, as the recorder's metadata says (``extra["recording"]``):
+    its ``frames_lost`` mapping when it has one, else the dropped-frame and late-tick counters."""
+    stats = meta.extra.get("recording") or {}
+    lost = stats.get("frames_lost")
+    if isinstance(lost, dict):
+        return {str(k): int(v) for k, v in lost.items() if isinstance(v, int | float)}
+    counters = {"dropped": stats.get("dropped_frames"), "late": stats.get("late_ticks")}
+    return {k: int(v) for k, v in counters.items() if isinstance(v, int | float)}
+
+
+def _valid_fraction(valid: np.ndarray | None, full: slice, meta: EpisodeMeta) -> float | None:
+    """Fraction of the kept frames whose pose is valid; ``full`` is the episode's range within ``valid``."""
+    if valid is None:
+        return None
+    start, stop = meta.trim or (0, full.stop - full.start)
+    kept = valid[full.start + start : full.start + stop]
+    return float(np.mean(kept)) if len(kept) else None
+
+
+def episode_info(
+    index: int, meta: EpisodeMeta, has_pose: bool, valid_fraction: float | None = None
+) -> EpisodeInfo:
     return EpisodeInfo(
         index=index,
         uuid=meta.uuid,
@@ -296,6 +363,11 @@ def episode_info(index: int, meta: EpisodeMeta, has_pose: bool) -> EpisodeInfo:
         created=meta.created.isoformat(),
         recovered=meta.recovered,
         has_pose=has_pose,
+        review=review_of(meta),
+        rate_hz=meta.rate_hz,
+        pose_valid_fraction=valid_fraction,
+        frames_lost=frames_lost(meta),
+        quality_tags=[t for t in meta.tags if t in QUALITY_TAGS],
     )
 
 

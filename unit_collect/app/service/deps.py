@@ -15,6 +15,7 @@ from unit_collect.app.service.hub import LiveHub
 from unit_collect.app.service.rig import Rig
 from unit_collect.app.service.scene import LiveScene
 from unit_collect.app.service.settings import ServiceSettings
+from unit_collect.app.service.trash import Trash
 
 
 def get_context(conn: HTTPConnection) -> ServiceContext:
@@ -42,11 +43,19 @@ def get_live(conn: HTTPConnection) -> LiveHub:
     return get_context(conn).live
 
 
+def get_trash(conn: HTTPConnection) -> Trash:
+    return get_context(conn).trash
+
+
 def get_scene(conn: HTTPConnection) -> LiveScene:
-    scene = get_context(conn).scene
-    if scene is None:
+    ctx = get_context(conn)
+    if ctx.scene is None:
+        if ctx.settings.viewer and ctx.starting:
+            raise Unavailable("the 3D viewer is starting (with the devices): try again in a few seconds")
+        if ctx.settings.viewer:
+            raise Unavailable("the 3D viewer did not start: the server's log says why")
         raise Unavailable("the 3D viewer is off (the server was started with --no-viewer)")
-    return scene
+    return ctx.scene
 
 
 ContextDep = Annotated[ServiceContext, Depends(get_context)]
@@ -56,3 +65,4 @@ DatasetsDep = Annotated[DatasetRegistry, Depends(get_datasets)]
 RigDep = Annotated[Rig, Depends(get_rig)]
 LiveDep = Annotated[LiveHub, Depends(get_live)]
 SceneDep = Annotated[LiveScene, Depends(get_scene)]
+TrashDep = Annotated[Trash, Depends(get_trash)]

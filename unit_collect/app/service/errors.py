@@ -37,6 +37,29 @@ class ErrorResponse(BaseModel):
     errors: list[dict[str, Any]] = Field(default_factory=list, description="Per-field problems (loc, msg).")
 
 
+#: What each error status means, for the OpenAPI schema (every operation lists the ones it can answer).
+STATUS_TEXT = {
+    400: "Unreadable request (a name that leaves the data directory, a body that is not JSON).",
+    401: "Missing or wrong access token (servers started with a token).",
+    403: "Refused: a request from another site, or a Host that is not this machine.",
+    404: "No such dataset, episode, split, job or file.",
+    405: "Method not allowed on this path (see Allow).",
+    409: "Not possible in the current state (recording, a frozen split, a job that is running).",
+    413: "Request body over the cap.",
+    422: "Invalid input: errors lists each field.",
+    503: "A device or the 3D viewer this request needs is not available.",
+}
+
+
+def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """The ``responses`` of an operation or router for these error statuses (body: :class:`ErrorResponse`)."""
+    return {code: {"model": ErrorResponse, "description": STATUS_TEXT[code]} for code in codes}
+
+
+#: Every operation can answer these (access control, the body cap, validation, methods).
+COMMON_ERRORS = (400, 401, 403, 405, 413, 422)
+
+
 class ServiceError(RuntimeError):
     """An operation the service refuses in its current state; ``status`` is the HTTP code.
 

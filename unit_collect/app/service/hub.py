@@ -110,7 +110,11 @@ class LiveHub:
         self._loop = asyncio.get_running_loop()
         self._remove = self.rig.add_frame_listener(self._on_live_frame)
         self._status_task = asyncio.create_task(self._status_loop(), name="live-status")
-        if self.rig.sensor is not None:
+        self.sensor_ready()
+
+    def sensor_ready(self) -> None:
+        """Start reading the sensor once the rig has one (the devices come up after the server starts)."""
+        if self.rig.sensor is not None and self._reader is None and self._loop is not None:
             self._stop.clear()
             self._reader = threading.Thread(target=self._read_loop, name="live-reader", daemon=True)
             self._reader.start()

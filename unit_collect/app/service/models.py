@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, field_validator, model_validator
 
 from unit_collect.app.jobs import JobRecord
 from unit_collect.app.recorder import RecorderStatus
@@ -16,6 +16,23 @@ INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 #: A class label: an integer that fits int64 (what training stores it as; strict: ``true`` is not 1),
 #: or a name (the label rule of unit_collect.core.names).
 ClassLabel = Annotated[int, Field(strict=True, ge=INT64_MIN, le=INT64_MAX)] | Label
+#: A (start, stop) range of stored frames, stop exclusive. Described as a plain two-integer array (not
+#: JSON Schema 2020's prefixItems) so that every OpenAPI tool reads the items' type.
+Span = Annotated[
+    tuple[int, int],
+    WithJsonSchema(
+        {
+            "type": "array",
+            "items": {"type": "integer", "minimum": 0},
+            "minItems": 2,
+            "maxItems": 2,
+            "description": "(start, stop) stored frames, stop exclusive",
+        }
+    ),
+]
+
+
+Review = Literal["unreviewed", "accepted", "rejected"]
 
 
 class _Body(BaseModel):
@@ -34,9 +51,10 @@ class DeviceHealth(BaseModel):
 
 
 class HealthResponse(BaseModel):
-    status: Literal["ok", "degraded", "review-only"] = Field(
-        description="ok; degraded: a device asked for is not working; review-only: started with "
-        "--sensor none (episodes, splits and jobs work, recording does not)."
+    status: Literal["ok", "starting", "degraded", "review-only"] = Field(
+        description="ok; starting: the devices are being connected (the pages work meanwhile); degraded: a "
+        "device asked for is not working; review-only: started with --sensor none (episodes, splits and "
+        "jobs work, recording does not)."
     )
     version: str
     data_dir: str
@@ -54,6 +72,20 @@ class HealthResponse(BaseModel):
         default_factory=list,
         description="Setup problems to show the user, e.g. datasets outside DATA_DIR/datasets/ (not listed).",
     )
+    starting: bool = Field(False, description="The devices and the 3D viewer are still being started.")
+    tasks: list[BackgroundTask] = Field(
+        default_factory=list,
+        description="Work going on in the background, e.g. the demo dataset being written.",
+    )
+
+
+class BackgroundTask(BaseModel):
+    """Progress of a background job outside the queue, as it reports it in DATA_DIR/.progress/NAME.json."""
+
+    title: str
+    done: int = Field(ge=0)
+    total: int = Field(ge=0)
+    detail: str = ""
 
 
 # --- datasets and episodes ------------------------------------------------------------------------------
@@ -96,13 +128,30 @@ class EpisodeInfo(BaseModel):
     tags: list[str]
     notes: str
     class_label: int | str | None
-    trim: tuple[int, int] | None
-    invalid_spans: list[tuple[int, int]]
+    trim: Span | None
+    invalid_spans: list[Span]
     created: str
     recovered: bool
     stored_frames: int | None = Field(None, description="Frames on disk (before trimming).")
     stored_duration_s: float | None = Field(None, description="Seconds on disk (before trimming).")
     has_pose: bool = False
+    review: Review = Field(
+        "unreviewed",
+        description="unreviewed (new episodes), accepted or rejected. Unreviewed and accepted episodes are "
+        "trained on (the store's status 'valid'); rejected ones are kept but not trained on.",
+    )
+    rate_hz: float | None = Field(None, description="Measured frame rate of the recording (frames/s).")
+    pose_valid_fraction: float | None = Field(
+        None, description="Kept frames whose pose is tracked (pose_valid), 0-1; null without poses."
+    )
+    frames_lost: dict[str, int] = Field(
+        default_factory=dict,
+        description="Frames lost while recording, by cause (from the recorder's metadata, when it says).",
+    )
+    quality_tags: list[str] = Field(
+        default_factory=list,
+        description="Tags the recorder set (mocap_silent, ...): kept when the tags are edited.",
+    )
 
 
 class EpisodeLabels(_Body):
@@ -118,9 +167,16 @@ class EpisodeLabels(_Body):
     tags: list[Tag] = Field(None, max_length=50, json_schema_extra={"default": None})  # type: ignore[assignment]
     notes: Text = Field(None, max_length=10_000, json_schema_extra={"default": None})  # type: ignore[assignment]
     status: Literal["valid", "rejected"] = Field(  # type: ignore[assignment]
-        None, description="accept (valid) / reject.", json_schema_extra={"default": None}
+        None,
+        description="accept (valid) / reject (older spelling of review).",
+        json_schema_extra={"default": None},
     )
-    invalid_spans: list[tuple[int, int]] = Field(  # type: ignore[assignment]
+    review: Review = Field(  # type: ignore[assignment]
+        None,
+        description="accepted / rejected / back to unreviewed (Accept, Reject on the Episodes page).",
+        json_schema_extra={"default": None},
+    )
+    invalid_spans: list[Span] = Field(  # type: ignore[assignment]
         None,
         max_length=1000,
         description="(start, stop) stored-frame ranges whose pose is not trusted; merged when they overlap.",

@@ -243,6 +243,18 @@ class Rig:
             return f"episode {last.index} is discarded already: undo it on the Episodes page"
         return last.index, last.uuid
 
+    def release_dataset(self, dataset: str) -> None:
+        """Stop recording into ``dataset`` (it is being deleted): 409 while an episode records into it;
+        otherwise the recorder bound to it is closed and nothing is selected until the page picks one."""
+        with self._lock:
+            if dataset != self.dataset:
+                return
+            if self.is_recording():
+                raise Conflict(f"an episode is being recorded into {dataset!r}: stop it before deleting")
+            self._close_recorder()
+            self.dataset = None
+            self.problem = None
+
     def dataset_edited(self, dataset: str) -> None:
         """Episodes of ``dataset`` were edited on the pages (deleted, restored, relabelled): recount the
         minutes recorded toward the target when it is the selected dataset."""

@@ -12,12 +12,14 @@ from fastapi import APIRouter
 from fastapi import Path as PathParam
 from fastapi.responses import Response
 
+from unit_collect.app.service.datasets import QUALITY_TAGS, review_fields
 from unit_collect.app.service.deps import DatasetsDep, RigDep
-from unit_collect.app.service.errors import Invalid
+from unit_collect.app.service.errors import Invalid, responses
+from unit_collect.app.service.export import episode_csv, episode_mp4
 from unit_collect.app.service.models import EpisodeInfo, EpisodeLabels, EpisodeSeries, TrimRequest
 from unit_collect.app.service.paths import DatasetName
 
-router = APIRouter(tags=["episodes"])
+router = APIRouter(tags=["episodes"], responses=responses(404, 409))
 
 Index = Annotated[int, PathParam(ge=0, le=10_000_000, description="Episode index in the dataset.")]
 Frame = Annotated[
@@ -44,10 +46,19 @@ def label_episode(
     """Change labels: object, class, tags, notes, accept/reject (status), invalid spans, split group."""
     fields = body.model_dump(exclude_unset=True)
     with datasets.edit(dataset, recording=rig.is_recording(dataset)) as store:
-        n = store.episode_meta(index).n_frames or 0
+        meta = store.episode_meta(index)
+        n = meta.n_frames or 0
         for start, stop in fields.get("invalid_spans") or []:
             if not 0 <= start < stop <= n:
                 raise Invalid(f"invalid span ({start}, {stop}): need 0 <= start < stop <= {n}")
+        review = fields.pop("review", None) or {"valid": "accepted", "rejected": "rejected"}.get(
+            fields.pop("status", None) or ""
+        )
+        if review is not None:
+            fields.update(review_fields(meta, review))
+        if "tags" in fields:  # the recorder's quality tags are facts about the recording: always kept
+            kept = [t for t in meta.tags if t in QUALITY_TAGS]
+            fields["tags"] = kept + [t for t in fields["tags"] if t not in kept]
         store.relabel(index, **fields)
     rig.dataset_edited(dataset)
     return datasets.episode(dataset, index)
@@ -109,3 +120,30 @@ def episode_thumbnail(dataset: DatasetName, index: Index, datasets: DatasetsDep)
         raise Invalid(f"episode {index} of {dataset!r} has no frames")
     jpeg = datasets.frame_jpeg(dataset, index, (start + stop - 1) // 2, quality=70, max_width=160)
     return Response(jpeg, media_type="image/jpeg", headers=JPEG_CACHE)
+
+
+@router.get(
+    "/api/datasets/{dataset}/episodes/{index}/export.csv",
+    response_class=Response,
+    responses={200: {"content": {"text/csv": {}}}},
+)
+def export_csv(dataset: DatasetName, index: Index, datasets: DatasetsDep) -> Response:
+    """The episode's per-frame series as CSV: timestamps, pose (mm + xyzw), pose_valid, trim and spans."""
+    text = episode_csv(datasets.get(dataset), index)
+    name = f"{dataset}-episode{index}.csv"
+    return Response(
+        text, media_type="text/csv", headers={"Content-Disposition": f'attachment; filename="{name}"'}
+    )
+
+
+@router.get(
+    "/api/datasets/{dataset}/episodes/{index}/export.mp4",
+    response_class=Response,
+    responses={200: {"content": {"video/mp4": {}}}},
+)
+def export_mp4(dataset: DatasetName, index: Index, datasets: DatasetsDep) -> Response:
+    """The episode's kept frames as an MP4 (VP9) with the frame, time and pose written on each frame."""
+    video, codec = episode_mp4(datasets.get(dataset), index)
+    name = f"{dataset}-episode{index}.mp4"
+    headers = {"Content-Disposition": f'attachment; filename="{name}"', "X-Video-Codec": codec}
+    return Response(video, media_type="video/mp4", headers=headers)

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 
 from fastapi import APIRouter
 
 from unit_collect.app.jobs import JobState
 from unit_collect.app.service.datasets import layout_hints
 from unit_collect.app.service.deps import ContextDep
-from unit_collect.app.service.models import DeviceHealth, HealthResponse
+from unit_collect.app.service.models import BackgroundTask, DeviceHealth, HealthResponse
 
 router = APIRouter(tags=["health"])
 
@@ -39,11 +40,18 @@ def health(ctx: ContextDep) -> HealthResponse:
     except OSError:
         free = None
     ok = sensor.connected and (mocap.connected or settings.mocap == "none")
+    if ctx.starting and not rig.sensor_error:
+        sensor.detail = sensor.detail or "starting…"
+    # The selected dataset's problem is not repeated here: the Collect page shows it above Record.
     hints = layout_hints(settings.data_dir, settings.datasets_dir)
-    if rig.problem:
-        hints.append(f"{rig.problem}; choose another dataset on the Collect page")
     return HealthResponse(
-        status="review-only" if settings.sensor == "none" else "ok" if ok else "degraded",
+        status="review-only"
+        if settings.sensor == "none"
+        else "ok"
+        if ok
+        else "starting"
+        if ctx.starting
+        else "degraded",
         version="0.1.0",
         data_dir=str(settings.data_dir.resolve()),
         disk_free_gb=free,
@@ -55,4 +63,23 @@ def health(ctx: ContextDep) -> HealthResponse:
         jobs_queued=sum(j.state == JobState.QUEUED for j in jobs),
         auth_required=settings.auth_required,
         hints=hints,
+        starting=ctx.starting,
+        tasks=background_tasks(settings.data_dir),
     )
+
+
+PROGRESS_DIR = ".progress"
+
+
+def background_tasks(data_dir: Path) -> list[BackgroundTask]:
+    """What ``DATA_DIR/.progress/*.json`` says is going on (written by e.g. `unit-collect demo`); files
+    that cannot be read, or that say the work is finished, are left out."""
+    tasks = []
+    for path in sorted((data_dir / PROGRESS_DIR).glob("*.json")):
+        try:
+            task = BackgroundTask.model_validate_json(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if task.done < task.total:
+            tasks.append(task)
+    return tasks

@@ -16,14 +16,14 @@ from training.config import ConfigError
 from training.rundir import RunDir
 from unit_collect.app.jobs import JOB_KINDS, TERMINAL, JobKind, JobQueue, JobState, build_job_config
 from unit_collect.app.service.deps import DatasetsDep, JobsDep, SettingsDep
-from unit_collect.app.service.errors import Conflict, Invalid, NotFound, invalid_config
+from unit_collect.app.service.errors import Conflict, Invalid, NotFound, invalid_config, responses
 from unit_collect.app.service.models import JobCreate, JobKindInfo, JobOut, LogChunk, MetricsChunk
 from unit_collect.app.service.paths import NAME_PATTERN, JobId, UnsafePath, confined_path, safe_child
 from unit_collect.app.service.settings import ServiceSettings
 
 logger = logging.getLogger(__name__)
 
-router = APIRouter(tags=["jobs"])
+router = APIRouter(tags=["jobs"], responses=responses(404, 409))
 
 Offset = Annotated[int, Query(ge=0, le=2**53, description="Byte offset returned by the previous call.")]
 ImageName = Annotated[str, Query(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}\.png$")]

@@ -16,11 +16,12 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.responses import StreamingResponse
 
 from unit_collect.app.service.deps import LiveDep
+from unit_collect.app.service.errors import responses
 from unit_collect.app.service.hub import unpack_frame
 
 logger = logging.getLogger(__name__)
 
-router = APIRouter(tags=["live"])
+router = APIRouter(tags=["live"], responses=responses(503))
 
 
 @router.websocket("/ws/live")

@@ -5,9 +5,10 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from unit_collect.app.service.deps import RigDep
+from unit_collect.app.service.errors import responses
 from unit_collect.app.service.models import RecordingSelect, RecordingStart, RecordingStatus
 
-router = APIRouter(tags=["recording"])
+router = APIRouter(tags=["recording"], responses=responses(404, 409, 503))
 
 
 @router.get("/api/recording", response_model=RecordingStatus)

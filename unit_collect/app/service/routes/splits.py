@@ -12,10 +12,10 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 from fastapi import APIRouter
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from unit_collect.app.service.deps import DatasetsDep, RigDep
-from unit_collect.app.service.errors import Conflict, Invalid, NotFound
+from unit_collect.app.service.errors import Conflict, Invalid, NotFound, responses
 from unit_collect.app.service.paths import DatasetName
 from unit_collect.core.splits import (
     LeakageReport,
@@ -33,7 +33,7 @@ from unit_collect.core.store import EpisodeStore
 
 logger = logging.getLogger(__name__)
 
-router = APIRouter(tags=["splits"])
+router = APIRouter(tags=["splits"], responses=responses(404, 409))
 
 AUDIT_MAX_FRAMES = 600  # enough to catch re-recorded presses; keeps the request well under a second
 
@@ -50,7 +50,14 @@ class SplitView(BaseModel):
     )
 
 
-class SplitFreeze(SplitConfig):
+class SplitRequest(SplitConfig):
+    """A split config as the page sends it: JSON types taken as they are (``"1"`` is not a seed, ``0``
+    is not ``false``), so what the schema says is what is accepted."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+class SplitFreeze(SplitRequest):
     """A split config, and whether it may replace a frozen split that differs (default: refuse, 409)."""
 
     replace: bool = Field(
@@ -87,11 +94,11 @@ def _frozen(store: EpisodeStore) -> SavedSplit | None:
 
 
 @router.post("/api/datasets/{dataset}/split/preview", response_model=SplitView)
-def preview_split(dataset: DatasetName, body: SplitConfig, datasets: DatasetsDep) -> SplitView:
+def preview_split(dataset: DatasetName, body: SplitRequest, datasets: DatasetsDep) -> SplitView:
     """Compute a split without saving it."""
     store = datasets.get(dataset)
     with _dashboard_words(dataset):
-        return _view(store, make_split(store, body), frozen=False)
+        return _view(store, make_split(store, SplitConfig.model_validate(body.model_dump())), frozen=False)
 
 
 @router.put("/api/datasets/{dataset}/split", response_model=SplitView)

@@ -8,12 +8,12 @@ from fastapi import APIRouter, Query
 from pydantic import BaseModel, Field
 
 from unit_collect.app.service.deps import DatasetsDep, SceneDep
-from unit_collect.app.service.errors import NotFound
+from unit_collect.app.service.errors import NotFound, responses
 from unit_collect.app.service.paths import SafeName
 from unit_collect.app.service.viewer_proxy import VIEWER_PATH
 from unit_collect.core.conventions import POSE6D_KEY, TRUE_POSE6D_KEY
 
-router = APIRouter(tags=["viewer"])
+router = APIRouter(tags=["viewer"], responses=responses(404, 503))
 
 
 class ViewerInfo(BaseModel):
