@@ -16,7 +16,17 @@ from fastapi.staticfiles import StaticFiles
 
 from unit_collect.app.service import errors, viewer_proxy
 from unit_collect.app.service.context import ServiceContext
-from unit_collect.app.service.routes import datasets, episodes, health, jobs, live, recording, splits, viewer
+from unit_collect.app.service.routes import (
+    datasets,
+    episodes,
+    health,
+    job_views,
+    jobs,
+    live,
+    recording,
+    splits,
+    viewer,
+)
 from unit_collect.app.service.security import AccessControl, BodyLimit
 from unit_collect.app.service.settings import ServiceSettings
 from webapp import STATIC_DIR
@@ -58,7 +68,18 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     app.add_middleware(BodyLimit)
     app.add_middleware(AccessControl, settings=settings)  # outermost: refuses before the body is read
     errors.install(app)
-    for module in (health, datasets, episodes, recording, splits, jobs, viewer, live, viewer_proxy):
+    for module in (
+        health,
+        datasets,
+        episodes,
+        recording,
+        splits,
+        job_views,
+        jobs,
+        viewer,
+        live,
+        viewer_proxy,
+    ):
         app.include_router(module.router)
 
     app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")

@@ -7,9 +7,10 @@ same token as the API.
 Two views share one scene (viser has a single scene for all its clients):
 
 - **live**: the sensor and object rigid bodies at their mocap world poses (Z up, metres), as frames with
-  meshes (a box the size of a GelSight Mini, the object as a sphere or box), updated at most 20 times a
-  second from the mocap stream. Without mocap the sensor sits at the origin and the object at the
-  aligned (or simulated) ``T_sensor_object`` of each frame.
+  meshes (a box the size of a GelSight Mini, the object as a sphere or box), updated from the mocap
+  stream at most at the live rate and only when a body moved (each update makes the browsers draw).
+  Without mocap the sensor sits at the origin and the object at the aligned (or simulated)
+  ``T_sensor_object`` of each frame.
 - **episode**: a recorded episode in the sensor frame (placed where the live sensor was first seen, so
   the same camera shows it): the object's trajectory as a line, and the object at the frame the
   Episodes page's scrubber points to.
@@ -65,6 +66,8 @@ class LiveScene:
         self._last_update = 0.0
         self._episode_poses: np.ndarray | None = None
         self._anchor: tuple[float, float, float] | None = None  # where the sensor was last seen
+        self._rate_hz = min(MAX_RATE_HZ, rig.settings.live_rate_hz)
+        self._sent: dict[str, np.ndarray] = {}
         scene = server.scene
         scene.add_grid("/grid", width=2.0, height=2.0, cell_size=0.1, section_size=0.5)
         self._live = scene.add_frame("/live", show_axes=False)
@@ -99,6 +102,7 @@ class LiveScene:
         server = viser.ViserServer(host=VIEWER_HOST, port=port, label="UniT Collect", verbose=False)
         server.gui.configure_theme(control_width="small", show_logo=False, show_share_button=False)
         server.gui.main_panel.dock_right()  # what viser's deprecated control_layout="collapsible" did
+        server.gui.main_panel.minimize()  # a rail at the side: the scene gets the whole view
         logger.info("3D viewer on %s:%d (served at /viewer/)", VIEWER_HOST, server.get_port())
         return cls(server, rig)
 
@@ -116,10 +120,20 @@ class LiveScene:
     # --- live ------------------------------------------------------------------------------------------
 
     def _due(self) -> bool:
+        """At most the live rate: every update is a message that makes the browsers draw a frame."""
         now = time.monotonic()
-        if now - self._last_update < 1.0 / MAX_RATE_HZ:
+        if now - self._last_update < 1.0 / self._rate_hz:
             return False
         self._last_update = now
+        return True
+
+    def _moved(self, key: str, pose: np.ndarray) -> bool:
+        """Whether ``pose`` differs from what was sent for ``key`` (0.01 mm, ~0.001 deg): a body that
+        stays put sends nothing, so the browsers draw nothing."""
+        last = self._sent.get(key)
+        if last is not None and np.allclose(last, pose, atol=1e-5, rtol=0):
+            return False
+        self._sent[key] = np.array(pose, dtype=np.float64)
         return True
 
     def _on_mocap(self, frame: Any) -> None:
@@ -129,7 +143,12 @@ class LiveScene:
         with self._lock, self.server.atomic():
             for name, handle in self._bodies:
                 sample = frame.bodies.get(name) if name else None
-                if sample is not None and sample.valid and np.all(np.isfinite(sample.pose)):
+                if (
+                    sample is not None
+                    and sample.valid
+                    and np.all(np.isfinite(sample.pose))
+                    and self._moved(name, sample.pose)
+                ):
                     handle.position = tuple(sample.pose[:3])
                     handle.wxyz = tuple(xyzw_to_wxyz(sample.pose[3:]))
                     if handle is self._sensor:
@@ -150,7 +169,12 @@ class LiveScene:
         if self._mocap is not None or self.mode != "live":
             return
         pose = frame.pose if frame.pose is not None else frame.true_pose
-        if pose is None or not np.all(np.isfinite(pose)) or not self._due():
+        if (
+            pose is None
+            or not np.all(np.isfinite(pose))
+            or not self._due()
+            or not self._moved("object", pose)
+        ):
             return
         with self._lock, self.server.atomic():
             self._sensor.position = (0.0, 0.0, 0.0)

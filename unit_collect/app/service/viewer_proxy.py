@@ -6,7 +6,9 @@ files and ``WS /viewer`` carries its WebSocket. Both sit under the ``/viewer`` p
 :mod:`unit_collect.app.service.security` protects like ``/api`` and ``/ws`` (token, loopback ``Host``,
 same ``Origin``), and the page's iframe is same-origin, so the cookie set by ``?token=`` covers it.
 
-No URL rewriting is needed: viser's client opens its WebSocket at its own page's address with ``http``
+One change is made to viser's page: a script that makes it render on demand is put first in its
+``<head>`` (:func:`with_render_on_demand`, webapp/static/js/viewer-frame.js). No URL rewriting is
+needed: viser's client opens its WebSocket at its own page's address with ``http``
 turned into ``ws`` and the query and trailing slash dropped, so loaded from ``/viewer/`` it connects to
 ``ws://HOST:PORT/viewer``, i.e. back through here. Its protocol version travels as the WebSocket
 subprotocol (``viser-vX.Y.Z``), which is passed on both ways.
@@ -72,9 +74,23 @@ async def viewer_file(path: str, scene: SceneDep) -> Response:
             upstream = await client.get(url, headers={"accept-encoding": "identity"})
         except httpx.HTTPError as exc:
             raise ViewerDown(_down(scene.port, exc)) from exc
-    return Response(
-        upstream.content, status_code=upstream.status_code, media_type=upstream.headers.get("content-type")
-    )
+    content, media_type = upstream.content, upstream.headers.get("content-type")
+    if media_type and media_type.startswith("text/html"):
+        content = with_render_on_demand(content)
+    return Response(content, status_code=upstream.status_code, media_type=media_type)
+
+
+#: The one change made to viser's files: its page loads this first, so the view renders on demand.
+RENDER_ON_DEMAND = b'<script src="/js/viewer-frame.js"></script>'
+
+
+def with_render_on_demand(page: bytes) -> bytes:
+    """viser's HTML with :data:`RENDER_ON_DEMAND` as the first thing in ``<head>`` (before viser's own
+    scripts; see webapp/static/js/viewer-frame.js)."""
+    head = page.find(b"<head>")
+    if head < 0:
+        return RENDER_ON_DEMAND + page
+    return page[: head + 6] + RENDER_ON_DEMAND + page[head + 6 :]
 
 
 @router.websocket("/viewer")

@@ -1,6 +1,6 @@
 // The page shell: hash routing between the four pages, global keyboard shortcuts, the health line.
 
-import { api, attempt, clear, el, isTyping } from "./api.js";
+import { api, attempt, clear, el, isTyping, toast } from "./api.js";
 import * as collect from "./collect.js";
 import * as episodes from "./episodes.js";
 import * as jobs from "./jobs.js";
@@ -13,7 +13,10 @@ let active = null;
 async function route() {
   const name = location.hash.slice(1).split("/")[0] || "collect";
   const page = PAGES[name] ? name : "collect";
-  if (active === page) return;
+  if (active === page) {
+    if (PAGES[page].onHash) PAGES[page].onHash(); // e.g. #jobs/ID: another job on the same page
+    return;
+  }
   if (active) {
     PAGES[active].hide();
     const old = document.getElementById(`page-${active}`);
@@ -41,14 +44,43 @@ function showHints(latest) {
   clear(box.querySelector("ul"), hints.map((h) => el("li", {}, h)));
 }
 
+/** Work the server does in the background (e.g. the demo dataset being written), with its progress. */
+function showTasks(tasks) {
+  const box = document.getElementById("tasks");
+  box.hidden = !tasks.length;
+  clear(box, tasks.map((t) => el("div", { class: "task" },
+    el("span", {}, `${t.title}: ${t.done} of ${t.total}`), el("progress", { max: t.total, value: t.done }),
+    el("span", { class: "muted" }, t.detail || ""))));
+}
+
+let unreachableSince = null;
+
+/** The red banner while the server does not answer (it goes when the server is back). */
+function reachable(ok, why = "") {
+  const banner = document.getElementById("unreachable");
+  if (ok) {
+    if (unreachableSince !== null) toast("The server answers again");
+    unreachableSince = null;
+    banner.hidden = true;
+    return;
+  }
+  unreachableSince = unreachableSince ?? Date.now();
+  banner.hidden = false;
+  banner.querySelector("span").textContent = `Server unreachable since ${new Date(unreachableSince).toLocaleTimeString()}: ${why}. ` +
+    "Is `unit-collect serve` still running? This page retries every 3 s; nothing you did here is lost on the server.";
+}
+
 async function health() {
   try {
     const h = await api("GET", "/api/health");
+    reachable(true);
     showHints(h.hints || []);
-    if (active === "collect") return; // the Collect page keeps the line live over its WebSocket
-    document.getElementById("health").textContent = h.recording ? h.recording.line : `sensor: ${h.sensor.detail || "none"}`;
+    showTasks(h.tasks || []);
+    if (active === "collect" && h.status !== "starting") return; // the Collect page's line is live
+    document.getElementById("health").textContent = h.status === "starting" ? "starting the sensor and the 3D view…"
+      : h.recording ? h.recording.line : `sensor: ${h.sensor.detail || "none"}`;
   } catch (err) {
-    if (active !== "collect") document.getElementById("health").textContent = `server unreachable: ${err.message}`;
+    reachable(!(err instanceof TypeError || (err.status && err.status >= 502)), err.message);
   }
 }
 

@@ -4,6 +4,11 @@
 
 import { el } from "./api.js";
 
+/** A description in the page's words: Sphinx roles (:mod:`training.trainer`) and ``code`` marks go. */
+export function words(text) {
+  return text ? text.replace(/:[a-z]+:`~?([^`]+)`/g, "$1").replace(/``([^`]+)``/g, "$1") : text;
+}
+
 function resolve(schema, root) {
   if (schema && schema.$ref) return resolve(root.$defs[schema.$ref.split("/").pop()], root);
   return schema;
@@ -43,12 +48,12 @@ function field(name, rawSchema, root, path, values, skip) {
   if (schema.type === "object" && schema.properties) {
     const keys = Object.keys(schema.properties).filter((k) => !skip.includes([...path, k].join(".")));
     const children = keys.map((k) => field(k, schema.properties[k], root, [...path, k], values, skip));
-    const node = el("fieldset", { "data-path": path.join(".") }, el("legend", {}, schema.description ? `${name}: ${schema.description}` : name), children.map((c) => c[0]));
+    const node = el("fieldset", { "data-path": path.join(".") }, el("legend", {}, schema.description ? `${name}: ${words(schema.description)}` : name), children.map((c) => c[0]));
     return [node, () => Object.fromEntries(children.map((c, i) => [keys[i], c[1]()]))];
   }
   let input;
   let read;
-  const hint = [schema.description, nullable ? "empty = none" : null].filter(Boolean).join(" · ");
+  const hint = [words(schema.description), nullable ? "empty = none" : null].filter(Boolean).join(" · ");
   if (schema.enum || schema.const !== undefined) {
     const options = schema.enum || [schema.const];
     input = el("select", { id, name: path.join(".") }, nullable ? el("option", { value: "" }, "none") : null, options.map((o) => el("option", { value: String(o) }, String(o))));

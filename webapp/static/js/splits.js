@@ -1,22 +1,35 @@
 // Splits page: make (preview), view and freeze an episode-level split, see each episode's side, and
 // run the leakage audit on the frozen split.
 
-import { ApiError, api, attempt, clear, datasetPicker, el, toast } from "./api.js";
+import { ApiError, api, attempt, clear, datasetPicker, el, fmt, toast } from "./api.js";
 
 const ui = {};
 let dataset = null;
 
 const base = () => `/api/datasets/${encodeURIComponent(dataset)}`;
 
+/** A number field's value; an empty or malformed field is an error naming it (never a silent 0). */
+function number(input, label, { integer = false } = {}) {
+  const text = input.value.trim();
+  const value = Number(text);
+  if (text === "" || !Number.isFinite(value) || (integer && !Number.isInteger(value))) {
+    input.classList.add("invalid");
+    input.focus();
+    throw new Error(`${label}: give ${integer ? "a whole number" : "a number"} (it is empty or not a number)`);
+  }
+  input.classList.remove("invalid");
+  return value;
+}
+
 function config() {
   const body = {
     mode: ui.mode.value,
-    val_ratio: Number(ui.val.value),
-    test_ratio: Number(ui.test.value),
-    seed: Number(ui.seed.value),
+    val_ratio: number(ui.val, "Val ratio"),
+    test_ratio: number(ui.test, "Test ratio"),
+    seed: number(ui.seed, "Seed", { integer: true }),
     group_by: ui.group.value || null,
   };
-  if (ui.maxTrain.value) body.max_train_episodes = Number(ui.maxTrain.value);
+  if (ui.maxTrain.value.trim()) body.max_train_episodes = number(ui.maxTrain, "Max train episodes", { integer: true });
   return body;
 }
 
@@ -29,7 +42,13 @@ async function showSplit(view, heading) {
   clear(ui.result,
     el("h3", {}, heading, " ", view.frozen ? el("span", { class: "badge valid", id: "frozen-badge" }, "frozen") : el("span", { class: "badge" }, "preview")),
     el("p", { class: "mono" }, `mode ${s.mode}, seed ${s.seed}, val ${s.val_ratio}, test ${s.test_ratio}, group by ${s.group_by ?? "episode"}; ` +
-      `train ${s.train.length} / val ${s.val.length} / test ${s.test.length} episodes, ${s.excluded.length} excluded` + (s.digest ? `; digest ${s.digest.slice(0, 12)}` : "")),
+      `${s.excluded.length} excluded` + (s.digest ? `; digest ${s.digest.slice(0, 12)}` : "")),
+    el("table", { class: "data", id: "split-sides" },
+      el("thead", {}, el("tr", {}, ["side", "episodes", "minutes"].map((h) => el("th", {}, h)))),
+      el("tbody", {}, ["train", "val", "test"].map((side) => el("tr", { dataset: { side } },
+        el("td", {}, side), el("td", {}, String((view.indices[side] || []).length)),
+        el("td", { class: "minutes" }, fmt((view.minutes || {})[side] ?? 0, 2)))))),
+    (view.warnings || []).map((w) => el("div", { class: "warning split-warning", role: "alert" }, w)),
     el("table", { class: "data", id: "split-table" },
       el("thead", {}, el("tr", {}, ["#", "object", "side"].map((h) => el("th", {}, h)))),
       el("tbody", {}, episodes.map((ep) => el("tr", {},

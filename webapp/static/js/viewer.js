@@ -1,7 +1,8 @@
 // The viser 3D view, embedded with an iframe. viser listens on the server's loopback only; the service
 // relays it at a same-origin path (info.path, "/viewer/"), behind the same access token as the API.
 // It can be hidden (remembered across pages): without a GPU the browser renders WebGL in software,
-// which costs a laptop's CPU.
+// which costs a laptop's CPU. Shown, it renders on demand (viewer-frame.js, loaded into viser's page by
+// the relay): when the scene changes, at most at the live rate, never while off screen or hidden.
 
 import { api, el } from "./api.js";
 
@@ -14,7 +15,13 @@ export async function viewerFrame(mode) {
     info = await api("GET", "/api/viewer");
     if (mode === "live") await api("POST", "/api/viewer/live");
   } catch (err) {
-    return el("p", { class: "muted" }, `3D view unavailable: ${err.message}`);
+    const note = el("p", { class: "muted", id: `viewer-note-${mode}` }, `3D view unavailable: ${err.message}`);
+    if (err.status === 503 && /starting/.test(err.message)) {  // the devices come up after the page
+      const box = el("div", {}, note);
+      setTimeout(async () => { if (box.isConnected) box.replaceWith(await viewerFrame(mode)); }, 3000);
+      return box;
+    }
+    return note;
   }
   const src = info.path;
   const box = el("div", { class: "viewer-box" });

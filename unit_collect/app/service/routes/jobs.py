@@ -15,7 +15,7 @@ from pydantic import BaseModel
 from training.config import ConfigError
 from training.rundir import RunDir
 from unit_collect.app.jobs import JOB_KINDS, TERMINAL, JobKind, JobQueue, JobState, build_job_config
-from unit_collect.app.service.deps import DatasetsDep, JobsDep, SettingsDep
+from unit_collect.app.service.deps import DatasetsDep, JobsDep, SettingsDep, TrashDep
 from unit_collect.app.service.errors import Conflict, Invalid, NotFound, invalid_config, responses
 from unit_collect.app.service.models import JobCreate, JobKindInfo, JobOut, LogChunk, MetricsChunk
 from unit_collect.app.service.paths import NAME_PATTERN, JobId, UnsafePath, confined_path, safe_child
@@ -64,9 +64,10 @@ def job_kinds() -> list[JobKindInfo]:
 
 
 @router.get("/api/jobs", response_model=list[JobOut])
-def list_jobs(jobs: JobsDep) -> list[JobOut]:
-    """Every job, newest first, with progress."""
-    return [job_out(jobs, j.id) for j in jobs.list()]
+def list_jobs(jobs: JobsDep, trash: TrashDep) -> list[JobOut]:
+    """Every job, newest first, with progress (deleted ones left out: GET /api/trash/jobs)."""
+    hidden = trash.jobs()
+    return [job_out(jobs, j.id) for j in jobs.list() if j.id not in hidden]
 
 
 @router.post("/api/jobs", response_model=JobOut, status_code=201)

@@ -14,6 +14,7 @@ from contextlib import contextmanager
 from fastapi import APIRouter
 from pydantic import BaseModel, ConfigDict, Field
 
+from unit_collect.app.service.datasets import kept_duration
 from unit_collect.app.service.deps import DatasetsDep, RigDep
 from unit_collect.app.service.errors import Conflict, Invalid, NotFound, responses
 from unit_collect.app.service.paths import DatasetName
@@ -44,6 +45,10 @@ class SplitView(BaseModel):
     split: SavedSplit
     indices: dict[str, list[int]] = Field(description="Side -> episode indices in the store now.")
     frozen: bool
+    minutes: dict[str, float] = Field(default_factory=dict, description="Side -> minutes of kept frames.")
+    warnings: list[str] = Field(
+        default_factory=list, description="What is wrong with this split, e.g. a side left empty."
+    )
 
     replaced: str | None = Field(
         None, description="Digest of the frozen split this freeze replaced (only in the answer to PUT)."
@@ -66,7 +71,30 @@ class SplitFreeze(SplitRequest):
 
 
 def _view(store: EpisodeStore, split: SavedSplit, frozen: bool) -> SplitView:
-    return SplitView(split=split, indices=split_indices(store, split), frozen=frozen)
+    indices = split_indices(store, split)
+    metas = store.episode_metas()
+    minutes = {side: sum(kept_duration(metas[i]) or 0.0 for i in idx) / 60.0 for side, idx in indices.items()}
+    return SplitView(
+        split=split, indices=indices, frozen=frozen, minutes=minutes, warnings=_empty_sides(split, indices)
+    )
+
+
+def _empty_sides(split: SavedSplit, indices: dict[str, list[int]]) -> list[str]:
+    """A side the split asks for (train always, val/test when their ratio is above 0) with no episode."""
+    wanted = {"train": 1.0, "val": split.val_ratio, "test": split.test_ratio}
+    warnings = []
+    for side, ratio in wanted.items():
+        if ratio > 0 and not indices.get(side):
+            warnings.append(
+                f"the {side} side is empty: "
+                + (
+                    "no job can train on this split"
+                    if side == "train"
+                    else f"nothing to evaluate on ({side})"
+                )
+                + " (record more episodes, or change the ratios or Group by)"
+            )
+    return warnings
 
 
 @contextmanager
