@@ -6,14 +6,19 @@ screenshots used in docs/dashboard.md."""
 from __future__ import annotations
 
 import json
+import os
 import re
+import tempfile
 import time
 import urllib.request
 from pathlib import Path
 
 import pytest
 
-SCREENSHOTS = Path(__file__).resolve().parents[2] / "docs" / "img"
+DOCS_IMG = Path(__file__).resolve().parents[2] / "docs" / "img"
+#: `make screenshots` sets this to docs/img to refresh the docs' images; tests write to a temp folder.
+REFRESH = os.environ.get("UNIT_COLLECT_SCREENSHOTS")
+SCREENSHOTS = Path(REFRESH) if REFRESH else Path(tempfile.mkdtemp(prefix="dashboard-screenshots-"))
 pytestmark = pytest.mark.browser
 
 HOSTILE_LABEL = '<img src=x onerror="window.pwned=1">nut'
@@ -37,11 +42,12 @@ def wait_until(condition, timeout_s: float) -> None:
 
 
 def viser_connected(page, iframe: str) -> None:
-    """The 3D view drew its canvas and its WebSocket (relayed at /viewer) delivered the scene: the panel
-    label is sent by the server, so it only shows once the connection through the proxy works."""
+    """The 3D view drew its canvas and its WebSocket (relayed at /viewer) delivered the scene: messages
+    from viser's server reached its client (counted by viewer-frame.js, which the relay loads first)."""
     frame = page.frame_locator(iframe)
     frame.locator("canvas").first.wait_for(timeout=30_000)
-    frame.get_by_text("UniT Collect", exact=True).first.wait_for(timeout=30_000)
+    viewer = next(f for f in page.frames if f.url.split("?")[0].endswith("/viewer/") and f.parent_frame)
+    viewer.wait_for_function("window.unitViewer && window.unitViewer.messages > 3", timeout=30_000)
 
 
 def open_page(page, server, name: str) -> None:
@@ -184,9 +190,20 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     open_page(page, server, "jobs")
     page.click("#job-table a:has-text('tiny e2e run')")
     page.wait_for_selector("#job-table .badge.succeeded", timeout=240_000)
-    page.wait_for_selector("#job-summary", timeout=20_000)
+    page.wait_for_selector("#results-table", timeout=20_000)
     page.wait_for_selector("#job-images img", timeout=20_000)  # reconstruction grid / latent image
-    assert "final_eval.probe_l1" in page.inner_text("#job-summary")
+    assert "final_eval.probe_l1" in page.text_content("#job-summary")
+    assert "probe_l1" in page.inner_text("#results-table")
+    assert "Reconstruction at step" in page.inner_text("#job-images")  # the grids say what they show
+    assert re.search(r"#jobs/[^/]+$", page.url)  # the job's own address
+    # The representation picker follows the queue: the finished run is no longer "queued".
+    page.select_option("select[name=kind]", "pose")
+    page.wait_for_function(
+        "[...document.querySelectorAll('select[name=representation] option')]"
+        ".some(o => o.textContent.startsWith('tiny e2e run (') && !o.textContent.includes('starts after'))",
+        timeout=10_000,
+    )
+    page.select_option("select[name=kind]", "pretrain")
     assert "step 3/3" in page.inner_text("#job-progress")
     assert "$ " in page.inner_text("#job-log")  # the streamed log starts with the command line
     page.evaluate("document.querySelector('#page-jobs details').open = false; window.scrollTo(0, 0)")
@@ -196,11 +213,10 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     assert head["state"] == "cancelled" and head["depends_on"] == job["id"] and head["attempts"] == 0
     assert page.locator(f"{chained} .dependency").inner_text() == "after tiny e2e run"
     assert dialogs == ["prompt", "confirm"]
-    # Every screenshot docs/dashboard.md shows was taken just now, by this test.
-    docs = (SCREENSHOTS.parent / "dashboard.md").read_text()
-    shown = re.findall(r"\]\((img/[^)]+\.png)\)", docs)
+    # Every screenshot docs/dashboard.md shows was taken just now, by this test (into a temp folder, or
+    # into docs/img with `make screenshots`).
+    docs = (DOCS_IMG.parent / "dashboard.md").read_text()
+    shown = re.findall(r"\]\(img/([^)]+\.png)\)", docs)
     assert len(shown) == 4
-    for rel in shown:
-        assert (SCREENSHOTS.parent / rel).stat().st_mtime >= started, (
-            f"docs/{rel} was not written by this test"
-        )
+    for name in shown:
+        assert (SCREENSHOTS / name).stat().st_mtime >= started, f"{name} was not written by this test"

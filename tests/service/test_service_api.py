@@ -297,3 +297,14 @@ def test_a_datasets_folder_as_data_dir_is_refused_before_anything_is_created(tmp
     assert cli.returncode == 2 and f"use --data {tmp_path}" in cli.stderr
     assert "mv" not in cli.stderr
     assert sorted(p.name for p in folder.iterdir()) == before  # no datasets/, runs/ or jobs.sqlite in it
+
+
+def test_split_views_give_minutes_per_side_and_warn_about_an_empty_side(client: TestClient) -> None:
+    view = client.post("/api/datasets/ds/split/preview", json={"mode": "stable", "val_ratio": 0.1}).json()
+    sides = view["indices"]
+    assert view["minutes"]["train"] == pytest.approx(len(sides["train"]) * 1.1 / 60, rel=0.05)
+    empty = [side for side in ("val",) if not sides[side]]
+    assert [w.split(" side")[0] for w in view["warnings"]] == [f"the {s}" for s in empty]
+    fine = client.post("/api/datasets/ds/split/preview", json={"val_ratio": 0.34}).json()
+    assert fine["warnings"] == [] and fine["minutes"]["val"] > 0
+    assert client.post("/api/datasets/ds/split/preview", json={"seed": "7"}).status_code == 422  # no coercion

@@ -73,7 +73,8 @@ def test_discard_never_touches_an_episode_this_rig_did_not_record(server) -> Non
     # will be refused, before it is pressed; and Discard last still leaves its episodes alone.
     selected = proc.post_json("/api/recording/select", {"dataset": "other", "object": "ball"})
     assert "cannot record into 'other'" in selected["problem"] and "other keys" in selected["problem"]
-    assert any("cannot record into 'other'" in h for h in proc.get_json("/api/health")["hints"])
+    # Said once, on the Collect page (the recording status), not again in the hints above every page.
+    assert not any("cannot record into" in h for h in proc.get_json("/api/health")["hints"])
     assert _refused(proc.post_json, "/api/recording/start", {"countdown_s": 0})[0] == 409
     assert _refused(proc.post_json, "/api/recording/discard-last")[0] == 409
     episodes = proc.get_json("/api/datasets/other/episodes")

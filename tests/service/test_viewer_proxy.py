@@ -102,6 +102,8 @@ def test_viewer_page_needs_the_token(exposed: ServerProcess, address: str) -> No
         page = http.get(f"/viewer/?token={TOKEN}")  # viser's client, relayed (gzip decoded by httpx)
         assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
         assert "<title>Viser</title>" in page.text and len(page.content) > 100_000
+        # The one change to viser's page: the render-on-demand script, first in <head>.
+        assert '<head><script src="/js/viewer-frame.js"></script>' in page.text
         assert "HttpOnly" in page.headers["set-cookie"]
         assert http.get("/viewer/").status_code == 200  # the cookie now suffices, as for the iframe
 
@@ -140,6 +142,7 @@ def test_viser_is_not_reachable_on_other_addresses(exposed: ServerProcess) -> No
 def with_viewer(tmp_path: Path) -> Iterator[TestClient]:
     settings = ServiceSettings(data_dir=tmp_path, sensor="none", mocap="none", viewer_port=0)
     with TestClient(create_app(settings), base_url="http://127.0.0.1") as client:
+        wait_for(lambda: not client.get("/api/health").json()["starting"], 60)  # viser comes up after
         yield client
 
 

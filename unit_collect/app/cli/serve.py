@@ -113,6 +113,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         sim_render_size: str | None = typer.Option(
             None, help="Simulated Mini render size HxW, e.g. 120x160 (faster than 240x320 on a busy CPU)."
         ),
+        weights_dir: Path | None = typer.Option(
+            None, help="Folder of model files job forms may name (default DATA/weights)."
+        ),
     ) -> None:
         """Start the dashboard: REST API, live view, 3D viewer and the training job queue."""
         run_server(
@@ -127,6 +130,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             job_slots=job_slots,
             gpus=gpu,
             sim_render_size=parse_size(sim_render_size),
+            **({"weights_dir": weights_dir} if weights_dir is not None else {}),
         )
 
     @bench.command("dashboard")
@@ -135,15 +139,24 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         viewers: int = typer.Option(5, min=0, help="Browser-like WebSocket viewers during the load test."),
         out: Path | None = typer.Option(None, help="Write the figures as JSON here."),
         sim_render_size: str | None = typer.Option(None, help="Simulated Mini render size HxW (see serve)."),
+        viewer_cpu: bool = typer.Option(
+            True, "--viewer-cpu/--no-viewer-cpu", help="Measure the 3D view's CPU."
+        ),
+        demo: bool = typer.Option(
+            True, "--demo/--no-demo", help="Time `unit-collect demo` to a usable page."
+        ),
     ) -> None:
-        """Live-view latency in Chromium, and API p99 while recording + training with N viewers."""
+        """Live-view latency in Chromium, API p99 while recording + training with N viewers, the 3D view's
+        browser CPU (on demand vs every frame) and the time from `unit-collect demo` to a usable page."""
         from unit_collect.app.service.bench import run_dashboard_bench
 
         args = ["--sensor", "sim", "--mocap", "sim", "--no-viewer"]
         if sim_render_size:
             parse_size(sim_render_size)
             args += ["--sim-render-size", sim_render_size]
-        result = run_dashboard_bench(duration_s=duration, n_viewers=viewers, server_args=args)
+        result = run_dashboard_bench(
+            duration_s=duration, n_viewers=viewers, server_args=args, viewer_cpu=viewer_cpu, demo=demo
+        )
         typer.echo(result.report())
         if out is not None:
             out.write_text(result.model_dump_json(indent=2))

@@ -9,6 +9,8 @@
 2. **API under load.** While an episode records and a tiny pretraining job trains, ``n_viewers``
    WebSocket clients take and decode every live frame as a browser would, and a client polls the API
    (health, recording, episodes, jobs). Reported: API p50/p99 and the recording's dropped frames.
+3. **The 3D view's browser CPU** (shown, off screen, removed; on demand vs every frame) and **`make demo`
+   to a usable page**: :mod:`unit_collect.app.service.bench_viewer`.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, Field
 
+from unit_collect.app.service.bench_viewer import DemoStart, ViewerCpu, measure_demo_start, measure_viewer_cpu
 from unit_collect.app.service.hub import unpack_frame
 from unit_collect.app.service.launch import ServerProcess, start_server
 
@@ -83,6 +86,8 @@ class DashboardBench(BaseModel):
     expected_frames: int = Field(description="Episode duration x rate: what a perfect recorder writes.")
     dropped_frames: int = Field(description="Recorder ticks without a new frame during the episode.")
     job_state: str
+    viewer_cpu: ViewerCpu | None = None
+    demo_start: DemoStart | None = None
     notes: list[str] = Field(default_factory=list)
 
     def report(self) -> str:
@@ -101,9 +106,32 @@ class DashboardBench(BaseModel):
             f"p50 {ms(self.api_p50_ms)}, p99 {ms(self.api_p99_ms)}, max {ms(self.api_max_ms)}",
             f"recording: {self.recorded_frames} frames of {self.expected_frames} expected, "
             f"{self.dropped_frames} dropped ticks",
-            *self.notes,
         ]
+        if self.viewer_cpu is not None:
+            v = self.viewer_cpu
+            for label, figures in (("on demand", v.on_demand), ("every frame (before)", v.every_frame)):
+                lines.append(
+                    f"3D view, Chromium CPU ({label}, % of one core over {v.seconds_each:g} s): shown "
+                    f"{figures.get('shown', 0):.0f} %, off screen {figures.get('off_screen', 0):.0f} %, "
+                    f"removed (Hide 3D view) {figures.get('removed', 0):.0f} %"
+                )
+            if v.frames_drawn_per_s:
+                lines.append(
+                    f"3D frames drawn while shown (on demand): {v.frames_drawn_per_s.get('demand', 0):.1f}/s"
+                )
+        if self.demo_start is not None:
+            d = self.demo_start
+            lines.append(
+                f"unit-collect demo on an empty data dir: URL after {d.url_printed_s:.1f} s, API "
+                f"{d.api_answers_s:.1f} s, page usable {d.page_usable_s:.1f} s, first live frame "
+                f"{_s(d.first_live_frame_s)}, demo dataset complete {_s(d.demo_dataset_done_s)}"
+            )
+        lines += self.notes
         return "\n".join(lines)
+
+
+def _s(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.1f} s"
 
 
 def _pct(values: list[float], q: float) -> float | None:
@@ -259,9 +287,26 @@ def measure_under_load(server: ServerProcess, duration_s: float, n_viewers: int)
 
 
 def run_dashboard_bench(
-    *, duration_s: float = 10.0, n_viewers: int = 5, server_args: list[str] | None = None
+    *,
+    duration_s: float = 10.0,
+    n_viewers: int = 5,
+    server_args: list[str] | None = None,
+    viewer_cpu: bool = True,
+    demo: bool = True,
 ) -> DashboardBench:
-    """Both measurements against one fresh server on a temporary data directory."""
+    """The latency and load measurements against one fresh server on a temporary data directory; then
+    (``viewer_cpu``) the 3D view's CPU against a server with the viewer, and (``demo``) the demo's start."""
+    cpu = start = None
+    if viewer_cpu:
+        with (
+            tempfile.TemporaryDirectory(prefix="bench-viewer-data-") as data,
+            start_server(
+                Path(data), args=["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80"]
+            ) as srv,
+        ):
+            cpu = measure_viewer_cpu(srv, seconds=duration_s)
+    if demo:
+        start = measure_demo_start()
     args = server_args or ["--sensor", "sim", "--mocap", "sim", "--no-viewer"]
     with (
         tempfile.TemporaryDirectory(prefix="bench-dashboard-") as data,
@@ -296,5 +341,7 @@ def run_dashboard_bench(
         expected_frames=load["expected"],
         dropped_frames=load["dropped"],
         job_state=load["job_state"],
+        viewer_cpu=cpu,
+        demo_start=start,
         notes=notes,
     )

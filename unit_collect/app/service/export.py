@@ -1,10 +1,12 @@
 """Episode exports for the Episodes page: a CSV of the per-frame series and an MP4 of the tactile video
 with the pose written on each frame.
 
-The MP4 is written by OpenCV's ``VideoWriter``. The OpenCV wheel we install has no H.264 encoder (its
-FFmpeg offers only a hardware ``h264_v4l2m2m`` that needs a device), so the video is VP9 in an MP4
-container (``vp09``), which Chromium, Firefox and VLC play; where VP9 is missing too it falls back to
-MPEG-4 Part 2 (``mp4v``), which players such as VLC open but browsers do not. :data:`CODECS` is that order.
+The MP4 is written by OpenCV's ``VideoWriter``. Which codecs this OpenCV wheel can write was checked
+(opencv-python-headless 5.1): no H.264 (its FFmpeg offers only the hardware ``h264_v4l2m2m``, which needs
+a device); MPEG-4 Part 2 (``mp4v``) encodes a 640x480 frame in ~15 ms; VP9 in MP4 (``vp09``) plays in
+browsers but takes ~0.5 s a frame on one core (a minute-long episode: five minutes). So the export is
+MPEG-4 Part 2, which VLC, mpv, QuickTime and video editors open (browsers do not play it); VP9 is the
+fallback where ``mp4v`` is missing. :data:`CODECS` is that order.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from unit_collect.core.store import EpisodeStore
 logger = logging.getLogger(__name__)
 
 #: (fourcc, what it is) tried in this order.
-CODECS = (("VP90", "VP9"), ("mp4v", "MPEG-4 Part 2"))
+CODECS = (("mp4v", "MPEG-4 Part 2"), ("VP90", "VP9"))
 POSE_COLUMNS = ("x_mm", "y_mm", "z_mm", "qx", "qy", "qz", "qw")
 
 
@@ -139,4 +141,4 @@ def _open_writer(path: Path, fps: float, size: tuple[int, int]) -> tuple[cv2.Vid
         if writer.isOpened():
             return writer, name
         writer.release()
-    raise Unavailable("this OpenCV build encodes no MP4 video (neither VP9 nor MPEG-4 Part 2)")
+    raise Unavailable("this OpenCV build encodes no MP4 video (neither MPEG-4 Part 2 nor VP9)")

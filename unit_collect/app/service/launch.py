@@ -87,7 +87,9 @@ def start_server(
 ) -> ServerProcess:
     """Run ``unit-collect serve --data DATA_DIR --port 0 ARGS`` and wait for /api/health (and live frames).
 
-    ``wait_for_frames`` also waits until the recorder measures a frame rate, i.e. the sensor delivers.
+    Waits until the devices and the 3D viewer are up (health ``starting`` false: the server answers
+    before that); ``wait_for_frames`` also waits until the recorder measures a frame rate, i.e. the sensor
+    delivers.
     """
     argv = [
         sys.executable,
@@ -138,6 +140,7 @@ def start_server(
             continue
         recording = health.get("recording") if isinstance(health, dict) else None
         rate = ((recording or {}).get("health") or {}).get("measured_rate_hz", 0.0)
-        if not wait_for_frames or rate > 0:
+        started = isinstance(health, dict) and not health.get("starting", False)
+        if started and (not wait_for_frames or rate > 0):
             return server
         time.sleep(0.3)

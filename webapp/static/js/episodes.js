@@ -288,8 +288,12 @@ async function undelete(index = current && current.index) {
 
 // --- datasets: search, delete (soft, confirmed, undoable), restore -------------------------------------
 
+let datasetsAsked = 0;
+
 async function loadDatasets() {
+  const asked = ++datasetsAsked;
   const [infos, trash] = await Promise.all([api("GET", "/api/datasets"), api("GET", "/api/trash/datasets")]);
+  if (asked !== datasetsAsked) return; // a later search is on its way: its answer is the one to show
   const q = ui.search.value.trim().toLowerCase();
   const match = (name) => !q || name.toLowerCase().includes(q);
   clear(ui.datasets,

@@ -193,6 +193,7 @@ export class Plot {
   }
 
   redraw() {
+    this.canvas.plotData = { series: this.series, options: this.options }; // what is drawn (tests read it)
     this.map = plot(this.canvas, this.series, { ...this.options, xRange: this.zoom || undefined });
     this.canvas.dataset.zoomed = this.zoom ? "1" : "";
   }

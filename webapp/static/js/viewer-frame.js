@@ -11,9 +11,22 @@
 // localStorage "viewer.render" = "always" turns all of this off (what `bench dashboard` compares with).
 (function () {
   "use strict";
+  // The scene gets the whole view: in a view this small viser lays its control panel (which holds only
+  // viser's own defaults here) over the right half, and its notices (e.g. "Software WebGL rendering
+  // detected") over the top; the dashboard says what matters itself.
+  const style = document.createElement("style");
+  style.textContent = ".mantine-Paper-root:has(.mantine-ScrollArea-root), .mantine-Notifications-root { display: none !important; }";
+  document.head.append(style);
+
   let store = {};
   try { store = window.localStorage; } catch (e) { store = {}; }
-  if ((store.getItem && store.getItem("viewer.render")) === "always") return;
+  const stats = (window.unitViewer = { frames: 0, messages: 0, mode: "demand" });
+  const counted = () => { stats.messages += 1; };
+  if ((store.getItem && store.getItem("viewer.render")) === "always") {
+    stats.mode = "always";
+    watchMessages(counted);
+    return;
+  }
   const maxFps = Number(store.getItem && store.getItem("viewer.maxFps")) || 10;
   const INTERACTIVE_FPS = 30;
   const nativeRaf = window.requestAnimationFrame.bind(window);
@@ -26,7 +39,6 @@
   let interactUntil = 0;
   let onScreen = true;
   let timer = null;
-  const stats = (window.unitViewer = { frames: 0, skippedWhileIdle: 0 });
 
   function due() {
     const now = performance.now();
@@ -58,25 +70,35 @@
 
   const changed = (ms) => { changedUntil = Math.max(changedUntil, performance.now() + ms); schedule(); };
   const interacted = () => { interactUntil = performance.now() + 1000; schedule(); };
-  // Any message from viser's server may change the scene: render the next frame (and two more for it to settle).
-  const NativeWebSocket = window.WebSocket;
-  class RenderingWebSocket extends NativeWebSocket {
-    constructor(...args) {
-      super(...args);
-      this.addEventListener("message", () => changed(3 * (1000 / maxFps)));
-    }
-  }
-  window.WebSocket = RenderingWebSocket;
+  // Any message from viser's server may change the scene: render the next frames (three, to settle).
+  // viser reads its WebSocket in a Web Worker that posts each message to the page, so both are watched.
+  watchMessages(() => { counted(); changed(3 * (1000 / maxFps)); });
   for (const type of ["pointerdown", "pointermove", "wheel", "keydown", "touchstart", "touchmove"]) {
     window.addEventListener(type, (e) => { if (type !== "pointermove" || e.buttons) interacted(); }, { capture: true, passive: true });
   }
   window.addEventListener("resize", () => changed(500));
   document.addEventListener("visibilitychange", schedule);
+  window.addEventListener("load", () => changed(2000)); // viser's bundle takes a while to start
   window.addEventListener("DOMContentLoaded", () => {
     // Inside an iframe, the observer's viewport is the top page's: off screen there means off screen.
     new IntersectionObserver((entries) => {
       onScreen = entries.some((e) => e.isIntersecting);
       if (onScreen) changed(500);
-    }).observe(document.body);
+    }).observe(document.documentElement);
   });
+
+  /** Call `fn` on every message viser's client receives (its WebSocket is read in a Web Worker that
+   * posts each message to the page, so both are watched). */
+  function watchMessages(fn) {
+    for (const name of ["WebSocket", "Worker"]) {
+      const Native = window[name];
+      if (!Native) continue;
+      window[name] = class extends Native {
+        constructor(...args) {
+          super(...args);
+          this.addEventListener("message", fn);
+        }
+      };
+    }
+  }
 })();

@@ -142,7 +142,7 @@ def export_csv(dataset: DatasetName, index: Index, datasets: DatasetsDep) -> Res
     responses={200: {"content": {"video/mp4": {}}}},
 )
 def export_mp4(dataset: DatasetName, index: Index, datasets: DatasetsDep) -> Response:
-    """The episode's kept frames as an MP4 (VP9) with the frame, time and pose written on each frame."""
+    """The episode's kept frames as an MP4 (MPEG-4 Part 2) with the frame, time and pose on each frame."""
     video, codec = episode_mp4(datasets.get(dataset), index)
     name = f"{dataset}-episode{index}.mp4"
     headers = {"Content-Disposition": f'attachment; filename="{name}"', "X-Video-Codec": codec}
