@@ -46,6 +46,9 @@ def browser(tmp_path_factory: pytest.TempPathFactory) -> Iterator[object]:
 @pytest.fixture
 def page(browser: object, server: ServerProcess) -> Iterator[object]:
     page = browser.new_page()  # type: ignore[attr-defined]
+    # A loaded 2-core machine (load 10 measured while others test) can block a page for over 30 s, the
+    # default: every wait gets 90 s, which a working page never needs and a broken one always exceeds.
+    page.set_default_timeout(90_000)
     errors: list[str] = []
     page.on("pageerror", lambda exc: errors.append(str(exc)))
     page.errors = errors

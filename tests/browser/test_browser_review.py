@@ -63,9 +63,11 @@ def prepared(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[ServerP
     data = tmp_path_factory.mktemp("review-data")
     rng = np.random.default_rng(1)
     with EpisodeStore.create(data / "datasets" / "review") as store:
-        store.add_episode(_episode(rng, 1.7e9, UNTRACKED), EpisodeMeta(object="ball", tags=["mocap_silent"]))
-        store.add_episode(_episode(rng, 1.7e9 + 10), EpisodeMeta(object="ball"))
-        store.add_episode(_episode(rng, 1.7e9 + 20), EpisodeMeta(object="nut"))
+        # Fixed uuids: the stable split (a hash of the uuid) puts none of these on the val side at 0.1.
+        first = EpisodeMeta(object="ball", tags=["mocap_silent"], uuid="review-0")
+        store.add_episode(_episode(rng, 1.7e9, UNTRACKED), first)
+        store.add_episode(_episode(rng, 1.7e9 + 10), EpisodeMeta(object="ball", uuid="review-1"))
+        store.add_episode(_episode(rng, 1.7e9 + 20), EpisodeMeta(object="nut", uuid="review-2"))
     EpisodeStore.create(data / "datasets" / "scratch").close()
     queue = JobQueue(data / "jobs.sqlite", data / "runs", command=STAND_IN, poll_s=0.05)
     queue.start()
@@ -306,3 +308,22 @@ def test_3d_view_renders_on_demand_and_pauses_off_screen(page, server) -> None:
     before = viewer.evaluate("window.unitViewer.frames")
     time.sleep(3.0)
     assert viewer.evaluate("window.unitViewer.frames") - before <= 1
+
+
+def test_log_axis_ticks_are_decades_and_form_legends_have_no_markup(page, server) -> None:
+    open_page(page, server, "jobs", "jobs")
+    ticks = page.evaluate(
+        """async () => {
+          const p = await import('/js/plot.js');
+          return {
+            wide: p.logTicks(-2.3, 0.1).map((t) => p.formatTick(t, true)),
+            narrow: p.logTicks(-0.45, -0.05).map((t) => p.formatTick(t, true)),
+            tiny: p.formatTick(-5, true),
+          };
+        }"""
+    )
+    assert ticks["wide"] == ["0.01", "0.1", "1"]  # never "1e-0.4"
+    assert ticks["narrow"] == ["0.5"] and ticks["tiny"] == "1e-5"
+    page.click("text=Configuration (defaults of the preset)")
+    form = page.inner_text("#config-form")
+    assert ":mod:" not in form and "``" not in form and len(form) > 200

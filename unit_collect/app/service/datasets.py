@@ -212,24 +212,31 @@ class DatasetRegistry:
     def series(self, name: str, index: int) -> EpisodeSeries:
         """Timestamps and poses of every stored frame (the player shows the trim on top)."""
         store = self.get(name)
+        data = episode_arrays(store, index)
+        ts, pose, valid, true = (data[k] for k in ("timestamp", "pose", "pose_valid", "true_pose"))
         full = store.episode_range(index)
-
-        def read(key: str) -> np.ndarray | None:
-            return store.read_range(key, full.start, full.stop) if key in store.keys else None
-
-        ts, pose, valid, true = (
-            read(TIMESTAMP_KEY),
-            read(POSE6D_KEY),
-            read(POSE_VALID_KEY),
-            read(TRUE_POSE6D_KEY),
-        )
-        n = full.stop - full.start
         return EpisodeSeries(
-            timestamp=_jsonable(ts) if ts is not None else [float(i) for i in range(n)],
+            timestamp=_jsonable(ts) if ts is not None else [float(i) for i in range(full.stop - full.start)],
             pose=_jsonable(pose) if pose is not None else None,
             pose_valid=[bool(v) for v in valid] if valid is not None else None,
             true_pose=_jsonable(true) if true is not None else None,
         )
+
+
+def episode_arrays(store: EpisodeStore, index: int) -> dict[str, np.ndarray | None]:
+    """``timestamp``, ``pose``, ``pose_valid`` and ``true_pose`` of every stored frame of an episode (None
+    where the dataset has no such key): what the player and the exports show."""
+    full = store.episode_range(index)
+    keys = {
+        "timestamp": TIMESTAMP_KEY,
+        "pose": POSE6D_KEY,
+        "pose_valid": POSE_VALID_KEY,
+        "true_pose": TRUE_POSE6D_KEY,
+    }
+    return {
+        name: store.read_range(key, full.start, full.stop) if key in store.keys else None
+        for name, key in keys.items()
+    }
 
 
 class DataDirError(ValueError):

@@ -20,14 +20,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from unit_collect.app.service.datasets import episode_arrays
 from unit_collect.app.service.errors import Unavailable
-from unit_collect.core.conventions import (
-    POSE6D_KEY,
-    POSE_VALID_KEY,
-    TACTILE_KEY,
-    TIMESTAMP_KEY,
-    TRUE_POSE6D_KEY,
-)
+from unit_collect.core.conventions import TACTILE_KEY
 from unit_collect.core.store import EpisodeStore
 
 logger = logging.getLogger(__name__)
@@ -35,20 +30,6 @@ logger = logging.getLogger(__name__)
 #: (fourcc, what it is) tried in this order.
 CODECS = (("mp4v", "MPEG-4 Part 2"), ("VP90", "VP9"))
 POSE_COLUMNS = ("x_mm", "y_mm", "z_mm", "qx", "qy", "qz", "qw")
-
-
-def _series(store: EpisodeStore, index: int) -> dict[str, np.ndarray | None]:
-    full = store.episode_range(index)
-
-    def read(key: str) -> np.ndarray | None:
-        return store.read_range(key, full.start, full.stop) if key in store.keys else None
-
-    return {
-        "timestamp": read(TIMESTAMP_KEY),
-        "pose": read(POSE6D_KEY),
-        "pose_valid": read(POSE_VALID_KEY),
-        "true_pose": read(TRUE_POSE6D_KEY),
-    }
 
 
 def _pose_cells(pose: np.ndarray) -> list[str]:
@@ -63,7 +44,7 @@ def episode_csv(store: EpisodeStore, index: int) -> str:
     meta = store.episode_meta(index)
     full = store.episode_range(index)
     n = full.stop - full.start
-    data = _series(store, index)
+    data = episode_arrays(store, index)
     start, stop = meta.trim or (0, n)
     invalid = np.zeros(n, dtype=bool)
     for a, b in meta.invalid_spans:
@@ -107,7 +88,7 @@ def episode_mp4(store: EpisodeStore, index: int, *, fps: float | None = None) ->
     full = store.episode_range(index)
     n = full.stop - full.start
     start, stop = meta.trim or (0, n)
-    data = _series(store, index)
+    data = episode_arrays(store, index)
     ts = data["timestamp"]
     rate = fps or meta.rate_hz or 10.0
     with tempfile.TemporaryDirectory(prefix="unit-collect-export-") as tmp:
