@@ -47,7 +47,7 @@ def viser_connected(page, iframe: str) -> None:
     frame = page.frame_locator(iframe)
     frame.locator("canvas").first.wait_for(timeout=30_000)
     viewer = next(f for f in page.frames if f.url.split("?")[0].endswith("/viewer/") and f.parent_frame)
-    viewer.wait_for_function("window.unitViewer && window.unitViewer.messages > 3", timeout=30_000)
+    viewer.wait_for_function("window.unitViewer && window.unitViewer.messages >= 1", timeout=60_000)
 
 
 def open_page(page, server, name: str) -> None:

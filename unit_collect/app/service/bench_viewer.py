@@ -103,7 +103,7 @@ def measure_viewer_cpu(server: ServerProcess, seconds: float = 10.0) -> ViewerCp
             page.reload()
             page.wait_for_selector("body[data-ready=collect]", timeout=60_000)
             viewer = _viewer_frame(page)
-            viewer.wait_for_function("window.unitViewer && window.unitViewer.messages > 3", timeout=60_000)
+            viewer.wait_for_function("window.unitViewer && window.unitViewer.messages >= 1", timeout=60_000)
             time.sleep(3.0)  # viser's start-up is not what is measured
             frames0 = viewer.evaluate("window.unitViewer.frames")
             results[mode].setdefault("shown", 0.0)
