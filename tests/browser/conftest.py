@@ -8,8 +8,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from unit_collect.app.service.bench import launch_chromium
-from unit_collect.app.service.launch import ServerProcess, start_server
+from unit_collect.app.service.launch import ServerProcess, launch_chromium, start_server
 from unit_collect.core.conventions import TACTILE_KEY, TIMESTAMP_KEY
 from unit_collect.core.store import EpisodeMeta, EpisodeStore
 

@@ -23,7 +23,6 @@ import threading
 import time
 import urllib.request
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
@@ -31,32 +30,9 @@ from pydantic import BaseModel, Field
 
 from unit_collect.app.service.bench_viewer import DemoStart, ViewerCpu, measure_demo_start, measure_viewer_cpu
 from unit_collect.app.service.hub import unpack_frame
-from unit_collect.app.service.launch import ServerProcess, start_server
+from unit_collect.app.service.launch import ServerProcess, launch_chromium, start_server
 
 logger = logging.getLogger(__name__)
-
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--disable-quic",
-]
-
-
-def launch_chromium(pw: Any, profile: str | Path, **options: Any) -> Any:
-    """Debian's Chromium, headless, on a fresh ``profile`` directory, with no network services of its own.
-
-    ``pw`` is a started ``sync_playwright()``; ``options`` go to ``launch_persistent_context`` (e.g.
-    ``viewport``). Used by this benchmark and by the browser tests, so both drive the same browser.
-    """
-    return pw.chromium.launch_persistent_context(
-        str(profile), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS, **options
-    )
-
 
 API_PATHS = ("/api/health", "/api/recording", "/api/datasets/bench-train/episodes", "/api/jobs")
 

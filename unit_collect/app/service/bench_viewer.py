@@ -25,7 +25,7 @@ from typing import Any
 
 from pydantic import BaseModel, Field
 
-from unit_collect.app.service.launch import URL_LINE, ServerProcess
+from unit_collect.app.service.launch import URL_LINE, ServerProcess, launch_chromium
 
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 
@@ -84,8 +84,6 @@ class ViewerCpu(BaseModel):
 def measure_viewer_cpu(server: ServerProcess, seconds: float = 10.0) -> ViewerCpu:
     """See the module docstring (1.)."""
     from playwright.sync_api import sync_playwright
-
-    from unit_collect.app.service.bench import launch_chromium
 
     results: dict[str, dict[str, float]] = {"demand": {}, "always": {}}
     fps: dict[str, float] = {}
@@ -159,8 +157,6 @@ class DemoStart(BaseModel):
 def measure_demo_start(timeout_s: float = 300.0) -> DemoStart:
     """See the module docstring (2.)."""
     from playwright.sync_api import sync_playwright
-
-    from unit_collect.app.service.bench import launch_chromium
 
     with tempfile.TemporaryDirectory(prefix="bench-demo-") as tmp:
         data = Path(tmp) / "data"

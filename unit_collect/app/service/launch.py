@@ -1,4 +1,5 @@
-"""Start `unit-collect serve` as a real subprocess and wait until it answers (benchmarks, browser tests)."""
+"""Start `unit-collect serve` as a real subprocess and wait until it answers, and Debian's Chromium through
+Playwright (benchmarks, browser tests)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import time
 import urllib.request
 from collections import deque
 from pathlib import Path
+from typing import Any
 
 logger = logging.getLogger(__name__)
 
@@ -144,3 +146,26 @@ def start_server(
         if started and (not wait_for_frames or rate > 0):
             return server
         time.sleep(0.3)
+
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+]
+
+
+def launch_chromium(pw: Any, profile: str | Path, **options: Any) -> Any:
+    """Debian's Chromium, headless, on a fresh ``profile`` directory, with no network services of its own.
+
+    ``pw`` is a started ``sync_playwright()``; ``options`` go to ``launch_persistent_context`` (e.g.
+    ``viewport``). Used by this benchmark and by the browser tests, so both drive the same browser.
+    """
+    return pw.chromium.launch_persistent_context(
+        str(profile), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS, **options
+    )
