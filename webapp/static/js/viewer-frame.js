@@ -29,7 +29,6 @@
   }
   const maxFps = Number(store.getItem && store.getItem("viewer.maxFps")) || 10;
   const INTERACTIVE_FPS = 30;
-  const nativeRaf = window.requestAnimationFrame.bind(window);
   Object.defineProperty(window, "devicePixelRatio", { get: () => 1, configurable: true });
 
   const waiting = new Map();
@@ -52,17 +51,19 @@
     if (timer !== null) return;
     const wait = due();
     if (wait === null) return;
-    timer = setTimeout(() => nativeRaf((t) => {
+    // A timer, not the browser's own animation frame: Chrome may hold an iframe's animation frames back
+    // (a busy machine, a page it deems idle), and a frame that never comes would stop the view for good.
+    timer = setTimeout(() => {
       timer = null;
       lastFrame = performance.now();
       const callbacks = [...waiting.values()];
       waiting.clear();
       stats.frames += 1;
       for (const cb of callbacks) {
-        try { cb(t); } catch (err) { setTimeout(() => { throw err; }); }
+        try { cb(lastFrame); } catch (err) { setTimeout(() => { throw err; }); }
       }
       schedule();
-    }), wait);
+    }, wait);
   }
 
   window.requestAnimationFrame = (cb) => { const id = nextId++; waiting.set(id, cb); schedule(); return id; };
@@ -79,13 +80,11 @@
   window.addEventListener("resize", () => changed(500));
   document.addEventListener("visibilitychange", schedule);
   window.addEventListener("load", () => changed(2000)); // viser's bundle takes a while to start
-  window.addEventListener("DOMContentLoaded", () => {
-    // Inside an iframe, the observer's viewport is the top page's: off screen there means off screen.
-    new IntersectionObserver((entries) => {
-      onScreen = entries.some((e) => e.isIntersecting);
-      if (onScreen) changed(500);
-    }).observe(document.documentElement);
-  });
+  // The dashboard's page watches the iframe (it knows where the frame is on its screen) and says so.
+  window.unitViewerOnScreen = (visible) => {
+    onScreen = Boolean(visible);
+    if (onScreen) changed(500);
+  };
 
   /** Call `fn` on every message viser's client receives (its WebSocket is read in a Web Worker that
    * posts each message to the page, so both are watched). */

@@ -29,7 +29,14 @@ export async function viewerFrame(mode) {
   const render = () => {
     const hidden = localStorage.getItem(KEY) === "1";
     toggle.textContent = hidden ? "Show 3D view" : "Hide 3D view";
-    box.replaceChildren(hidden ? el("p", { class: "muted" }, "3D view hidden.") : el("iframe", { class: "viewer", src, title: "3D view", id: `viewer-${mode}` }));
+    if (hidden) { box.replaceChildren(el("p", { class: "muted" }, "3D view hidden.")); return; }
+    const frame = el("iframe", { class: "viewer", src, title: "3D view", id: `viewer-${mode}` });
+    // Tell the view when it is on screen: off screen it draws nothing (viewer-frame.js).
+    let visible = true;
+    const tell = () => { try { frame.contentWindow.unitViewerOnScreen?.(visible); } catch { /* not loaded yet */ } };
+    new IntersectionObserver((entries) => { visible = entries.some((e) => e.isIntersecting); tell(); }).observe(frame);
+    frame.addEventListener("load", tell);
+    box.replaceChildren(frame);
   };
   toggle.addEventListener("click", () => {
     localStorage.setItem(KEY, localStorage.getItem(KEY) === "1" ? "0" : "1");
