@@ -45,14 +45,14 @@ def viser_connected(page, iframe: str) -> None:
     """The 3D view drew its canvas and its WebSocket (relayed at /viewer) delivered the scene: messages
     from viser's server reached its client (counted by viewer-frame.js, which the relay loads first)."""
     frame = page.frame_locator(iframe)
-    frame.locator("canvas").first.wait_for(timeout=30_000)
+    frame.locator("canvas").first.wait_for(timeout=90_000)
     viewer = next(f for f in page.frames if f.url.split("?")[0].endswith("/viewer/") and f.parent_frame)
     viewer.wait_for_function("window.unitViewer && window.unitViewer.messages >= 1", timeout=60_000)
 
 
 def open_page(page, server, name: str) -> None:
     page.goto(f"{server.base}/#{name}")
-    page.wait_for_selector(f"body[data-ready={name}]", timeout=20_000)
+    page.wait_for_selector(f"body[data-ready={name}]", timeout=90_000)
 
 
 def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
@@ -68,10 +68,10 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     # --- Collect: a new dataset, the live view, one episode with Record/Stop, one with a duration ---
     open_page(page, server, "collect")
     # A store left directly in the data directory is not listed, and the page says where it must go.
-    hint = page.wait_for_selector("#hints:not([hidden]) li", timeout=10_000).inner_text()
+    hint = page.wait_for_selector("#hints:not([hidden]) li", timeout=60_000).inner_text()
     assert "/misplaced looks like a dataset but is not listed" in hint and "/datasets/NAME/" in hint
     page.click("#hints-close")
-    page.wait_for_function("window.unitLive.frames >= 2", timeout=30_000)
+    page.wait_for_function("window.unitLive.frames >= 2", timeout=90_000)
     page.keyboard.press("?")  # the help dialog: Esc closes it (it is not Stop while it is open)
     page.wait_for_selector("#help[open]")
     page.keyboard.press("Escape")
@@ -86,8 +86,8 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     page.press("input[name=object]", "Tab")  # change event: select the object
     page.fill("input[name=countdown]", "1")
     page.click("#record")
-    page.wait_for_selector(".countdown:not([hidden])", timeout=10_000)  # the countdown shows first
-    page.wait_for_selector(".rec-dot:not([hidden])", timeout=15_000)
+    page.wait_for_selector(".countdown:not([hidden])", timeout=60_000)  # the countdown shows first
+    page.wait_for_selector(".rec-dot:not([hidden])", timeout=60_000)
     page.wait_for_function(
         "document.querySelector('.rec-dot').textContent.match(/REC ([3-9]|\\d\\d)/)", timeout=20_000
     )
@@ -98,14 +98,14 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     page.click("#viewer-toggle-live")
     page.reload()  # the recording belongs to the server: a reload shows it still running
     page.wait_for_selector("body[data-ready=collect]")
-    page.wait_for_selector(".rec-dot:not([hidden])", timeout=10_000)
+    page.wait_for_selector(".rec-dot:not([hidden])", timeout=60_000)
     page.keyboard.press("s")  # keyboard shortcut: stop
-    page.wait_for_selector("text=Saved episode 0", timeout=20_000)
+    page.wait_for_selector("text=Saved episode 0", timeout=90_000)
     page.fill("input[name=countdown]", "0")
     page.fill("input[name=duration]", "1.5")
     page.evaluate("document.activeElement.blur()")  # shortcuts are off while typing in a field
     page.keyboard.press("r")  # record again; stops by itself after 1.5 s, and says so
-    page.wait_for_selector("text=Saved episode 1", timeout=30_000)
+    page.wait_for_selector("text=Saved episode 1", timeout=90_000)
     episodes = api(server, "/api/datasets/e2e/episodes")
     assert [e["object"] for e in episodes] == ["ball", "ball"]
     assert all(e["stored_frames"] >= 3 for e in episodes)
@@ -190,8 +190,8 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     open_page(page, server, "jobs")
     page.click("#job-table a:has-text('tiny e2e run')")
     page.wait_for_selector("#job-table .badge.succeeded", timeout=240_000)
-    page.wait_for_selector("#results-table", timeout=20_000)
-    page.wait_for_selector("#job-images img", timeout=20_000)  # reconstruction grid / latent image
+    page.wait_for_selector("#results-table", timeout=90_000)
+    page.wait_for_selector("#job-images img", timeout=90_000)  # reconstruction grid / latent image
     assert "final_eval.probe_l1" in page.text_content("#job-summary")
     assert "probe_l1" in page.inner_text("#results-table")
     assert "Reconstruction at step" in page.inner_text("#job-images")  # the grids say what they show

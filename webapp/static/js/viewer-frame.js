@@ -55,13 +55,16 @@
     // (a busy machine, a page it deems idle), and a frame that never comes would stop the view for good.
     timer = setTimeout(() => {
       timer = null;
-      lastFrame = performance.now();
       const callbacks = [...waiting.values()];
       waiting.clear();
       stats.frames += 1;
+      const t = performance.now();
       for (const cb of callbacks) {
-        try { cb(lastFrame); } catch (err) { setTimeout(() => { throw err; }); }
+        try { cb(t); } catch (err) { setTimeout(() => { throw err; }); }
       }
+      // The next frame waits a full period after this one ended: a slow (software) frame never takes
+      // the whole page's time, so the live image and the page's own work keep their share.
+      lastFrame = performance.now();
       schedule();
     }, wait);
   }
