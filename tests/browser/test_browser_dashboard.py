@@ -168,7 +168,8 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     viser_connected(page, "#viewer-episode")
     shot(page, "episodes")
     labelled = api(server, "/api/datasets/e2e/episodes/0")
-    assert labelled["object"] == HOSTILE_LABEL and labelled["tags"] == ["e2e", "pressed"]
+    user_tags = [t for t in labelled["tags"] if t not in labelled["quality_tags"]]  # e.g. mocap_silent stays
+    assert labelled["object"] == HOSTILE_LABEL and user_tags == ["e2e", "pressed"]
     assert labelled["trim"] == [1, end + 1]
 
     # --- Splits: freeze one (grouped by episode), audit it ---
