@@ -9,6 +9,7 @@ from typing import Any
 import typer
 
 from unit_collect.app.cli.options import parse_size
+from unit_collect.app.cli.submit import CONFIG_HELP, ExecutorName
 
 
 def run_server(*, host: str, token: str | None, **fields: Any) -> None:
@@ -23,6 +24,8 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
 
     import uvicorn
 
+    from unit_collect.app.jobs.executor import ExecutorError
+    from unit_collect.app.jobs.settings import load_settings, make_executor
     from unit_collect.app.service.app import create_app
     from unit_collect.app.service.datasets import DataDirError, check_data_dir
     from unit_collect.app.service.logs import limit_repeats
@@ -39,7 +42,9 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
         raise typer.Exit(2) from exc
     try:
         check_data_dir(settings.data_dir, settings.datasets_dir)  # before anything is created in it
-    except DataDirError as exc:
+        # The executor's config, checked before anything listens (the app builds its own from it).
+        make_executor(settings.executor, load_settings(settings.executor_config), slots=settings.slots)
+    except (DataDirError, ExecutorError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
     port = settings.port
@@ -116,6 +121,16 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         weights_dir: Path | None = typer.Option(
             None, help="Folder of model files job forms may name (default DATA/weights)."
         ),
+        executor: ExecutorName = typer.Option(
+            ExecutorName.local,
+            envvar="UNIT_COLLECT_EXECUTOR",
+            help="Where training jobs run: local (subprocesses) or slurm (docs/cluster.md).",
+        ),
+        executor_config: Path | None = typer.Option(
+            None,
+            envvar="UNIT_COLLECT_EXECUTOR_CONFIG",
+            help=CONFIG_HELP,
+        ),
     ) -> None:
         """Start the dashboard: REST API, live view, 3D viewer and the training job queue."""
         run_server(
@@ -131,6 +146,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             gpus=gpu,
             sim_render_size=parse_size(sim_render_size),
             **({"weights_dir": weights_dir} if weights_dir is not None else {}),
+            executor=executor.value,
+            executor_config=executor_config,
         )
 
     @bench.command("dashboard")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import ipaddress
 import logging
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -73,6 +74,15 @@ class ServiceSettings(BaseSettings):
         None,
         description="Folder of model files a job form may name (e.g. an LPIPS checkpoint); default "
         "DATA_DIR/weights. A path typed in a form must lie in it or in the data directory.",
+    )
+    executor: Literal["local", "slurm"] = Field(
+        "local",
+        description="Where training jobs run: local subprocesses, or a SLURM cluster (docs/cluster.md).",
+    )
+    executor_config: Path | None = Field(
+        None,
+        description="Executor config file (default: $UNIT_COLLECT_EXECUTOR_CONFIG, else "
+        "~/.config/unit-collect/executor.yaml).",
     )
 
     @field_validator("sensor", "mocap")
