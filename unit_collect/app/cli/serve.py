@@ -29,8 +29,10 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
     from unit_collect.app.jobs.settings import load_settings, make_executor
     from unit_collect.app.service.app import create_app
     from unit_collect.app.service.datasets import DataDirError, check_data_dir
+    from unit_collect.app.service.logs import limit_repeats
     from unit_collect.app.service.settings import ServiceSettings, UnsafeSettings, is_loopback
 
+    limit_repeats()
     if token is None and not is_loopback(host):
         token = secrets.token_urlsafe(24)
         typer.echo(f"binding {host}: generated access token {token}")
@@ -117,6 +119,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         sim_render_size: str | None = typer.Option(
             None, help="Simulated Mini render size HxW, e.g. 120x160 (faster than 240x320 on a busy CPU)."
         ),
+        weights_dir: Path | None = typer.Option(
+            None, help="Folder of model files job forms may name (default DATA/weights)."
+        ),
         executor: ExecutorName = typer.Option(
             ExecutorName.local,
             envvar="UNIT_COLLECT_EXECUTOR",
@@ -141,6 +146,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             job_slots=job_slots,
             gpus=gpu,
             sim_render_size=parse_size(sim_render_size),
+            **({"weights_dir": weights_dir} if weights_dir is not None else {}),
             executor=executor.value,
             executor_config=executor_config,
         )
@@ -157,9 +163,16 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         capture: str = typer.Option("process", help="With --record-minutes: process, thread or both."),
         hogs: int = typer.Option(0, min=0, help="With --record-minutes: busy-loop processes meanwhile."),
         train: bool = typer.Option(True, help="With --record-minutes: run a tiny pretraining job meanwhile."),
+        viewer_cpu: bool = typer.Option(
+            True, "--viewer-cpu/--no-viewer-cpu", help="Measure the 3D view's CPU."
+        ),
+        demo: bool = typer.Option(
+            True, "--demo/--no-demo", help="Time `unit-collect demo` to a usable page."
+        ),
     ) -> None:
-        """Live-view latency in Chromium, and API p99 while recording + training with N viewers; or (with
-        --record-minutes) the frames a long dashboard recording loses under that load."""
+        """Live-view latency in Chromium, API p99 while recording + training with N viewers, the 3D view's
+        browser CPU (on demand vs every frame) and the time from `unit-collect demo` to a usable page; or
+        (with --record-minutes) the frames a long dashboard recording loses under that load."""
         from unit_collect.app.service.bench import run_capture_under_load, run_dashboard_bench
 
         if record_minutes > 0:
@@ -187,7 +200,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         if sim_render_size:
             parse_size(sim_render_size)
             args += ["--sim-render-size", sim_render_size]
-        result = run_dashboard_bench(duration_s=duration, n_viewers=viewers, server_args=args)
+        result = run_dashboard_bench(
+            duration_s=duration, n_viewers=viewers, server_args=args, viewer_cpu=viewer_cpu, demo=demo
+        )
         typer.echo(result.report())
         if out is not None:
             out.write_text(result.model_dump_json(indent=2))

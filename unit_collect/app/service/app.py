@@ -16,8 +16,18 @@ from fastapi.staticfiles import StaticFiles
 
 from unit_collect.app.service import errors, viewer_proxy
 from unit_collect.app.service.context import ServiceContext
-from unit_collect.app.service.routes import datasets, episodes, health, jobs, live, recording, splits, viewer
-from unit_collect.app.service.security import AccessControl
+from unit_collect.app.service.routes import (
+    datasets,
+    episodes,
+    health,
+    job_views,
+    jobs,
+    live,
+    recording,
+    splits,
+    viewer,
+)
+from unit_collect.app.service.security import AccessControl, BodyLimit
 from unit_collect.app.service.settings import ServiceSettings
 from webapp import STATIC_DIR
 
@@ -40,6 +50,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         app.state.ctx = ctx
         try:
             await ctx.live.start()
+            ctx.start_devices()
             logger.info("dashboard ready (data directory %s)", settings.data_dir.resolve())
             yield
         finally:
@@ -51,12 +62,24 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         version="0.1.0",
         description=API_DESCRIPTION,
         lifespan=lifespan,
-        responses={400: {"model": errors.ErrorResponse}, 422: {"model": errors.ErrorResponse}},
+        responses=errors.responses(*errors.COMMON_ERRORS),
     )
     app.state.settings = settings
-    app.add_middleware(AccessControl, settings=settings)
+    app.add_middleware(BodyLimit)
+    app.add_middleware(AccessControl, settings=settings)  # outermost: refuses before the body is read
     errors.install(app)
-    for module in (health, datasets, episodes, recording, splits, jobs, viewer, live, viewer_proxy):
+    for module in (
+        health,
+        datasets,
+        episodes,
+        recording,
+        splits,
+        job_views,
+        jobs,
+        viewer,
+        live,
+        viewer_proxy,
+    ):
         app.include_router(module.router)
 
     app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")

@@ -11,7 +11,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from training.config import ConfigError
 from training.kinds import JOB_KINDS, JobKind
@@ -20,8 +20,15 @@ from unit_collect.app.jobs import RESUMABLE, TERMINAL, JobQueue, JobState, build
 from unit_collect.app.jobs.configs import PATH_FIELDS
 from unit_collect.app.jobs.executor import ExecutorError, PathNotShared
 from unit_collect.app.jobs.records import ACTIVE
-from unit_collect.app.service.deps import DatasetsDep, JobsDep
-from unit_collect.app.service.errors import Conflict, Invalid, NotFound, invalid_config, invalid_fields
+from unit_collect.app.service.deps import DatasetsDep, JobsDep, SettingsDep, TrashDep
+from unit_collect.app.service.errors import (
+    Conflict,
+    Invalid,
+    NotFound,
+    invalid_config,
+    invalid_fields,
+    responses,
+)
 from unit_collect.app.service.models import (
     ExecutorInfo,
     JobCreate,
@@ -30,15 +37,18 @@ from unit_collect.app.service.models import (
     LogChunk,
     MetricsChunk,
 )
-from unit_collect.app.service.paths import NAME_PATTERN, JobId, safe_child
+from unit_collect.app.service.paths import NAME_PATTERN, JobId, UnsafePath, confined_path, safe_child
+from unit_collect.app.service.settings import ServiceSettings
 
 logger = logging.getLogger(__name__)
 
-router = APIRouter(tags=["jobs"])
+router = APIRouter(tags=["jobs"], responses=responses(404, 409))
 
 Offset = Annotated[int, Query(ge=0, le=2**53, description="Byte offset returned by the previous call.")]
 ImageName = Annotated[str, Query(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}\.png$")]
 STREAM_PERIOD_S = 0.5
+#: Config paths the service sets itself from checked names (the dataset, the representation).
+SERVICE_SET_PATHS = frozenset(".".join(p) for p in PATH_FIELDS)
 
 
 def job_out(jobs: JobQueue, job_id: str) -> JobOut:
@@ -88,13 +98,14 @@ def job_executor(jobs: JobsDep) -> ExecutorInfo:
 
 
 @router.get("/api/jobs", response_model=list[JobOut])
-def list_jobs(jobs: JobsDep) -> list[JobOut]:
-    """Every job, newest first, with progress."""
-    return [job_out(jobs, j.id) for j in jobs.list()]
+def list_jobs(jobs: JobsDep, trash: TrashDep) -> list[JobOut]:
+    """Every job, newest first, with progress (deleted ones left out: GET /api/trash/jobs)."""
+    hidden = trash.jobs()
+    return [job_out(jobs, j.id) for j in jobs.list() if j.id not in hidden]
 
 
 @router.post("/api/jobs", response_model=JobOut, status_code=201)
-def create_job(body: JobCreate, jobs: JobsDep, datasets: DatasetsDep) -> JobOut:
+def create_job(body: JobCreate, jobs: JobsDep, datasets: DatasetsDep, settings: SettingsDep) -> JobOut:
     """Validate the config against the training config model, write it to the run dir and queue the job."""
     dataset = datasets.existing_path(body.dataset)
     representation = after = None
@@ -110,6 +121,7 @@ def create_job(body: JobCreate, jobs: JobsDep, datasets: DatasetsDep) -> JobOut:
         )
     except ConfigError as exc:
         raise invalid_config(exc) from exc
+    config = confine_form_paths(config, settings)
     try:
         record = jobs.submit(
             body.kind,
@@ -235,3 +247,47 @@ def _representation(jobs: JobQueue, job_id: str) -> tuple[Path, str | None]:
             f"pretraining job {job_id} is {job.state.value}; resume it first or pick another representation"
         )
     return Path(job.run_dir).resolve(), (job.id if job.state in ACTIVE else None)
+
+
+def confine_form_paths(config: BaseModel, settings: ServiceSettings) -> BaseModel:
+    """``config`` with every path that came from the form (e.g. ``loss.lpips_path``) resolved inside the
+    weights folder or the data directory; a path elsewhere, or a file that is not there, is a 422 on its
+    field. A relative path is a name in the weights folder. The dataset and representation paths are the
+    service's own (from checked names) and are left alone."""
+    data = config.model_dump(mode="python")
+    roots = [settings.weights_folder, settings.data_dir]
+    problems = []
+    for dotted, value in _paths_of(config):
+        if dotted in SERVICE_SET_PATHS:
+            continue
+        loc = f"body.config.{dotted}"
+        try:
+            resolved = confined_path(value, roots, base=settings.weights_folder)
+        except UnsafePath as exc:
+            problems.append({"loc": loc, "msg": str(exc)})
+            continue
+        if not resolved.is_file():
+            problems.append({"loc": loc, "msg": f"no file {resolved} (put it in {settings.weights_folder})"})
+            continue
+        node = data
+        *parents, last = dotted.split(".")
+        for part in parents:
+            node = node[part]
+        node[last] = resolved
+    if problems:
+        raise Invalid(
+            f"invalid job config: {'; '.join(p['loc'] + ': ' + p['msg'] for p in problems)}", problems
+        )
+    return type(config).model_validate(data)
+
+
+def _paths_of(model: BaseModel, prefix: str = "") -> list[tuple[str, Path]]:
+    """``(dotted field, value)`` of every field of ``model`` and its sections that holds a path."""
+    out: list[tuple[str, Path]] = []
+    for name in type(model).model_fields:
+        value = getattr(model, name)
+        if isinstance(value, BaseModel):
+            out += _paths_of(value, f"{prefix}{name}.")
+        elif isinstance(value, Path):
+            out.append((f"{prefix}{name}", value))
+    return out

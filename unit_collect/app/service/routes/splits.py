@@ -12,10 +12,11 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 from fastapi import APIRouter
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
+from unit_collect.app.service.datasets import kept_duration
 from unit_collect.app.service.deps import DatasetsDep, RigDep
-from unit_collect.app.service.errors import Conflict, Invalid, NotFound
+from unit_collect.app.service.errors import Conflict, Invalid, NotFound, responses
 from unit_collect.app.service.paths import DatasetName
 from unit_collect.core.splits import (
     LeakageReport,
@@ -33,7 +34,7 @@ from unit_collect.core.store import EpisodeStore
 
 logger = logging.getLogger(__name__)
 
-router = APIRouter(tags=["splits"])
+router = APIRouter(tags=["splits"], responses=responses(404, 409))
 
 AUDIT_MAX_FRAMES = 600  # enough to catch re-recorded presses; keeps the request well under a second
 
@@ -44,13 +45,24 @@ class SplitView(BaseModel):
     split: SavedSplit
     indices: dict[str, list[int]] = Field(description="Side -> episode indices in the store now.")
     frozen: bool
+    minutes: dict[str, float] = Field(default_factory=dict, description="Side -> minutes of kept frames.")
+    warnings: list[str] = Field(
+        default_factory=list, description="What is wrong with this split, e.g. a side left empty."
+    )
 
     replaced: str | None = Field(
         None, description="Digest of the frozen split this freeze replaced (only in the answer to PUT)."
     )
 
 
-class SplitFreeze(SplitConfig):
+class SplitRequest(SplitConfig):
+    """A split config as the page sends it: JSON types taken as they are (``"1"`` is not a seed, ``0``
+    is not ``false``), so what the schema says is what is accepted."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+class SplitFreeze(SplitRequest):
     """A split config, and whether it may replace a frozen split that differs (default: refuse, 409)."""
 
     replace: bool = Field(
@@ -59,7 +71,30 @@ class SplitFreeze(SplitConfig):
 
 
 def _view(store: EpisodeStore, split: SavedSplit, frozen: bool) -> SplitView:
-    return SplitView(split=split, indices=split_indices(store, split), frozen=frozen)
+    indices = split_indices(store, split)
+    metas = store.episode_metas()
+    minutes = {side: sum(kept_duration(metas[i]) or 0.0 for i in idx) / 60.0 for side, idx in indices.items()}
+    return SplitView(
+        split=split, indices=indices, frozen=frozen, minutes=minutes, warnings=_empty_sides(split, indices)
+    )
+
+
+def _empty_sides(split: SavedSplit, indices: dict[str, list[int]]) -> list[str]:
+    """A side the split asks for (train always, val/test when their ratio is above 0) with no episode."""
+    wanted = {"train": 1.0, "val": split.val_ratio, "test": split.test_ratio}
+    warnings = []
+    for side, ratio in wanted.items():
+        if ratio > 0 and not indices.get(side):
+            warnings.append(
+                f"the {side} side is empty: "
+                + (
+                    "no job can train on this split"
+                    if side == "train"
+                    else f"nothing to evaluate on ({side})"
+                )
+                + " (record more episodes, or change the ratios or Group by)"
+            )
+    return warnings
 
 
 @contextmanager
@@ -87,11 +122,11 @@ def _frozen(store: EpisodeStore) -> SavedSplit | None:
 
 
 @router.post("/api/datasets/{dataset}/split/preview", response_model=SplitView)
-def preview_split(dataset: DatasetName, body: SplitConfig, datasets: DatasetsDep) -> SplitView:
+def preview_split(dataset: DatasetName, body: SplitRequest, datasets: DatasetsDep) -> SplitView:
     """Compute a split without saving it."""
     store = datasets.get(dataset)
     with _dashboard_words(dataset):
-        return _view(store, make_split(store, body), frozen=False)
+        return _view(store, make_split(store, SplitConfig.model_validate(body.model_dump())), frozen=False)
 
 
 @router.put("/api/datasets/{dataset}/split", response_model=SplitView)
