@@ -10,8 +10,15 @@ twice as many), rendered through the same
 renderer as the live simulated sensor, and written with
 :meth:`unit_collect.store.EpisodeStore.add_episode` (one commit per episode). Keys: ``tactile_image``,
 ``6Dpose`` (the "measured" pose: the truth plus optional ``pose_noise_mm``/``pose_noise_deg``),
-``3Dpose``, ``true_6Dpose``, ``timestamp``, ``pose_valid``, ``shear`` and ``label`` (the object's
-library class index, :func:`hardware.sim.objects.object_label`, stable across datasets). Every episode
+``3Dpose``, ``true_6Dpose``, ``timestamp``, ``pose_valid``, ``shear``, ``label`` (the object's
+library class index, :func:`hardware.sim.objects.object_label`, stable across datasets), ``contact``
+(bool: the object touches the gel inside the field of view, from the simulator's height map) and
+``contact_area_mm2`` (float32, that touching area in mm^2 of gel). Frames without contact (lift-off and
+travel between contacts) carry poses interpolated along the travel path: train pose on ``contact``
+frames only. ``scenario`` passes :class:`~hardware.sim.scenario.ScenarioConfig` fields to every
+episode's scenario (``motion="hold"`` for pose data, ``"explore"`` for pretraining: docs/science.md);
+``render_size`` is taxim's resolution (``(120, 160)`` is 4x cheaper than ``(240, 320)`` and plenty for
+model inputs up to 64x80; frames are stored at 240x320 either way). Every episode
 starts at the first touch of its scenario, so even a 12-frame episode shows contact. The USB plug uses
 the ``pose`` motion (held at varying angles and offsets) unless ``motion`` says otherwise; the other
 objects use ``random`` (press, slide, twist, roll). Each episode's scenario is seeded from (``seed``,
@@ -24,6 +31,7 @@ from __future__ import annotations
 import logging
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -31,13 +39,15 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from hardware.sim.objects import object_label
 from hardware.sim.render import SimRenderer
 from hardware.sim.scenario import Motion, Scenario
-from hardware.sim.sensor import render_at, sim_info
+from hardware.sim.sensor import sim_info
 from unit_collect import conventions as cv
 from unit_collect import geometry as geo
 from unit_collect.store.codecs import ImageCodecName
 
 log = logging.getLogger(__name__)
 
+CONTACT_KEY = "contact"  # per-frame bool: the object touches the gel (simulator truth)
+CONTACT_AREA_KEY = "contact_area_mm2"  # per-frame float32: the touching area, mm^2 of gel
 START_EPOCH = 1_767_225_600.0  # 2026-01-01 UTC: simulated timestamps look like host epoch seconds
 
 
@@ -59,6 +69,10 @@ class SimDatasetConfig(BaseModel):
         "lossless", description="store image codec: lossless, zstd, lz4 or jpeg"
     )
     append: bool = Field(False, description="add to an existing dataset instead of refusing")
+    scenario: dict[str, Any] = Field(
+        default_factory=dict, description="ScenarioConfig fields for every episode (e.g. pose_yaw_deg)"
+    )
+    render_size: tuple[int, int] = Field((240, 320), description="taxim resolution (H, W)")
 
     @field_validator("objects")
     @classmethod
@@ -86,7 +100,13 @@ def episode_scenario(config: SimDatasetConfig, object_name: str, index: int) -> 
     differ from the ones already there; its timeline starts 10 000 s after the previous index's."""
     seed = int(np.random.SeedSequence([config.seed, index, object_label(object_name)]).generate_state(1)[0])
     motion = config.motion or ("pose" if object_name == "usb_plug" else "random")
-    return Scenario(object_name, seed=seed, motion=motion, start_time=START_EPOCH + 10_000.0 * index)
+    return Scenario(
+        object_name,
+        seed=seed,
+        motion=motion,
+        start_time=START_EPOCH + 10_000.0 * index,
+        **config.scenario,
+    )
 
 
 def _noisy(poses: np.ndarray, config: SimDatasetConfig, rng: np.random.Generator) -> np.ndarray:
@@ -120,7 +140,7 @@ def write_sim_dataset(
     config = SimDatasetConfig(
         objects=list(objects), episodes=episodes, frames=frames, seed=seed, rate_hz=rate_hz, **options
     )
-    renderer = renderer or SimRenderer(markers=config.markers, batch_size=4)
+    renderer = renderer or SimRenderer(markers=config.markers, batch_size=4, render_size=config.render_size)
     t_start = time.perf_counter()
     taxim0, hits0 = renderer.stats["taxim_frames"], renderer.stats["cache_hits"]
     # No fsync per commit: a simulated dataset is regenerated, not irreplaceable (sync costs seconds).
@@ -136,7 +156,9 @@ def write_sim_dataset(
                 scenario = episode_scenario(config, name, index)
                 first_touch, _ = scenario.contact_window(0)
                 times = first_touch + np.arange(config.frames) / config.rate_hz
-                images, shear, truth = render_at(scenario, times, renderer)
+                contact = scenario.contact(times)
+                truth = contact.T_sensor_object
+                images, shear, area = renderer.render_with_contact(scenario.object, truth, contact.anchor)
                 measured = _noisy(truth, config, np.random.default_rng([config.seed, index, label, 1]))
                 arrays = {
                     cv.TACTILE_KEY: images,
@@ -146,6 +168,8 @@ def write_sim_dataset(
                     cv.TIMESTAMP_KEY: times,
                     cv.POSE_VALID_KEY: np.ones(len(times), bool),
                     cv.LABEL_KEY: np.full(len(times), label, np.int64),
+                    CONTACT_KEY: area > 0.0,
+                    CONTACT_AREA_KEY: area,
                 }
                 if config.markers:
                     arrays[cv.SHEAR_KEY] = shear

@@ -225,6 +225,14 @@ class SimRenderer:
         self, obj: TactileObject, poses: np.ndarray, anchors: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """Frames ``(N, 240, 320, 3)`` uint8 BGR and shear ``(N, 7, 9, 2)`` px for poses ``(N, 7)``."""
+        images, shear, _ = self.render_with_contact(obj, poses, anchors)
+        return images, shear
+
+    def render_with_contact(
+        self, obj: TactileObject, poses: np.ndarray, anchors: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`render` plus the true contact area ``(N,)`` float32 in mm^2: the gel area (inside the
+        sensor's field of view) that the posed object touches or presses into (height map < 0, as taxim)."""
         poses = np.asarray(poses, np.float64).reshape(-1, 7)
         anchors = poses if anchors is None else np.asarray(anchors, np.float64).reshape(-1, 7)
         n = len(poses)
@@ -239,7 +247,9 @@ class SimRenderer:
             if self.markers:
                 draw_markers(img, grid + shear[i], MARKER_RADIUS_PX)
             images[i] = img
-        return images, shear
+        px_mm = pixel_mm_at(self.render_size[1])
+        area = np.array([(hm < 0.0).sum() * px_mm * px_mm for hm in heights], np.float32)
+        return images, shear, area
 
     def background(self) -> np.ndarray:
         """The no-contact frame (240x320 BGR uint8, no markers)."""

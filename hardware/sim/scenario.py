@@ -29,7 +29,21 @@ to the next contact; the path is continuous (no jumps for the mocap to interpola
 cycle: ``press`` (varying force at a random spot), ``slide`` (translate while pressed), ``twist``
 (rotate about the normal), ``roll`` (roll without slipping about the object's roll radius), ``pose``
 (held at a random yaw, offset and tilt, as a USB plug in a gripper: for pose learning), or ``random``
-(one of press/slide/twist/roll per cycle).
+(one of press/slide/twist/roll per cycle). ``contact_fraction`` of each cycle is in contact (0.7 by
+default; the rest is lift-off, travel and touch-down, frames without contact).
+
+Two motions made for learning (docs/science.md):
+
+- ``explore`` (pretraining, rich in contact): every cycle presses at a random spot with a random yaw and
+  tilt (``press_tilt_deg``), pressing in and out between ``min_depth_mm`` and ``max_depth_mm`` while it
+  slides and twists a little, with short touch-down/lift-off ramps; use it with a high
+  ``contact_fraction`` (0.9) so few frames are blank.
+- ``hold`` (pose learning, as on the paper's rig): the object never leaves the gel; its pose in the
+  sensor frame wanders smoothly and continuously WITHIN an episode: yaw sweeps ``+-pose_yaw_deg``, tilt
+  up to ``pose_tilt_deg`` about both gel axes, the contact spot slips within ``+-offset_mm`` and the
+  depth varies between ``min_depth_mm`` and ``max_depth_mm`` (quasi-periodic, slowest period
+  ``hold_period_s``, phases from the seed), so every frame holds another pose. The gel sticks to the
+  object over the last ``hold_stick_s`` seconds (marker shear).
 """
 
 from __future__ import annotations
@@ -43,11 +57,8 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from hardware.sim.objects import OBJECT_NAMES, get_object, object_label
 from unit_collect import geometry as geo
 
-Motion = Literal["press", "roll", "slide", "twist", "random", "pose"]
+Motion = Literal["press", "roll", "slide", "twist", "random", "pose", "explore", "hold"]
 CYCLE_MOTIONS: tuple[str, ...] = ("press", "slide", "twist", "roll")
-
-_APPROACH = 0.15  # fraction of a cycle spent coming down (and, at the end, lifting off)
-_RELEASE = 0.85
 
 
 class ScenarioConfig(BaseModel):
@@ -69,12 +80,20 @@ class ScenarioConfig(BaseModel):
     min_depth_mm: float = Field(0.3, gt=0.0, le=2.0, description="shallowest press (varying force)")
     max_depth_mm: float = Field(1.0, gt=0.0, le=2.0, description="deepest press")
     lift_mm: float = Field(3.0, ge=0.5, le=50.0, description="height of the travel between contacts")
-    offset_mm: float = Field(3.0, ge=0.0, le=6.0, description="max |x|, |y| of the contact spot")
+    contact_fraction: float = Field(
+        0.7, ge=0.3, le=0.98, description="fraction of each cycle in contact (cycle motions)"
+    )
+    offset_mm: float = Field(3.0, ge=0.0, le=8.0, description="max |x|, |y| of the contact spot")
     slide_mm: float = Field(3.0, ge=0.0, le=6.0, description="slide length")
     twist_deg: float = Field(30.0, ge=0.0, le=90.0, description="twist amplitude")
     roll_deg: float = Field(25.0, ge=0.0, le=45.0, description="roll angle")
-    pose_yaw_deg: float = Field(45.0, ge=0.0, le=180.0, description="pose motion: max |yaw|")
-    pose_tilt_deg: float = Field(4.0, ge=0.0, le=20.0, description="pose motion: max tilt")
+    pose_yaw_deg: float = Field(45.0, ge=0.0, le=180.0, description="pose/hold motion: max |yaw|")
+    pose_tilt_deg: float = Field(4.0, ge=0.0, le=20.0, description="pose/hold motion: max tilt")
+    press_tilt_deg: float = Field(0.0, ge=0.0, le=20.0, description="explore motion: max tilt of a press")
+    hold_period_s: float = Field(8.0, gt=0.5, le=600.0, description="hold motion: slowest pose period")
+    hold_stick_s: float = Field(
+        0.3, ge=0.0, le=10.0, description="hold motion: the gel follows the last this many seconds"
+    )
     sensor_position_m: tuple[float, float, float] = Field(
         (0.45, 0.0, 0.20), description="mean sensor position in the world"
     )
@@ -182,27 +201,38 @@ class Scenario:
         tau = np.atleast_1d(t_arr).reshape(-1) - c.start_time
         k = np.floor(tau / c.period_s).astype(np.int64)
         u = tau / c.period_s - k
+        approach, release = self._window_fractions()
 
         pose = np.empty((len(tau), 7))
         depth = np.zeros(len(tau))
         anchor = np.empty((len(tau), 7))
 
-        in_window = (u >= _APPROACH) & (u < _RELEASE)
+        if c.motion == "hold":  # always in contact: the pose is a smooth function of time
+            pose = self._hold_pose(tau)
+            depth = self._hold_depth(tau)
+            anchor = self._hold_pose(tau - c.hold_stick_s)
+            in_window = np.zeros(len(tau), bool)
+        else:
+            in_window = (u >= approach) & (u < release)
         if in_window.any():
-            v = (u[in_window] - _APPROACH) / (_RELEASE - _APPROACH)
-            d = self._depth_of(k[in_window]) * _smoothstep(v / 0.25) * _smoothstep((1.0 - v) / 0.25)
+            v = (u[in_window] - approach) / (release - approach)
+            ramp = 0.1 if c.motion == "explore" else 0.25  # explore: short touch-down / lift-off
+            d = self._depth_of(k[in_window]) * _smoothstep(v / ramp) * _smoothstep((1.0 - v) / ramp)
+            if c.motion == "explore":  # press in and out (varying force) while in contact
+                phase = np.array([self._params(int(ki))["wiggle_phase"] for ki in k[in_window]])
+                d = d * (0.75 + 0.25 * np.sin(4.0 * np.pi * v + phase))
             pose[in_window] = self._contact_pose(k[in_window], v, d)
             depth[in_window] = d
             anchor[in_window] = self._contact_pose(k[in_window], np.zeros_like(v), np.zeros_like(v))
 
-        travel = ~in_window
+        travel = ~in_window if c.motion != "hold" else in_window
         if travel.any():
             # Travel spans the cycle boundary: from the end of one contact to the start of the next.
             kt, ut = k[travel], u[travel]
-            before = ut < _APPROACH
+            before = ut < approach
             k_from = np.where(before, kt - 1, kt)
-            span = _APPROACH + (1.0 - _RELEASE)
-            alpha = np.where(before, ut + (1.0 - _RELEASE), ut - _RELEASE) / span
+            span = approach + (1.0 - release)
+            alpha = np.where(before, ut + (1.0 - release), ut - release) / span
             zeros = np.zeros(len(kt))
             p0 = self._contact_pose(k_from, np.ones(len(kt)), zeros)
             p1 = self._contact_pose(k_from + 1, zeros, zeros)
@@ -211,7 +241,10 @@ class Scenario:
             pose[travel] = p
             anchor[travel] = p
 
-        motions = np.array([self._params(int(ki))["motion"] for ki in k])
+        if c.motion == "hold":
+            motions = np.full(len(k), "hold")
+        else:
+            motions = np.array([self._params(int(ki))["motion"] for ki in k])
         out = Contact(
             T_sensor_object=pose,
             depth_mm=depth,
@@ -236,9 +269,56 @@ class Scenario:
         """``(start, end)`` times of the contact of ``cycle`` (the object touches at ``start``)."""
         c = self.config
         t0 = c.start_time + cycle * c.period_s
-        return t0 + _APPROACH * c.period_s, t0 + _RELEASE * c.period_s
+        if c.motion == "hold":
+            return t0, t0 + c.period_s
+        approach, release = self._window_fractions()
+        return t0 + approach * c.period_s, t0 + release * c.period_s
 
     # --- internals --------------------------------------------------------------------------------
+    def _window_fractions(self) -> tuple[float, float]:
+        """Start and end of the contact within a cycle (fractions of ``period_s``)."""
+        approach = (1.0 - self.config.contact_fraction) / 2.0
+        return approach, 1.0 - approach
+
+    def _hold_phases(self) -> np.ndarray:
+        """Random phases (6 channels x 2 harmonics) of the hold motion, from the seed."""
+        rng = np.random.default_rng([self.config.seed, 11])
+        return rng.uniform(0.0, 2.0 * np.pi, size=(6, 2))
+
+    def _hold_signals(self, tau: np.ndarray) -> np.ndarray:
+        """(N, 6) quasi-periodic signals in [-1, 1]: yaw, tilt x, tilt y, x, y, depth. Each is a
+        triangle wave of a phase that advances unevenly, so it sweeps its whole range once per
+        period at a varying speed; incommensurate periods keep the channels from locking together."""
+        ph = self._hold_phases()
+        periods = self.config.hold_period_s * np.array([1.0, 0.71, 0.89, 1.37, 1.19, 0.53])
+        w = 2.0 * np.pi / periods
+        t = np.asarray(tau, np.float64)[:, None]
+        theta = ph[:, 0] + w * t + 0.8 * np.sin(1.7 * w * t + ph[:, 1])
+        # A triangle wave (not a sine) spends equal time at every value: poses spread evenly over the range.
+        return (2.0 / np.pi) * np.arcsin(np.sin(theta))
+
+    def _hold_depth(self, tau: np.ndarray) -> np.ndarray:
+        c = self.config
+        lo, hi = min(c.min_depth_mm, c.max_depth_mm), c.max_depth_mm
+        return lo + (hi - lo) * (0.5 + 0.5 * self._hold_signals(tau)[:, 5])
+
+    def _hold_pose(self, tau: np.ndarray) -> np.ndarray:
+        """``T_sensor_object`` (N, 7) of the hold motion at times ``tau`` after ``start_time``."""
+        c = self.config
+        s = self._hold_signals(tau)
+        n = len(s)
+        yaw = np.deg2rad(c.pose_yaw_deg) * s[:, 0]
+        tilt_v = np.deg2rad(c.pose_tilt_deg) * s[:, 1:3] / np.sqrt(2.0)  # |tilt| <= pose_tilt_deg
+        tilt_angle = np.linalg.norm(tilt_v, axis=1)
+        tilt_axis = np.concatenate([tilt_v, np.zeros((n, 1))], axis=1)
+        tilt_axis /= np.maximum(tilt_angle, 1e-12)[:, None]
+        tilt_axis[tilt_angle == 0.0] = [1.0, 0.0, 0.0]
+        q = geo.quat_multiply(
+            _axis_angle(tilt_axis, tilt_angle), _axis_angle(np.broadcast_to(_Z, (n, 3)), yaw)
+        )
+        xy = c.offset_mm * s[:, 3:5]
+        return self._place(xy, q, self._hold_depth(tau))
+
     def _params(self, k: int) -> dict[str, object]:
         """The random parameters of cycle ``k`` (cached; from an RNG seeded by ``(seed, k)``)."""
         cached = self._params_cache.get(k)
@@ -253,7 +333,8 @@ class Scenario:
             tilt = np.deg2rad(c.pose_tilt_deg) * np.sqrt(rng.uniform())
         else:
             yaw = rng.uniform(-np.pi, np.pi)
-            tilt_dir, tilt = 0.0, 0.0
+            tilt_dir = rng.uniform(0.0, 2.0 * np.pi)
+            tilt = np.deg2rad(c.press_tilt_deg) * np.sqrt(rng.uniform()) if motion == "explore" else 0.0
         params: dict[str, object] = {
             "motion": motion,
             "xy_mm": rng.uniform(-c.offset_mm, c.offset_mm, size=2),
@@ -287,9 +368,11 @@ class Scenario:
         direction = np.stack([np.cos(phi), np.sin(phi)], axis=-1)
         m = _smoothstep((np.asarray(v, np.float64) - 0.2) / 0.6)  # the move happens while pressed
 
-        is_slide, is_twist, is_roll, is_pose = (motion == name for name in ("slide", "twist", "roll", "pose"))
-        xy = xy + (is_slide * c.slide_mm * m)[:, None] * direction
-        yaw = yaw + is_twist * sign * np.deg2rad(c.twist_deg) * m
+        is_slide, is_twist, is_roll, is_pose, is_explore = (
+            motion == name for name in ("slide", "twist", "roll", "pose", "explore")
+        )
+        xy = xy + ((is_slide + 0.5 * is_explore) * c.slide_mm * m)[:, None] * direction
+        yaw = yaw + (is_twist + 0.5 * is_explore) * sign * np.deg2rad(c.twist_deg) * m
         yaw = yaw + is_pose * np.deg2rad(2.0) * np.sin(2.0 * np.pi * m + wiggle)  # a hand is never still
         q = geo.quat_multiply(_axis_angle(np.broadcast_to(_Z, (n, 3)), yaw), tilt)
 
@@ -302,6 +385,10 @@ class Scenario:
         roll_xy = (r_mm * theta)[:, None] * direction + (centre_obj - geo.quat_rotate(q, centre_obj))[:, :2]
         xy = xy + is_roll[:, None] * roll_xy
 
+        return self._place(xy, q, depth_mm)
+
+    def _place(self, xy: np.ndarray, q: np.ndarray, depth_mm: np.ndarray) -> np.ndarray:
+        """``T_sensor_object`` (N, 7): rotation ``q`` at ``xy`` (mm), lowest point ``depth_mm`` deep."""
         # Height: the lowest point of the (rotated) object is depth_mm below the gel surface.
         rot_z = geo.quat_to_matrix(q)[:, 2, :]  # (n, 3) third rows: z of rotated points
         # Yaw leaves the third row alone, so most samples share a few rows: evaluate each row once.

@@ -113,3 +113,27 @@ def test_append_and_a_repeated_object_add_new_episodes_not_copies(tmp_path, rend
     again = tmp_path / "again"
     write_sim_dataset(again, objects=["ball", "ball"], episodes=1, frames=2, renderer=renderer)
     assert np.array_equal(EpisodeStore.open(again).episode(1)["6Dpose"], rep.episode(1)["6Dpose"])
+
+
+def test_contact_flags_and_area_come_from_the_simulated_truth(tmp_path, renderer: SimRenderer) -> None:
+    path = tmp_path / "hold"
+    write_sim_dataset(
+        path,
+        objects=["allen_key"],
+        episodes=1,
+        frames=6,
+        seed=3,
+        renderer=renderer,
+        motion="hold",
+        scenario={"pose_yaw_deg": 60.0},
+    )
+    store = EpisodeStore.open(path)
+    ep = store.episode(0)
+    assert ep["contact"].dtype == bool and ep["contact"].all()
+    assert ep["contact_area_mm2"].dtype == np.float32 and (ep["contact_area_mm2"] > 1.0).all()
+    assert store.episode_meta(0).extra["scenario"]["pose_yaw_deg"] == 60.0
+    # The default ball scenario lifts off: those frames say so, with zero area.
+    write_sim_dataset(tmp_path / "ball", objects=["ball"], episodes=1, frames=30, seed=0, renderer=renderer)
+    ball = EpisodeStore.open(tmp_path / "ball").episode(0)
+    assert not ball["contact"].all() and ball["contact"].any()
+    assert (ball["contact_area_mm2"][~ball["contact"]] == 0).all()

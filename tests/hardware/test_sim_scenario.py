@@ -106,3 +106,39 @@ def test_bad_config_is_refused() -> None:
         Scenario("ball", motion="wobble")  # type: ignore[arg-type]
     with pytest.raises(ValidationError, match="max_depth_mm"):
         Scenario("ball", max_depth_mm=5.0)
+
+
+def test_hold_stays_in_contact_and_sweeps_its_ranges_within_an_episode() -> None:
+    s = Scenario("usb_plug", seed=4, motion="hold", start_time=T0, pose_yaw_deg=90.0, pose_tilt_deg=5.0)
+    t = T0 + np.arange(0, 12, 1 / 360)
+    c = s.contact(t)
+    assert c.in_contact.all() and (c.motion == "hold").all()
+    lo, hi = s.config.min_depth_mm, s.config.max_depth_mm
+    assert c.depth_mm.min() >= lo - 1e-9 and c.depth_mm.max() <= hi + 1e-9
+    _, wo = s.world_poses(t)
+    assert np.linalg.norm(np.diff(wo[:, :3], axis=0), axis=1).max() < 2e-4  # continuous at 360 Hz
+    assert geo.quat_angle(wo[1:, 3:], wo[:-1, 3:]).max() < np.deg2rad(1.0)
+    # Within ONE 4 s episode at 10 Hz the yaw covers most of +-90 deg, and no two frames share a pose.
+    rel = s.relative_pose(T0 + np.arange(40) / 10)
+    yaw = np.degrees(2 * np.arctan2(rel[:, 5], rel[:, 6]))
+    assert np.ptp(yaw) > 90.0 and np.abs(yaw).max() <= 90.0 + 6.0  # tilt adds a little
+    assert geo.quat_angle(rel[1:, 3:], rel[:-1, 3:]).min() > np.deg2rad(0.1)
+    assert np.ptp(rel[:, :2], axis=0).min() > 1e-3  # the contact spot slips millimetres
+    # The gel follows the object over the last hold_stick_s: the anchor is the pose that long ago.
+    assert np.allclose(c.anchor[-1], s.relative_pose(t[-1] - s.config.hold_stick_s))
+    assert s.contact_window(0) == (T0, T0 + s.config.period_s)
+
+
+def test_explore_is_rich_in_contact_at_varied_spots_depths_and_tilts() -> None:
+    s = Scenario("ball", seed=2, motion="explore", start_time=T0, contact_fraction=0.9, press_tilt_deg=10.0)
+    t = T0 + np.arange(0, 60, 0.1)
+    c = s.contact(t)
+    assert 0.88 <= c.in_contact.mean() <= 0.92  # contact_fraction of every cycle
+    touching = c.depth_mm[c.in_contact]
+    assert np.quantile(touching, 0.1) > 0.1 and touching.max() > 0.8
+    assert np.ptp(c.T_sensor_object[c.in_contact, :2], axis=0).min() > 4e-3  # presses all over the gel
+    tilts = [s._params(k)["tilt"] for k in range(20)]
+    assert max(geo.quat_angle(np.array(q), np.array([0.0, 0.0, 0.0, 1.0])) for q in tilts) > np.deg2rad(3)
+    # The default cycle motions keep their 70 % contact.
+    press = Scenario("ball", seed=2, motion="press", start_time=T0).contact(t)
+    assert press.in_contact.mean() == pytest.approx(0.7, abs=0.02)
