@@ -47,6 +47,7 @@ bench: install
 	$(BIN)/unit-collect bench train --threads 1 --steps 3
 	$(BIN)/unit-collect bench policy --preset tiny --preset paper --threads 1 --steps 10
 	$(BIN)/unit-collect bench dashboard --duration 10
+	$(BIN)/unit-collect bench jobs --executor local --repeats 3
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -73,19 +73,14 @@ def require_keys(
     return present
 
 
-def is_image_spec(shape: tuple[int, ...], dtype: np.dtype) -> bool:
-    """True for per-frame colour images: (H, W, 3) uint8."""
-    return np.dtype(dtype) == np.uint8 and len(shape) == 3 and shape[2] == 3
-
-
 def require_image_key(dataset: Path, key: str, *, job: str, what: str = "the dataset") -> None:
     """:class:`DataError` unless ``key`` of the store holds (H, W, 3) uint8 images (the message names its
     shape and dtype and the store's image keys)."""
     specs = key_specs(dataset, what=what)
     require_keys(dataset, [key], job=job, what=what)
     shape, dtype = specs[key]
-    if not is_image_spec(shape, dtype):
-        images = [k for k, (sh, dt) in specs.items() if is_image_spec(sh, dt)]
+    if not cv.is_colour_image(shape, dtype):
+        images = [k for k, (sh, dt) in specs.items() if cv.is_colour_image(sh, dt)]
         raise DataError(
             f"{dataset}: data.image_key {key!r} holds {shape} {dtype} per frame, not (H, W, 3) uint8 "
             f"images; image keys of this store: {', '.join(images) or 'none'} "

@@ -53,7 +53,8 @@ def test_a_slurm_job_launched_from_the_jobs_page_streams_like_a_local_one(
         page.wait_for_selector("#job-detail:not([hidden])")
         row = "#job-table tr:has-text('on the cluster')"
         page.wait_for_selector(f"{row} .badge.succeeded", timeout=300_000)
-        page.wait_for_selector("#job-summary", timeout=30_000)
+        page.wait_for_selector("#results-table", timeout=30_000)
+        assert "final_eval.probe_l1" in page.text_content("#job-summary")  # folded under its <details>
         page.wait_for_selector("#job-images img", timeout=30_000)
         assert "step 4/4" in page.inner_text("#job-progress")
         log = page.inner_text("#job-log")

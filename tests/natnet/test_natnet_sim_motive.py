@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from natnet_helpers import until
 from pydantic import ValidationError
 
 from hardware.errors import DeviceNotFound
@@ -50,8 +51,8 @@ def test_frames_follow_the_camera_clock_at_360_hz(start_motive, connect_client) 
     client = connect_client(motive)
     frames: list[MocapFrame] = []
     client.add_listener(frames.append)
-    time.sleep(0.4)
-    assert len(frames) >= 30
+    assert until(lambda: len(frames) >= 30, 30.0)  # 0.08 s at 360 Hz; the bound only catches a hang
+    frames = frames[:]
     n = np.array([f.frame_number for f in frames], float)
     t = np.array([f.t_exposure for f in frames])
     assert np.all(np.diff(n) > 0)

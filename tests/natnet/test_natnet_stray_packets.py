@@ -42,7 +42,9 @@ def test_a_server_info_from_another_port_is_ignored(start_motive, connect_client
 def test_frames_from_another_address_are_dropped(start_motive, connect_client, multicast: bool) -> None:
     """A frame numbered far ahead from 127.0.0.2 would make every real frame look like a restart."""
     motive = start_motive(multicast=multicast)
-    client = connect_client(motive)
+    # A loaded host can stall the simulated Motive for a second, which is a genuine silence; only the
+    # strays are under test here.
+    client = connect_client(motive, silence_s=30.0)
     client.wait_frame(2.0)
     stray = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -57,7 +59,7 @@ def test_frames_from_another_address_are_dropped(start_motive, connect_client, m
     finally:
         stray.close()
     n = client.stats().frames
-    assert until(lambda: client.stats().frames > n + 30, 3.0)
+    assert until(lambda: client.stats().frames > n + 30, 30.0)
     assert client.latest.frame_number < 10**7 and client.stats().reconnects == 0
 
 

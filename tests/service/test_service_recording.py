@@ -165,6 +165,7 @@ def test_the_dashboard_and_the_cli_keep_the_same_provenance(server, tmp_path: Pa
     field an episode of `unit-collect record` with the same rig carries, with the same values where
     they describe the rig (specs, sensor, capture, recorder settings, scenario fields)."""
     proc, data = server
+    proc.post_json("/api/datasets", {"name": "prov"})
     proc.post_json(
         "/api/recording/start",
         {"dataset": "prov", "object": "ball", "countdown_s": 0, "duration_s": 0.5, "operator": "ana",

@@ -29,6 +29,7 @@ from torch.utils.data import Dataset
 
 from training.data import DataError
 from training.policy.config import PolicyDataConfig
+from unit_collect.core.conventions import is_colour_image
 from unit_collect.core.loader import PerProcessStore, TactileDataset
 from unit_collect.core.store import EpisodeStore
 
@@ -70,7 +71,7 @@ def discover_keys(store_keys: dict[str, tuple[tuple[int, ...], str]], cfg: Polic
         if missing:
             raise PolicyDataError(f"{what} {missing} not in the store; keys present: {present}")
 
-    images = [k for k, (shape, dtype) in store_keys.items() if dtype == "uint8" and len(shape) == 3]
+    images = [k for k, (shape, dtype) in store_keys.items() if is_colour_image(shape, dtype)]
     tactile = (
         cfg.tactile_keys
         if cfg.tactile_keys is not None

@@ -71,6 +71,11 @@ def is_image(frame_shape: tuple[int, ...], dtype: object) -> bool:
     return min(shape[:2]) >= MIN_IMAGE_SIDE
 
 
+def is_colour_image(frame_shape: tuple[int, ...], dtype: object) -> bool:
+    """An image by :func:`is_image` with three channels: what the models take (tactile frames, cameras)."""
+    return is_image(frame_shape, dtype) and len(frame_shape) == 3 and int(frame_shape[2]) == 3
+
+
 DEFAULT_RATE_HZ: Final = 10.0
 DEFAULT_TARGET_MINUTES: Final = 20.0
 DEFAULT_SPLIT_SEED: Final = 42

@@ -22,7 +22,7 @@ Measured on real GelSight Mini frames (taxim's calibration pack, 240x320 after I
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numcodecs
 import numpy as np
@@ -32,7 +32,7 @@ from numcodecs.compat import ensure_contiguous_ndarray, ndarray_copy
 from unit_collect.core import conventions as cv
 
 ImageCodecName = Literal["lossless", "zstd", "lz4", "jpeg"]
-IMAGE_CODECS: tuple[str, ...] = ("lossless", "zstd", "lz4", "jpeg")
+IMAGE_CODECS: tuple[str, ...] = get_args(ImageCodecName)
 IMAGE_BLOCK_BYTES = 256 * 1024
 
 LOWDIM_CHUNK_BYTES = 64 * 1024
