@@ -7,6 +7,9 @@ STAMP  := $(VENV)/.installed
 PEERS  := $(VENV)/peers
 PEERS_STAMP := $(PEERS)/.installed
 CHROMIUM ?= /usr/bin/chromium
+# Test workers: most long tests wait on subprocesses (servers, SLURM, training), so 4 fit 2 cores. A
+# module stays on one worker (--dist loadscope): its servers start once and its tests keep their order.
+TEST_WORKERS ?= 4
 
 .PHONY: install demo test lint bench screenshots clean
 
@@ -30,7 +33,7 @@ demo: install
 	$(BIN)/unit-collect demo
 
 test: install
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadscope
 
 # Rewrites the dashboard screenshots in docs/img (the browser test writes them to a temp folder otherwise).
 screenshots: install

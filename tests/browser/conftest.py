@@ -13,7 +13,8 @@ from unit_collect.core.conventions import TACTILE_KEY, TIMESTAMP_KEY
 from unit_collect.core.store import EpisodeMeta, EpisodeStore
 
 # Small renders keep the simulated Mini at 10 Hz on a busy machine (frames are still 240x320).
-SERVER_ARGS = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80"]
+# A 30 Hz simulated Motive: the servers run for minutes, and 120 Hz costs each a quarter of a core.
+SERVER_ARGS = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80", "--sim-mocap-rate", "30"]
 
 
 @pytest.fixture(scope="module")

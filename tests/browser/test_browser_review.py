@@ -24,7 +24,7 @@ from unit_collect.core.conventions import POSE6D_KEY, POSE_VALID_KEY, TACTILE_KE
 from unit_collect.core.store import EpisodeMeta, EpisodeStore
 
 pytestmark = pytest.mark.browser
-SERVER_ARGS = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80"]
+SERVER_ARGS = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80", "--sim-mocap-rate", "30"]
 STAND_IN = [sys.executable, str(Path(__file__).parents[1] / "service" / "stand_in_trainer.py")]
 N = 20
 UNTRACKED = range(8, 12)  # frames of episode 0 whose pose is lost (stored as identity)

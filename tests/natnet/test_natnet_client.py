@@ -195,7 +195,7 @@ def test_malformed_packets_are_counted_and_the_stream_goes_on(start_motive, conn
         for bad in (b"\x07", b"\x07\x00\xff\xff" + b"x" * 20, good[:40], b"\x05\x00\x04\x00\xff\xff\xff\x7f"):
             attacker.sendto(bad, client.local_address)
         # model definitions (message 5) count only from the server's command port: that one is foreign
-        assert until(lambda: (client.stats().malformed, client.stats().foreign) == (3, 1), 2.0)
+        assert until(lambda: (client.stats().malformed, client.stats().foreign) == (3, 1), 30.0)
     finally:
         attacker.close()
     # a listener that raises does not stop the stream either

@@ -28,6 +28,8 @@ from unit_collect.app.service.launch import ServerProcess, start_server
 from unit_collect.core.store import EpisodeStore
 
 ARGS = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80", "--no-viewer"]
+# A 30 Hz simulated Motive: the module's server runs for minutes, and 120 Hz costs it a quarter core.
+SERVE_ARGS = [*ARGS, "--sim-mocap-rate", "30"]
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +41,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[ServerPro
     time.sleep(0.05)
     make_dataset(data / "datasets" / "other", ["ball", "nut"])
     # The simulated Mini compiles its renderer at start: a minute on a quiet host, longer on a loaded one.
-    with start_server(data, args=ARGS, timeout_s=900) as proc:
+    with start_server(data, args=SERVE_ARGS, timeout_s=900) as proc:
         yield proc, data
 
 
@@ -206,7 +208,8 @@ def test_the_dashboard_and_the_cli_keep_the_same_provenance(server, tmp_path: Pa
 
 def test_graceful_shutdown_commits_the_episode_in_progress(server) -> None:
     proc, data = server
-    proc.post_json("/api/recording/start", {"dataset": "rec", "object": "ball", "countdown_s": 0})
+    proc.post_json("/api/datasets", {"name": "shutdown"})
+    proc.post_json("/api/recording/start", {"dataset": "shutdown", "object": "ball", "countdown_s": 0})
     deadline = time.monotonic() + 20
     while proc.get_json("/api/recording")["health"]["episode_frames"] < 2 and time.monotonic() < deadline:
         time.sleep(0.2)
@@ -230,5 +233,5 @@ def test_graceful_shutdown_commits_the_episode_in_progress(server) -> None:
     assert mjpeg_bytes[0] > 0, "the MJPEG stream sent nothing"
     # SIGINT; a shutdown still waiting after 20 s is SIGKILLed (returncode -9) and fails here.
     assert proc.stop() in (0, 130)  # uvicorn re-raises the SIGINT after its graceful shutdown
-    store = EpisodeStore.open(data / "datasets" / "rec", mode="r")
-    assert store.n_episodes == 3 and store.episode_meta(2).n_frames >= 2
+    store = EpisodeStore.open(data / "datasets" / "shutdown", mode="r")
+    assert store.n_episodes == 1 and store.episode_meta(0).n_frames >= 2

@@ -119,6 +119,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         sim_render_size: str | None = typer.Option(
             None, help="Simulated Mini render size HxW, e.g. 120x160 (faster than 240x320 on a busy CPU)."
         ),
+        sim_mocap_rate: float = typer.Option(
+            120.0, min=1.0, max=360.0, help="Camera rate of the simulated Motive (Hz; --mocap sim)."
+        ),
         weights_dir: Path | None = typer.Option(
             None, help="Folder of model files job forms may name (default DATA/weights)."
         ),
@@ -146,6 +149,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             job_slots=job_slots,
             gpus=gpu,
             sim_render_size=parse_size(sim_render_size),
+            sim_mocap_rate_hz=sim_mocap_rate,
             **({"weights_dir": weights_dir} if weights_dir is not None else {}),
             executor=executor.value,
             executor_config=executor_config,

@@ -23,5 +23,6 @@ def rig_spec(settings: ServiceSettings) -> RigSpec:
         mocap=settings.mocap,
         object_name=default_object(settings.sensor),
         sim_render_size=settings.sim_render_size,
+        mocap_rate_hz=settings.sim_mocap_rate_hz,
         capture=settings.capture,
     )

@@ -66,6 +66,9 @@ class ServiceSettings(BaseSettings):
     sim_render_size: tuple[int, int] | None = Field(
         None, description="Render the simulated Mini at (H, W) instead of 240x320 (faster; sim only)."
     )
+    sim_mocap_rate_hz: float = Field(
+        120.0, gt=0, le=360, description="Camera rate of the simulated Motive (Hz; mocap sim only)."
+    )
     capture: Literal["process", "thread"] = Field(
         "process", description="Where the sensor captures: a process of its own, or a thread of the server."
     )
