@@ -156,7 +156,7 @@ import time
 from hardware.mocap import open_mocap
 mocap = open_mocap("sim", bodies=["sensor", "usb_plug"], process=True)
 mocap.connect()
-mocap.wait_frame(5.0)
+mocap.wait_frame(30.0)
 print(mocap.sim_server.pid, flush=True)
 time.sleep(600)
 """,

@@ -170,14 +170,14 @@ def test_tracking_dropouts_and_packet_loss_are_reported(start_motive, connect_cl
 def test_motive_restart_is_followed(start_motive, connect_client, caplog) -> None:
     first = start_motive(seed=1)
     client = connect_client(first, silence_s=0.3, keepalive_s=0.1)
-    client.wait_frame(2.0)
+    client.wait_frame(20.0)
     ports = {"command_port": first.command_port, "data_port": first.data_port}
     first.stop()
     assert until(lambda: client.stats().silent, 2.0), "a silent server must show in the stats"
     # Motive comes back on the same ports with new streaming ids and frame numbers from 1
     second = start_motive(seed=9, first_body_id=20, **ports)
     assert until(lambda: client.stats().reconnects >= 1 and not client.stats().silent, 4.0)
-    after = client.wait_frame(2.0)
+    after = client.wait_frame(20.0)
     # the new streaming ids (20, 21) were learnt from the new model definitions: the names still resolve
     assert set(after.bodies) == {"sensor", "usb_plug"} and after.bodies["sensor"].valid
     sensor, _ = second.scenario.world_poses(after.t_exposure)
@@ -188,7 +188,7 @@ def test_motive_restart_is_followed(start_motive, connect_client, caplog) -> Non
 def test_malformed_packets_are_counted_and_the_stream_goes_on(start_motive, connect_client) -> None:
     motive = start_motive()
     client = connect_client(motive)
-    client.wait_frame(2.0)
+    client.wait_frame(20.0)
     attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         good = motive.frame_packet(3)
@@ -271,7 +271,7 @@ def test_wait_frame_times_out_when_frames_stop(start_motive, connect_client) -> 
 
     motive = start_motive()
     client = connect_client(motive)
-    client.wait_frame(2.0)
+    client.wait_frame(20.0)
     motive.stop()
     time.sleep(0.05)
     with pytest.raises(ReadTimeout, match=r"no NatNet frame from 127\.0\.0\.1"):

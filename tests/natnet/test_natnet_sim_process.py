@@ -19,7 +19,7 @@ def test_it_streams_the_scenario_that_its_config_names() -> None:
     mocap = open_mocap("sim", bodies=["sensor", "usb_plug"], sim=config, process=True)
     with mocap:
         assert mocap.sim_server.pid not in (None, os.getpid())
-        frames = [mocap.wait_frame(5.0) for _ in range(20)]
+        frames = [mocap.wait_frame(30.0) for _ in range(20)]  # the bound only catches a hang
     assert not mocap.sim_server.running
     truth = Scenario("usb_plug", 4, "pose", config.start_time)  # what the simulated Mini would follow
     errors = []

@@ -23,7 +23,7 @@ def _stray_info(version: tuple[int, int], clock_hz: int) -> bytes:
 def test_a_server_info_from_another_port_is_ignored(start_motive, connect_client, version, clock_hz) -> None:
     motive = start_motive()
     client = connect_client(motive)
-    client.wait_frame(2.0)
+    client.wait_frame(20.0)
     offset = client.stats().clock_offset_s
     stray = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -45,7 +45,7 @@ def test_frames_from_another_address_are_dropped(start_motive, connect_client, m
     # A loaded host can stall the simulated Motive for a second, which is a genuine silence; only the
     # strays are under test here.
     client = connect_client(motive, silence_s=30.0)
-    client.wait_frame(2.0)
+    client.wait_frame(20.0)
     stray = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         stray.bind(("127.0.0.2", 0))
@@ -71,7 +71,7 @@ def test_a_run_of_unparseable_frames_asks_for_the_server_info_again(
     server again, gets the real server info and streams on; stats show it."""
     motive = start_motive()
     client = connect_client(motive)
-    client.wait_frame(2.0)
+    client.wait_frame(20.0)
     server = (motive.host, motive.command_port)
     client.handle_packet(_stray_info((3, 0), 10_000_000), time.time(), source=server)
     assert client.stats().natnet_version == "3.0"
@@ -126,7 +126,7 @@ def test_old_frames_replayed_from_the_servers_address_never_silence_the_stream(
     frame is counted foreign and the log names the replay's real sender."""
     motive = start_motive()
     client = connect_client(motive)
-    client.wait_frame(2.0)
+    client.wait_frame(20.0)
     n0, restarts0 = client.stats().frames, client.stats().reconnects
     replay = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     silent_seen = []
@@ -161,7 +161,7 @@ def test_a_sustained_run_from_a_new_port_is_followed_once_the_stream_stops(
     consecutive frames, but only while the known stream is silent."""
     motive = start_motive()
     client = connect_client(motive, silence_s=0.3)
-    client.wait_frame(2.0)
+    client.wait_frame(20.0)
     packets = [motive.frame_packet(k) for k in range(10**6, 10**6 + 200)]
     motive.stop()  # the known stream falls silent
     assert until(lambda: client.stats().silent, 2.0)
@@ -182,7 +182,7 @@ def test_a_malformed_packet_from_a_stray_sender_is_logged_with_that_sender(
 ) -> None:
     motive = start_motive()
     client = connect_client(motive)
-    client.wait_frame(2.0)
+    client.wait_frame(20.0)
     stray = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         stray.bind((motive.host, 0))
