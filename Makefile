@@ -7,9 +7,10 @@ STAMP  := $(VENV)/.installed
 PEERS  := $(VENV)/peers
 PEERS_STAMP := $(PEERS)/.installed
 CHROMIUM ?= /usr/bin/chromium
-# Test workers: most long tests wait on subprocesses (servers, SLURM, training), so 4 fit 2 cores. A
-# module stays on one worker (--dist loadscope): its servers start once and its tests keep their order.
-TEST_WORKERS ?= 4
+# Test workers: the suite's tests spend about two thirds of their time waiting (servers, SLURM, training
+# subprocesses), so 6 workers keep 2 cores busy. A module stays on one worker (--dist loadscope): its
+# servers start once and its tests keep their order.
+TEST_WORKERS ?= 6
 
 .PHONY: install demo test lint bench screenshots clean
 
@@ -33,7 +34,7 @@ demo: install
 	$(BIN)/unit-collect demo
 
 test: install
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadscope
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadscope --durations=25
 
 # Rewrites the dashboard screenshots in docs/img (the browser test writes them to a temp folder otherwise).
 screenshots: install

@@ -104,7 +104,8 @@ def test_bench_capture_runs_and_reports_its_figures(tmp_path: Path) -> None:
     """A smoke run of the benchmark's recording part (figures are measured, never asserted here). The
     --json file's folder does not exist yet: it is made before the run, so the figures are not lost."""
     out = tmp_path / "out dir" / "bench.json"
-    cmd = [CLI, "bench", "capture", "--minutes", "0.02", "--no-decode", "--no-parse", "--json", str(out)]
+    cmd = [CLI, "bench", "capture", "--minutes", "0.02", "--warmup", "1", "--no-decode", "--no-parse"]
+    cmd += ["--json", str(out)]
     run = subprocess.run([*cmd, "--sim-render-size", "60x80"], capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stderr[-3000:]
     assert "alignment vs truth" in run.stdout and "as time:" in run.stdout

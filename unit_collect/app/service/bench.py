@@ -356,10 +356,13 @@ class CaptureUnderLoad(BaseModel):
 
 
 def _viser_connected(page: Any) -> bool:
+    """The 3D view drew its canvas and viser's server reached its client (messages counted by
+    viewer-frame.js, which the relay loads first; viser's own panel is hidden on the page)."""
     frame = page.frame_locator("#viewer-live")
     try:
         frame.locator("canvas").first.wait_for(timeout=60_000)
-        frame.get_by_text("UniT Collect", exact=True).first.wait_for(timeout=60_000)
+        viewer = next(f for f in page.frames if f.url.split("?")[0].endswith("/viewer/") and f.parent_frame)
+        viewer.wait_for_function("window.unitViewer && window.unitViewer.messages >= 1", timeout=60_000)
     except Exception as exc:  # playwright's TimeoutError: report it, measure on
         logger.warning("the 3D view did not connect: %s", exc)
         return False
@@ -396,6 +399,7 @@ def run_capture_under_load(
         page.goto(f"{srv.url}#collect" if "?" in srv.url else f"{srv.base}/#collect")
         page.wait_for_selector("body[data-ready=collect]", timeout=60_000)
         connected = _viser_connected(page)
+        srv.post_json("/api/datasets", {"name": "bench-load"})  # select never creates one
         srv.post_json("/api/recording/select", {"dataset": "bench-load", "object": "ball"})
         page.evaluate("window.unitLive.frames = 0")
         t0 = time.monotonic()
