@@ -137,3 +137,33 @@ def test_contact_flags_and_area_come_from_the_simulated_truth(tmp_path, renderer
     ball = EpisodeStore.open(tmp_path / "ball").episode(0)
     assert not ball["contact"].all() and ball["contact"].any()
     assert (ball["contact_area_mm2"][~ball["contact"]] == 0).all()
+
+
+def test_cli_scenario_motion_and_render_size(tmp_path) -> None:
+    runner = CliRunner()
+    out = tmp_path / "hold"
+    args = ["sim-dataset", str(out), "--objects", "allen_key", "--episodes", "1", "--frames", "3"]
+    result = runner.invoke(
+        app,
+        [*args, "--motion", "hold", "--scenario", "pose_yaw_deg=90", "--render-size", "120x160"],
+    )
+    assert result.exit_code == 0, result.output
+    store = EpisodeStore.open(out)
+    scenario = store.episode_metas()[0].extra["scenario"]
+    assert scenario["motion"] == "hold" and scenario["pose_yaw_deg"] == 90
+    assert store.spec("tactile_image").shape[:2] == (240, 320)  # stored at full size either way
+    assert bool(np.asarray(store.read_range("contact", 0, 3)).all())  # hold: always on the gel
+    for bad, says in (
+        (["--scenario", "yaw=3"], "FIELD one of"),
+        (["--scenario", "offset_mm=100"], "--scenario offset_mm"),
+        (["--render-size", "12x"], "use HxW"),
+        (["--motion", "wiggle"], "wiggle"),
+    ):
+        refused = runner.invoke(app, ["sim-dataset", str(tmp_path / "x"), *bad])
+        assert refused.exit_code == 2 and says in refused.output, (bad, refused.output)
+    assert not (tmp_path / "x").exists()
+
+
+def test_help_says_lift_off_poses_are_interpolated() -> None:
+    text = CliRunner().invoke(app, ["sim-dataset", "--help"], terminal_width=200).output
+    assert "INTERPOLATED" in text and "contact" in text and "--render-size" in text
