@@ -117,6 +117,7 @@ def classify_task(cfg: ClassifyConfig) -> HeadTask:
         best_mode="max",
         with_index=with_index,
         baseline_fn=majority_baseline,
+        baseline_name="majority-class",
         summary_extra={"classes": names, "label_source": source},
     )
 

@@ -4,8 +4,8 @@ Every job has one top-level model (:class:`PretrainConfig`, :class:`PoseConfig`,
 built from nested sections. Defaults are the UniT paper's protocol (``../shared/docs/reference.md``,
 section 1). A config is resolved in this order, later wins:
 
-1. the preset (``paper`` / ``small`` / ``tiny``) of the architecture and schedule, wherever it is named
-   (``--preset``, the file's or ``--set``'s ``preset`` field; two different names are an error),
+1. the preset (``paper`` / ``small`` / ``cpu`` / ``tiny``) of the architecture and schedule, wherever it is
+   named (``--preset``, the file's or ``--set``'s ``preset`` field; two different names are an error),
 2. a JSON or YAML file (``--config FILE``), a nested mapping shaped like the model,
 3. the explicit CLI flags (``--steps``, ``--batch-size``, ...),
 4. ``--set section.field=value`` overrides (values parsed as YAML scalars / lists).
@@ -25,7 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from unit_collect.core.conventions import DEFAULT_SPLIT_SEED, LABEL_KEY, MODEL_INPUT_HW, TACTILE_KEY
 
-Preset = Literal["paper", "small", "tiny"]
+Preset = Literal["paper", "small", "tiny", "cpu"]
 Device = Literal["auto", "cpu", "cuda"]
 PoseTask = Literal["3d", "6d"]
 Backbone = Literal["unit", "resnet34-scratch", "cnn-scratch"]
@@ -206,6 +206,13 @@ class DataConfig(_Section):
     max_frames: int | None = Field(
         None, ge=1, description="Train on only the first N frames (debugging; evaluation keeps all)."
     )
+    contact_only: bool | None = Field(
+        None,
+        description="Use only frames whose 'contact' key is True (frames without contact carry interpolated "
+        "poses). None = the job's default: on for pose when the store has a 'contact' key, off for "
+        "classification; pretraining always trains on every frame and picks its probe frames among "
+        "contact frames. True on a store without 'contact' is an error.",
+    )
 
 
 class PretrainConfig(_Section):
@@ -243,7 +250,7 @@ class FallbackSplitConfig(_Section):
 
 
 class _HeadJobConfig(_Section):
-    architecture: ClassVar[tuple[str, ...]] = ("preset", "backbone", "finetune", "head")
+    architecture: ClassVar[tuple[str, ...]] = ("preset", "backbone", "finetune", "head", "scratch_image_size")
     inputs: ClassVar[tuple[str, ...]] = ("data.dataset", "representation")
 
     preset: Preset = Field("paper", description="Head/schedule preset the config started from.")
@@ -253,6 +260,11 @@ class _HeadJobConfig(_Section):
     )
     backbone: Backbone = Field("unit", description="unit = frozen UniT encoder; others train from scratch.")
     finetune: bool = Field(False, description="Also train the UniT encoder (paper's 'Fine-Tune').")
+    scratch_image_size: tuple[int, int] | None = Field(
+        None,
+        description="Input (height, width) of resnet34-scratch; None = the paper's 128x160. A smaller one "
+        "(the UniT preset's input, e.g. 32x40) makes it affordable on a CPU.",
+    )
     head: HeadConfig = Field(default_factory=HeadConfig)
     optim: HeadOptimConfig = Field(default_factory=HeadOptimConfig)
     split: FallbackSplitConfig = Field(default_factory=FallbackSplitConfig)
@@ -275,7 +287,9 @@ class PoseConfig(_HeadJobConfig):
     job: Literal["pose"] = "pose"
     task: PoseTask = Field("3d", description="3d = rotation only; 6d = position and rotation.")
     pose_key: str | None = Field(None, description="Store key of the target; None = 3Dpose / 6Dpose.")
-    position_weight: float = Field(1000.0, ge=0.0, description="Weight of the position MSE (6d, metres).")
+    position_weight: float = Field(
+        1000.0, ge=0.0, le=1e9, description="Weight of the position MSE (6d, metres)."
+    )
 
 
 class ClassifyConfig(_HeadJobConfig):
@@ -314,6 +328,25 @@ PRESETS: dict[str, dict[str, Any]] = {
         "trainer": {"batch_size": 4, "steps": 200, "log_every": 10, "checkpoint_every": 50, "threads": 1},
         "image_every": 100,
     },
+    # What learns on a laptop CPU in tens of minutes (measured in docs/science.md): the paper's 3x16x20
+    # latent from a 32x40 input, 16 channels, one downsampling, one residual block (59 k parameters);
+    # no GAN (started early it wrecks the reconstructions: contact L1 0.90x the mean frame at 600 steps
+    # against 1.63x without it); lr 1e-4 x batch 8 = 8e-4 (2e-3 learns slower); 2000 steps.
+    "cpu": {
+        "model": {
+            "ch": 16,
+            "norm_groups": 8,
+            "ch_mult": [1, 1],
+            "num_res_blocks": 1,
+            "attn_resolutions": [],
+            "n_embed": 256,
+            "image_size": [32, 40],
+        },
+        "disc": {"enabled": False},
+        "optim": {"base_lr": 1e-4},
+        "trainer": {"batch_size": 8, "steps": 2000, "log_every": 20, "checkpoint_every": 500, "threads": 1},
+        "image_every": 500,
+    },
 }
 
 HEAD_PRESETS: dict[str, dict[str, Any]] = {
@@ -326,6 +359,24 @@ HEAD_PRESETS: dict[str, dict[str, Any]] = {
         "eval_every": 2,
         "final_last_n": 3,
     },
+    # The equal head budget of docs/science.md: the tiny head (26.6 k parameters), batch 32, 10 epochs,
+    # one evaluation per epoch, final = mean of the last 3.
+    "cpu": {
+        "head": {"channels": [16, 32], "groups": 4, "se_reduction": 4, "mlp": [32]},
+        "optim": {"warmup_steps": 50, "lr": 1e-3},
+        "trainer": {"batch_size": 32, "epochs": 10, "log_every": 20, "checkpoint_every": 500, "threads": 1},
+        "eval_every": 1,
+        "final_last_n": 3,
+    },
+}
+
+#: Pose presets: the head presets, and for ``cpu`` a position weight that lets position learn. The
+#: paper's 1000 x MSE in metres weighs a 1 mm error 1e-3, next to a rotation loss of 0.1-0.7 rad: on
+#: the simulator's millimetre-scale in-hand motion the position stayed at the constant (0.73 vs 0.74 mm)
+#: while 1e6 (= MSE in mm) learned it (0.43-0.53 mm), docs/science.md.
+POSE_PRESETS: dict[str, dict[str, Any]] = {
+    **HEAD_PRESETS,
+    "cpu": {**HEAD_PRESETS["cpu"], "position_weight": 1e6},
 }
 
 

@@ -114,8 +114,10 @@ def open_side(
     split: SavedSplit | None,
     image_hw: tuple[int, int] | None,
     with_index: bool = False,
+    require_true: Sequence[str] = (),
 ) -> TactileDataset:
-    """The frames of one split side (``"all"`` = every active episode) at ``image_hw``."""
+    """The frames of one split side (``"all"`` = every active episode) at ``image_hw``; with
+    ``require_true`` (bool keys, e.g. ``[contact]``) only the frames where they are all True."""
     try:
         return TactileDataset(
             dataset,
@@ -124,6 +126,7 @@ def open_side(
             split=split,
             image_hw=tuple(image_hw) if image_hw else None,
             with_index=with_index,
+            require_true=require_true,
         )
     except LoaderError as exc:
         raise DataError(str(exc)) from None
@@ -236,3 +239,54 @@ def smallest_key(dataset: Path) -> str:
     if not specs:
         raise DataError(f"{dataset}: the store has no data keys")
     return min(specs, key=lambda k: int(np.prod(specs[k][0], dtype=np.int64)) * specs[k][1].itemsize)
+
+
+@dataclass(frozen=True)
+class ContactChoice:
+    """Whether a job uses contact frames only, and why (said in its summary.json)."""
+
+    contact_only: bool
+    reason: str
+
+    @property
+    def require_true(self) -> list[str]:
+        """The loader's ``require_true`` for this choice."""
+        return [cv.CONTACT_KEY] if self.contact_only else []
+
+    def as_summary(self) -> dict[str, object]:
+        """The summary.json entry."""
+        return {"contact_only": self.contact_only, "key": cv.CONTACT_KEY, "reason": self.reason}
+
+
+def resolve_contact_only(data: DataConfig, *, default: bool, job: str) -> ContactChoice:
+    """``data.contact_only`` resolved against the store: None = ``default`` when the store has a
+    ``contact`` key (off without one); True without the key is a :class:`DataError`."""
+    has = cv.CONTACT_KEY in store_keys(data.dataset)
+    if data.contact_only is True and not has:
+        raise DataError(
+            f"{data.dataset}: data.contact_only is on but the store has no '{cv.CONTACT_KEY}' key "
+            "(simulated stores have one; for a recorded store leave it unset)"
+        )
+    if data.contact_only is not None:
+        return ContactChoice(data.contact_only, f"data.contact_only={data.contact_only} (set in the config)")
+    if not has:
+        return ContactChoice(False, f"the store has no '{cv.CONTACT_KEY}' key: every frame is used")
+    if default:
+        return ContactChoice(
+            True, f"default of the {job} job: frames without contact carry interpolated poses"
+        )
+    return ContactChoice(False, f"default of the {job} job: every frame")
+
+
+def contact_flags(ds: TactileDataset) -> np.ndarray | None:
+    """(len(ds),) bool: the ``contact`` flag of each sample's first frame, or None when the store has
+    no ``contact`` key."""
+    store = EpisodeStore.open(ds.dataset_dir, mode="r")
+    try:
+        if cv.CONTACT_KEY not in store.keys:
+            return None
+        flags = np.asarray(store.read_range(cv.CONTACT_KEY, 0, store.n_frames), dtype=bool).reshape(-1)
+    finally:
+        store.close()
+    firsts = np.array([ds.frame_indices(i)[0] for i in range(len(ds))], dtype=np.int64)
+    return flags[firsts]

@@ -25,10 +25,18 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from training.config import ConfigError, VQGANModelConfig, _HeadJobConfig
-from training.data import ResolvedSplit, open_side, resolve_split, smallest_key
+from training.data import (
+    ContactChoice,
+    ResolvedSplit,
+    open_side,
+    resolve_contact_only,
+    resolve_split,
+    smallest_key,
+)
 from training.pose_head import HeadModel, PoseHead, count_trainable
 from training.rundir import RunDir
 from training.trainer import Loop, Runtime, cosine_with_warmup, open_run, run_job, setup_runtime
+from training.verdict import judge
 from training.vqgan import FrozenEncoder, load_encoder, load_state_strict
 
 log = logging.getLogger(__name__)
@@ -57,6 +65,11 @@ class HeadTask:
     with_index: bool = False
     baseline_fn: Callable[[torch.Tensor, torch.Tensor], dict[str, float]] | None = None
     summary_extra: dict[str, Any] = field(default_factory=dict)
+    #: Headline metrics of the verdict (default: ``best_key``) and what the baseline is called.
+    verdict_keys: list[str] = field(default_factory=list)
+    baseline_name: str = "constant"
+    #: Default of ``data.contact_only`` for this task (pose: on; lift-off frames carry interpolated poses).
+    contact_default: bool = False
 
 
 class TensorDictDataset(Dataset):
@@ -109,7 +122,7 @@ def build_backbone(cfg: _HeadJobConfig, pretrained: FrozenEncoder | None) -> tup
     from training.policy.obs_encoder import ResNetGN  # the one ResNet of the code base (GroupNorm)
 
     net = ResNetGN((3, 4, 6, 3), 64)
-    size = VQGANModelConfig().image_size
+    size = cfg.scratch_image_size or VQGANModelConfig().image_size
     return net, {"feature_dim": net.out_dim, "image_size": size, "frozen": False}
 
 
@@ -129,12 +142,20 @@ def _encode_all(
     return TensorDictDataset(**{INPUT: torch.cat(zs), TARGET: torch.cat(ts)})
 
 
-def _targets(cfg: _HeadJobConfig, task: HeadTask, split: ResolvedSplit, side: str) -> torch.Tensor:
-    """Targets of one side, read without the images."""
+def _targets(
+    cfg: _HeadJobConfig, task: HeadTask, split: ResolvedSplit, side: str, contact: ContactChoice
+) -> torch.Tensor:
+    """Targets of one side (the frames the job uses), read without the images."""
     # Labels from episode metadata need only the episode index: walk the smallest key for it.
     keys = task.keys or [smallest_key(cfg.data.dataset)]
     ds = open_side(
-        cfg.data.dataset, keys, side=side, split=split.split, image_hw=None, with_index=task.with_index
+        cfg.data.dataset,
+        keys,
+        side=side,
+        split=split.split,
+        image_hw=None,
+        with_index=task.with_index,
+        require_true=contact.require_true,
     )
     out = []
     for start in range(0, len(ds), 1024):
@@ -154,10 +175,12 @@ def run_head_job(cfg: _HeadJobConfig, out: Path, task: HeadTask, *, resume: bool
         )
     pretrained = load_encoder(cfg.representation) if cfg.representation is not None else None
     split = resolve_split(cfg.data.dataset, val_ratio=cfg.split.val_ratio, seed=cfg.split.seed)
+    contact = resolve_contact_only(cfg.data, default=task.contact_default, job=task.name)
+    log.info("frames: %s (%s)", "contact frames only" if contact.contact_only else "all", contact.reason)
     run, finished = open_run(out, cfg, resume=resume)
     if finished is not None:
         return finished
-    return run_job(run, lambda: _train(cfg, run, task, resume, pretrained, split))
+    return run_job(run, lambda: _train(cfg, run, task, resume, pretrained, split, contact))
 
 
 def _train(
@@ -167,6 +190,7 @@ def _train(
     resume: bool,
     pretrained: FrozenEncoder | None,
     split: ResolvedSplit,
+    contact: ContactChoice,
 ) -> dict[str, Any]:
     rt = setup_runtime(cfg.trainer)
     image_key = cfg.data.image_key
@@ -181,6 +205,7 @@ def _train(
             split=split.split,
             image_hw=info["image_size"],
             with_index=task.with_index,
+            require_true=contact.require_true,
         )
         for side in ("train", split.eval_side)
     }
@@ -300,10 +325,19 @@ def _train(
         if k not in ("kind", "step", "epoch", "time")
     }
     baseline = None
+    verdict = None
     if task.baseline_fn is not None:
         baseline = task.baseline_fn(
-            *(_targets(cfg, task, split, side) for side in ("train", split.eval_side))
+            *(_targets(cfg, task, split, side, contact) for side in ("train", split.eval_side))
         )
+        verdict = judge(
+            final,
+            baseline,
+            task.verdict_keys or [task.best_key],
+            modes={task.best_key: task.best_mode},  # type: ignore[dict-item]
+            baseline_name=task.baseline_name,
+        ).model_dump(mode="json")
+        log.info("verdict: %s", verdict["text"])
     summary = {
         "job": task.name,
         "backbone": cfg.backbone,
@@ -324,7 +358,10 @@ def _train(
         "final": final,
         "last_eval": last,
         "best": {task.best_key: loop.best},
-        "constant_baseline": baseline,
+        "frames": contact.as_summary(),
+        "baseline": baseline,
+        "constant_baseline": baseline,  # the key's old spelling, kept for older readers
+        "verdict": verdict,
         "wall_s_this_process": time.time() - t0,
         **task.summary_extra,
     }

@@ -26,7 +26,15 @@ from typing import Any
 
 from pydantic import BaseModel
 
-from training.config import HEAD_PRESETS, PRESETS, ClassifyConfig, ConfigError, PoseConfig, PretrainConfig
+from training.config import (
+    HEAD_PRESETS,
+    POSE_PRESETS,
+    PRESETS,
+    ClassifyConfig,
+    ConfigError,
+    PoseConfig,
+    PretrainConfig,
+)
 from training.policy.config import POLICY_PRESETS, PolicyConfig
 
 #: ``fn(cfg, out, *, resume) -> summary``: what an entry point is.
@@ -81,7 +89,7 @@ JOB_KINDS: dict[str, JobKind] = {
             "pose",
             "Pose estimation head (3D / 6D)",
             PoseConfig,
-            HEAD_PRESETS,
+            POSE_PRESETS,
             needs_representation=True,
             entry_point="training.pose:run_pose",
         ),

@@ -104,6 +104,8 @@ def pose_task(cfg: PoseConfig) -> HeadTask:
         best_key="rot_mae_rad",
         baseline_fn=constant_baseline,
         summary_extra={"task": cfg.task, "target_key": key, "units": {"rotation": "rad", "position": "mm"}},
+        verdict_keys=["rot_mae_rad", "pos_mae_mm"] if cfg.task == "6d" else ["rot_mae_rad"],
+        contact_default=True,
     )
 
 

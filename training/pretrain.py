@@ -11,6 +11,8 @@ Per batch (alternating, as taming-transformers):
 Two Adam optimisers (betas 0.5, 0.9), lr = ``base_lr`` x batch x world size. Every ``image_every`` steps
 the job writes reconstruction grids (training object and other objects, the paper's Fig. 3) and the
 latent as an RGB image (Fig. 5) to ``images/``, and logs the probe frames' L1 (``best.pt`` = lowest).
+The probe frames are contact frames when the store has a ``contact`` key (64 scored, ``n_grid`` shown);
+summary.json compares their L1 with the mean-frame predictor's (``baseline``, ``verdict``).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import torch.nn.functional as F
 
 from training.config import PretrainConfig
 from training.data import (
+    contact_flags,
     episode_metas,
     evenly_spaced,
     open_side,
@@ -38,6 +41,7 @@ from training.data import (
 from training.losses import adaptive_weight, generator_loss, hinge_d_loss, load_lpips, ssim
 from training.rundir import RunDir, write_bytes_atomic
 from training.trainer import Loop, open_run, run_job, setup_runtime, unwrap
+from training.verdict import judge
 from training.vqgan import VQGAN, CheckpointError, PatchDiscriminator, describe, load_state_strict
 from unit_collect.core.loader import TactileDataset
 
@@ -70,8 +74,17 @@ def _resize(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
 
 
+#: Probe frames scored per evaluation (their L1 picks best.pt); the grids show the first ``n_grid``.
+N_SCORED = 64
+#: Training frames averaged into the mean-frame predictor (the baseline of ``probe_l1``).
+N_MEAN = 256
+
+
 class _Probes:
-    """Fixed frames for the reconstruction grids: the training object and, when known, other objects."""
+    """Fixed frames for the reconstruction grids and the probe L1: contact frames of the training object
+    (when the store has a ``contact`` key: blank lift-off frames would make the score measure the
+    background) and, when known, of other objects; and the mean-frame predictor they are judged
+    against."""
 
     def __init__(self, cfg: PretrainConfig, ds: TactileDataset, indices: np.ndarray) -> None:
         key, n = cfg.data.image_key, cfg.n_grid
@@ -83,18 +96,45 @@ class _Probes:
         names, counts = np.unique(np.asarray(objects), return_counts=True)
         main = names[np.argmax(counts)]
         is_main = np.asarray(objects) == main
-        self.train = read_images(ds, key, evenly_spaced(indices[is_main], n))
+        touching = _contact_of(ds, indices)
+        self.frames = (
+            "contact frames" if touching is not None else "all frames (the store has no contact key)"
+        )
+        if touching is not None and not (touching & is_main).any():
+            touching, self.frames = None, "all frames (none has contact)"
+        chosen = is_main & touching if touching is not None else is_main
+        self.train = read_images(ds, key, evenly_spaced(indices[chosen], N_SCORED))
+        self.mean = read_images(ds, key, evenly_spaced(indices, N_MEAN)).mean(0, keepdim=True)
         if cfg.other_dataset is not None:
             other = open_side(cfg.other_dataset, [key], side="all", split=None, image_hw=cfg.model.image_size)
-            self.other = read_images(other, key, evenly_spaced(np.arange(len(other)), n))
+            pool = np.arange(len(other))
+            flags = _contact_of(other, pool)
+            if flags is not None and flags.any():
+                pool = pool[flags]
+            self.other = read_images(other, key, evenly_spaced(pool, N_SCORED))
             self.other_label = f"frames of {cfg.other_dataset}"
         elif not is_main.all():
             # Less frequent objects of the same store: trained on too, but not the main object.
-            self.other = read_images(ds, key, evenly_spaced(indices[~is_main], n))
-            others = sorted(str(n) for n in set(names) - {main})
-            self.other_label = f"objects {', '.join(others)} of the same store (also trained on)"
+            others = ~is_main & touching if touching is not None else ~is_main
+            self.other = read_images(ds, key, evenly_spaced(indices[others if others.any() else ~is_main], n))
+            names_other = sorted(str(n) for n in set(names) - {main})
+            self.other_label = f"objects {', '.join(names_other)} of the same store (also trained on)"
         else:
             log.info("no other-object frames for the generalisation grid (give --other DATASET)")
+        log.info("probe frames: %d of the training object, %s", len(self.train), self.frames)
+
+    def mean_frame_l1(self) -> dict[str, float]:
+        """The mean-frame predictor's L1 on the probe frames (the baseline of ``probe_l1*``)."""
+        out = {"probe_l1_train_object": float((self.train - self.mean).abs().mean())}
+        if self.other is not None:
+            out["probe_l1_other_objects"] = float((self.other - self.mean).abs().mean())
+        out["probe_l1"] = out["probe_l1_train_object"]
+        return out
+
+
+def _contact_of(ds: TactileDataset, indices: np.ndarray) -> np.ndarray | None:
+    flags = contact_flags(ds)
+    return None if flags is None else flags[indices]
 
 
 def _train(cfg: PretrainConfig, run: RunDir, resume: bool, lpips: torch.nn.Module | None) -> dict[str, Any]:
@@ -198,9 +238,10 @@ def _train(cfg: PretrainConfig, run: RunDir, resume: bool, lpips: torch.nn.Modul
                 xrec, _, z = model(x)
             xrec = xrec.float().clamp(0, 1)
             metrics[f"probe_l1_{name}"] = (x - xrec).abs().mean().item()
-            rows += [x, xrec]
+            shown = evenly_spaced(np.arange(len(x)), cfg.n_grid)
+            rows += [x[shown], xrec[shown]]
             if name == "train_object" and rt.is_main:
-                _write_latent_image(run.image_path("latent", step), x, z.float())
+                _write_latent_image(run.image_path("latent", step), x[shown], z.float()[shown])
         metrics["probe_l1"] = metrics["probe_l1_train_object"]
         if rt.is_main:
             _write_grid(run.image_path("reconstruction", step), rows)
@@ -225,6 +266,12 @@ def _train(cfg: PretrainConfig, run: RunDir, resume: bool, lpips: torch.nn.Modul
     t0 = time.time()
     final = loop.run(step_fn, lr_fn=lambda: opt_ae.param_groups[0]["lr"])
     train_lines = [m for m in run.read_metrics() if m.get("kind") == "train"]
+    baseline = probes.mean_frame_l1()
+    verdict = None
+    if final:
+        keys = [k for k in ("probe_l1_train_object", "probe_l1_other_objects") if k in final]
+        verdict = judge(final, baseline, keys, baseline_name="mean-frame").model_dump(mode="json")
+        log.info("verdict: %s", verdict["text"])
     summary = {
         "job": "pretrain",
         "steps": loop.step,
@@ -232,6 +279,9 @@ def _train(cfg: PretrainConfig, run: RunDir, resume: bool, lpips: torch.nn.Modul
         "frames": len(indices),
         "final_eval": final,
         "best_probe_l1": loop.best,
+        "probe_frames": probes.frames,
+        "baseline": baseline,
+        "verdict": verdict,
         "last_train": train_lines[-1] if train_lines else None,
         "other_objects": probes.other_label or None,
         "wall_s_this_process": time.time() - t0,

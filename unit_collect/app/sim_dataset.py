@@ -46,8 +46,8 @@ from unit_collect.core.store.codecs import ImageCodecName
 
 log = logging.getLogger(__name__)
 
-CONTACT_KEY = "contact"  # per-frame bool: the object touches the gel (simulator truth)
-CONTACT_AREA_KEY = "contact_area_mm2"  # per-frame float32: the touching area, mm^2 of gel
+CONTACT_KEY = cv.CONTACT_KEY  # per-frame bool: the object touches the gel (simulator truth)
+CONTACT_AREA_KEY = cv.CONTACT_AREA_KEY  # per-frame float32: the touching area, mm^2 of gel
 START_EPOCH = 1_767_225_600.0  # 2026-01-01 UTC: simulated timestamps look like host epoch seconds
 
 

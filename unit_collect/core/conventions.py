@@ -30,6 +30,10 @@ POSE_VALID_KEY: Final = "pose_valid"
 LABEL_KEY: Final = "label"
 SHEAR_KEY: Final = "shear"
 TRUE_POSE6D_KEY: Final = "true_6Dpose"  # simulator ground truth, only in simulated episodes
+#: Per-frame bool: the object touches the gel (simulated episodes: the simulator's truth). Frames without
+#: contact carry interpolated poses (lift-off, travel): pose jobs use contact frames only.
+CONTACT_KEY: Final = "contact"
+CONTACT_AREA_KEY: Final = "contact_area_mm2"  # per-frame float32: the touching area, mm^2 of gel
 
 # --- shapes -----------------------------------------------------------------------------------------
 TACTILE_HEIGHT: Final = 240

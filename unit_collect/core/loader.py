@@ -137,6 +137,8 @@ class TactileDataset(PerProcessStore, Dataset):
         drop_invalid: skip frames in ``invalid_spans`` or with ``pose_valid`` False; ``None`` means "when
             a pose key is loaded".
         with_index: add ``"episode"`` and ``"frame"`` (global index of each frame) int64 entries.
+        require_true: bool keys (e.g. ``contact``) a frame must have True to be used; a window containing
+            a frame where one is False is dropped, as for ``drop_invalid``. The keys need not be loaded.
     """
 
     def __init__(
@@ -152,6 +154,7 @@ class TactileDataset(PerProcessStore, Dataset):
         image_hw: tuple[int, int] | None = cv.MODEL_INPUT_HW,
         drop_invalid: bool | None = None,
         with_index: bool = False,
+        require_true: Sequence[str] = (),
     ) -> None:
         if horizon is not None and horizon < 1:
             raise LoaderError(f"horizon must be at least 1 (or None for single frames), got {horizon}")
@@ -185,8 +188,10 @@ class TactileDataset(PerProcessStore, Dataset):
             if drop_invalid is None:
                 drop_invalid = bool(POSE_KEYS & set(self.keys))
             self.episodes = np.asarray(episodes, dtype=np.int64)
+            required = self._required_flags(store, require_true)
+            self.require_true = list(require_true)
             self._ep, self._lo, self._hi, self._first = self._index(
-                store, episodes, drop_invalid, pad_before, pad_after
+                store, episodes, drop_invalid, pad_before, pad_after, required
             )
         finally:
             store.close()
@@ -232,6 +237,26 @@ class TactileDataset(PerProcessStore, Dataset):
             logger.warning("episodes %s of the saved split are now deleted or rejected: not loaded", dropped)
         return [i for i in chosen if i in active]
 
+    def _required_flags(self, store: EpisodeStore, keys: Sequence[str]) -> np.ndarray | None:
+        """(n_frames,) bool: every key of ``keys`` True (None when ``keys`` is empty)."""
+        if not keys:
+            return None
+        out = np.ones(store.n_frames, dtype=bool)
+        for key in keys:
+            if key not in store.keys:
+                raise LoaderError(
+                    f"{self.dataset_dir}: require_true key {key!r} is not in the store "
+                    f"(it has {', '.join(store.keys)})"
+                )
+            spec = store.spec(key)
+            if np.dtype(spec.dtype) != np.bool_ or tuple(spec.shape) not in ((), (1,)):
+                raise LoaderError(
+                    f"{self.dataset_dir}: require_true key {key!r} holds {tuple(spec.shape)} {spec.dtype} "
+                    "per frame, not one bool"
+                )
+            out &= np.asarray(store.read_range(key, 0, store.n_frames), dtype=bool).reshape(-1)
+        return out
+
     def _index(
         self,
         store: EpisodeStore,
@@ -239,6 +264,7 @@ class TactileDataset(PerProcessStore, Dataset):
         drop_invalid: bool,
         pad_before: int,
         pad_after: int,
+        required: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Per sample: its episode, that episode's usable range ``[lo, hi)`` (global frames) and the
         sample's first frame (``lo - pad_before`` at the earliest)."""
@@ -260,6 +286,8 @@ class TactileDataset(PerProcessStore, Dataset):
                     ok[max(first + s0 - lo, 0) : max(first + s1 - lo, 0)] = False
                 if pose_valid is not None:
                     ok &= np.asarray(pose_valid[lo:hi], dtype=bool)
+            if required is not None:
+                ok &= required[lo:hi]
             # Window starts s (relative to lo) from -pad_before to n - horizon + pad_after; it is kept
             # when every real frame it covers (after clipping to the episode) is usable.
             n = hi - lo

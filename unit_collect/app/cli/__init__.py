@@ -11,7 +11,7 @@ import logging
 
 import typer
 
-from unit_collect.app.cli import capture, demo, serve, sim, split, store, train
+from unit_collect.app.cli import capture, demo, science, serve, sim, split, store, train
 
 OWN_PACKAGES = ("unit_collect", "hardware", "training")  # logged at INFO by default
 
@@ -38,7 +38,7 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug
         logging.getLogger(package).setLevel(logging.DEBUG if verbose else logging.INFO)
 
 
-for _module in (store, split, sim, capture, train, serve, demo):
+for _module in (store, split, sim, capture, train, serve, demo, science):
     _module.register(app, bench)
 
 

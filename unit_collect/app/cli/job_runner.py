@@ -28,7 +28,9 @@ from training.launch import EXIT_CANCELLED, EXIT_FAILED, EXIT_USAGE
 
 # No default value: on --resume a preset that was not given keeps the saved run's (paper for a new run).
 PRESET_OPTION = typer.Option(
-    None, "--preset", help="Architecture/schedule preset: paper (default), small, tiny (CPU tests)."
+    None,
+    "--preset",
+    help="Architecture/schedule preset: paper (default), small, cpu (learns on a laptop CPU), tiny (tests).",
 )
 CONFIG_OPTION = typer.Option(None, "--config", help="JSON or YAML file shaped like config.json.")
 SET_OPTION = typer.Option(
@@ -285,4 +287,12 @@ def run_training_command(fn: Callable[..., dict[str, Any]], cfg: Any, *, out: Pa
     if int(os.environ.get("RANK", "0")) != 0:
         return  # under torchrun only rank 0 reports
     headline = summary.get("final") or summary.get("final_eval") or {}
-    typer.echo(json.dumps({"run_dir": str(out), "steps": summary.get("steps"), **headline}, default=float))
+    line: dict[str, Any] = {"run_dir": str(out), "steps": summary.get("steps"), **headline}
+    verdict = summary.get("verdict")
+    if isinstance(verdict, dict) and verdict.get("text"):
+        # In words first, then in the last line (kept one JSON object: scripts parse it).
+        mark = "better than baseline" if verdict.get("better_than_baseline") else "NO BETTER THAN BASELINE"
+        typer.echo(f"verdict ({mark}): {verdict['text']}")
+        line["verdict"] = verdict["text"]
+        line["better_than_baseline"] = bool(verdict.get("better_than_baseline"))
+    typer.echo(json.dumps(line, default=float))

@@ -67,6 +67,7 @@ class PresetName(str, Enum):
     paper = "paper"
     small = "small"
     tiny = "tiny"
+    cpu = "cpu"
 
 
 class TaskName(str, Enum):
