@@ -38,6 +38,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         ),
         jobs: int = typer.Option(2, "--jobs", min=1, max=64, help="Training subprocesses at once."),
         threads: int = typer.Option(1, "--threads", min=1, max=256, help="torch threads per training job."),
+        report_only: bool = typer.Option(
+            False,
+            "--report-only",
+            help="Run nothing: report the finished runs of --out (a partial benchmark).",
+        ),
         figures: Path = typer.Option(
             None, "--figures", help="Also copy the two PNGs into this folder (e.g. docs/img)."
         ),
@@ -73,7 +78,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             )
         except ValidationError as exc:
             raise fail(validation_message(exc)) from None
-        results = run_bench(SCALES[name], opts)
+        try:
+            results = run_bench(SCALES[name], opts, report_only=report_only)
+        except (FileNotFoundError, RuntimeError) as exc:
+            raise fail(str(exc), 1) from None
         typer.echo((opts.out / "table.md").read_text())
         if figures is not None:
             figures.mkdir(parents=True, exist_ok=True)

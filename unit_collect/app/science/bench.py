@@ -40,6 +40,7 @@ from unit_collect.app.science.scales import RENDER_SIZE, DataSpec, ScienceScale
 log = logging.getLogger(__name__)
 
 DONE_MARK = ".bench_science_done"  # written into a data folder once its store is complete
+ARGV_MARK = "bench_command.json"  # written into a run directory once its job finished
 
 
 class BenchOptions(BaseModel):
@@ -64,7 +65,13 @@ class Job:
 
     @property
     def done(self) -> bool:
-        return (self.out / "summary.json").is_file()
+        """Finished, with exactly this command (a run of another scale or preset is redone)."""
+        mark = self.out / ARGV_MARK
+        return (
+            (self.out / "summary.json").is_file()
+            and mark.is_file()
+            and json.loads(mark.read_text()) == self.argv[1:]
+        )
 
     def summary(self) -> dict[str, Any]:
         return json.loads((self.out / "summary.json").read_text())
@@ -78,7 +85,7 @@ def make_data(spec: DataSpec, folder: Path, renderer: Any) -> Path:
     from unit_collect.app.sim_dataset import write_sim_dataset
 
     path = folder / spec.name
-    if (path / DONE_MARK).is_file():
+    if _complete(path, spec):
         return path
     if path.exists():  # interrupted while writing: start it again
         import shutil
@@ -99,6 +106,12 @@ def make_data(spec: DataSpec, folder: Path, renderer: Any) -> Path:
     (path / DONE_MARK).write_text(json.dumps({**summary.model_dump(), "spec": spec.model_dump()}))
     log.info("data %s: %d frames in %.0f s", spec.name, summary.frames, time.perf_counter() - t0)
     return path
+
+
+def _complete(path: Path, spec: DataSpec) -> bool:
+    """The store at ``path`` was written completely for exactly ``spec``."""
+    mark = path / DONE_MARK
+    return mark.is_file() and json.loads(mark.read_text()).get("spec") == spec.model_dump()
 
 
 def reference_frame(renderer: Any) -> np.ndarray:
@@ -172,17 +185,24 @@ def pose_jobs(scale: ScienceScale, opts: BenchOptions, data: dict[str, Path]) ->
                     if backbone in ("unit", "no-vq"):
                         rep = vq if backbone == "unit" else novq
                         extra += ["--backbone", "unit", "--representation", str(rep)]
-                        extra += ["--set", f"trainer.epochs={scale.head_epochs}"]
+                        epochs = scale.head_epochs
                     elif backbone == "cnn-scratch":  # the UniT encoder's architecture, random init, trained
                         extra += ["--backbone", "cnn-scratch", "--representation", str(vq)]
-                        extra += ["--set", f"trainer.epochs={scale.scratch_epochs}"]
+                        epochs = scale.scratch_epochs
                     else:
                         extra += ["--backbone", "resnet34-scratch"]
-                        extra += ["--set", f"trainer.epochs={scale.resnet_epochs}"]
+                        epochs = scale.resnet_epochs
                         if hw is not None:
                             extra += ["--set", f"scratch_image_size=[{hw[0]},{hw[1]}]"]
+                    extra += ["--set", f"trainer.epochs={epochs}"]
                     argv = _train_argv("pose", data[spec.name], runs / name, opts, *extra)
-                    meta = {"object": spec.name, "task": task, "backbone": backbone, "seed": seed}
+                    meta = {
+                        "object": spec.name,
+                        "task": task,
+                        "backbone": backbone,
+                        "seed": seed,
+                        "epochs": epochs,
+                    }
                     jobs.append(Job(name, runs / name, argv, meta))
     return jobs
 
@@ -222,6 +242,8 @@ def run_jobs(jobs: list[Job], *, parallel: int, log_dir: Path, threads: int = 1)
                 continue
             fh.close()
             running.remove(entry)
+            if proc.returncode == 0 and (job.out / "summary.json").is_file():
+                (job.out / ARGV_MARK).write_text(json.dumps(job.argv[1:]))
             if proc.returncode != 0 or not job.done:
                 failed.append(job.name)
                 log.error(
@@ -275,8 +297,11 @@ def reconstruction(
 # --- the whole benchmark ---------------------------------------------------------------------------
 
 
-def run_bench(scale: ScienceScale, opts: BenchOptions) -> dict[str, Any]:
-    """Run ``scale`` per ``opts`` (see the module docstring); returns the results (also results.json)."""
+def run_bench(scale: ScienceScale, opts: BenchOptions, *, report_only: bool = False) -> dict[str, Any]:
+    """Run ``scale`` per ``opts`` (see the module docstring); returns the results (also results.json).
+
+    ``report_only`` runs nothing: it reports the runs of ``opts.out`` that are finished (a partial
+    benchmark's figures, e.g. while the full scale still runs); its stores must be complete."""
     from hardware.sim.render import SimRenderer
     from unit_collect.app.science import report
 
@@ -288,14 +313,22 @@ def run_bench(scale: ScienceScale, opts: BenchOptions) -> dict[str, Any]:
     specs = {"pretrain": scale.pretrain, "held_out": scale.held_out, **{s.name: s for s in scale.pose}}
     if scale.unseen is not None:
         specs["unseen"] = scale.unseen
-    data = {key: make_data(spec, opts.out / "data", renderer) for key, spec in specs.items()}
+    if report_only:
+        missing = [k for k, spec in specs.items() if not _complete(opts.out / "data" / spec.name, spec)]
+        if missing:
+            raise FileNotFoundError(
+                f"{opts.out}: no complete store for {', '.join(missing)}: nothing to report"
+            )
+        data = {key: opts.out / "data" / spec.name for key, spec in specs.items()}
+    else:
+        data = {key: make_data(spec, opts.out / "data", renderer) for key, spec in specs.items()}
     reference = reference_frame(renderer)
     timings["data_s"] = time.perf_counter() - t0
     logs = opts.out / "logs"
 
     t0 = time.perf_counter()
     pre = pretrain_jobs(scale, opts, data)
-    failed = run_jobs(pre, parallel=opts.jobs, log_dir=logs, threads=opts.threads)
+    failed = [] if report_only else run_jobs(pre, parallel=opts.jobs, log_dir=logs, threads=opts.threads)
     timings["pretrain_s"] = time.perf_counter() - t0
     if "pretrain_vq" in failed:
         raise RuntimeError(f"pretraining failed: see {logs / 'pretrain_vq.txt'}")
@@ -303,7 +336,8 @@ def run_bench(scale: ScienceScale, opts: BenchOptions) -> dict[str, Any]:
         j for j in pose_jobs(scale, opts, data) if not (j.meta["backbone"] == "no-vq" and not scale.no_vq)
     ]
     t0 = time.perf_counter()
-    failed += run_jobs(poses, parallel=opts.jobs, log_dir=logs, threads=opts.threads)
+    if not report_only:
+        failed += run_jobs(poses, parallel=opts.jobs, log_dir=logs, threads=opts.threads)
     timings["pose_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -319,6 +353,7 @@ def run_bench(scale: ScienceScale, opts: BenchOptions) -> dict[str, Any]:
         "pretrain": {j.name: _pretrain_row(j) for j in pre if j.done},
         "pose": [{**j.meta, **_pose_row(j.summary())} for j in poses if j.done],
         "failed": failed,
+        "not_finished": [j.name for j in [*pre, *poses] if not j.done],
         "reconstruction": recon,
         "timings": timings,
     }

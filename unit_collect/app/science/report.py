@@ -67,6 +67,7 @@ def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "task": task,
                 "backbone": backbone,
                 "seeds": [r["seed"] for r in rs],
+                "epochs": rs[0].get("epochs"),
                 "rot": _stats([r["rot_mae_rad"] for r in rs]),
                 "rot_const": _stats([r["rot_const"] for r in rs])["mean"],
                 "pos": _stats([r["pos_mae_mm"] for r in rs]) if task == "6d" else None,
@@ -157,9 +158,10 @@ def markdown(results: dict[str, Any]) -> str:
         "",
         f"## Pose on held-out episodes (contact frames; mean ± std over {n_seeds} seed(s))",
         "",
-        "| object | task | backbone | rotation MAE (rad) | / constant | position MAE (mm) | / constant | "
+        "| object | task | backbone | epochs | rotation MAE (rad) | / constant | position MAE (mm) "
+        "| / constant | "
         "paper (real data) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     table = results["pose_table"]
     for obj in sorted({r["object"] for r in table}):
@@ -170,7 +172,7 @@ def markdown(results: dict[str, Any]) -> str:
             const = rows[0]
             pos_c = f"{const['pos_const']:.2f}" if task == "6d" else "-"
             lines.append(
-                f"| {obj} | {task} | constant | {const['rot_const']:.3f} | 1.00 | {pos_c} | 1.00 | - |"
+                f"| {obj} | {task} | constant | - | {const['rot_const']:.3f} | 1.00 | {pos_c} | 1.00 | - |"
             )
             for r in rows:
                 paper = PAPER[task].get(r["backbone"])
@@ -181,7 +183,7 @@ def markdown(results: dict[str, Any]) -> str:
                 pos = _pm(r["pos"], 2) if r["pos"] else "-"
                 pos_ratio = f"{r['pos']['mean'] / r['pos_const']:.2f}" if r["pos"] else "-"
                 lines.append(
-                    f"| {obj} | {task} | {LABELS[r['backbone']]} | {_pm(r['rot'])} | "
+                    f"| {obj} | {task} | {LABELS[r['backbone']]} | {r['epochs']} | {_pm(r['rot'])} | "
                     f"{r['rot']['mean'] / r['rot_const']:.2f} | {pos} | {pos_ratio} | {paper_text} |"
                 )
     lines += [
@@ -216,6 +218,12 @@ def markdown(results: dict[str, Any]) -> str:
         lines.append(f"- (scale {scale['name']}: the targets are for the full scale; shown for orientation)")
     if results["failed"]:
         lines += ["", f"Failed runs (logs under logs/): {', '.join(results['failed'])}"]
+    if results["not_finished"]:
+        lines += [
+            "",
+            f"NOT FINISHED ({len(results['not_finished'])} runs; this report is partial): "
+            + ", ".join(results["not_finished"]),
+        ]
     return "\n".join(lines) + "\n"
 
 

@@ -90,15 +90,15 @@ def _ball(name: str, episodes: int, frames: int, seed: int) -> DataSpec:
 SCALES: dict[str, ScienceScale] = {
     "smoke": ScienceScale(
         name="smoke",
-        pretrain=_ball("ball", 8, 20, 0),
-        held_out=_ball("ball_held_out", 2, 15, 1),
-        pose=[DataSpec(name="allen_key", objects=["allen_key"], episodes=12, frames=20, motion="hold")],
-        pretrain_steps=250,
+        pretrain=_ball("ball", 6, 20, 0),
+        held_out=_ball("ball_held_out", 1, 20, 1),
+        pose=[DataSpec(name="allen_key", objects=["allen_key"], episodes=10, frames=20, motion="hold")],
+        pretrain_steps=200,
         no_vq=False,
         backbones=["unit"],
         tasks=["3d"],
         seeds=[0],
-        head_epochs=10,
+        head_epochs=60,  # 160 training frames: 300 head steps on cached latents (seconds)
         scratch_epochs=1,
         resnet_epochs=1,
         recon_frames=30,
@@ -115,8 +115,8 @@ SCALES: dict[str, ScienceScale] = {
         backbones=["unit", "no-vq", "cnn-scratch"],
         tasks=["3d", "6d"],
         seeds=[0],
-        head_epochs=10,
-        scratch_epochs=3,
+        head_epochs=20,  # 1280 training frames: 800 head steps, the full scale's budget
+        scratch_epochs=5,  # reduced (the encoder trains too: ~10x the cost per step), said in the table
         resnet_epochs=1,
         recon_frames=120,
     ),
