@@ -304,6 +304,16 @@ class ClassifyConfig(_HeadJobConfig):
 
 # --- presets -------------------------------------------------------------------------------------------
 
+#: The small model of the tiny and cpu presets: 32x40 input, one downsampling, still a 3x16x20 latent.
+_MODEL_32X40: dict[str, Any] = {
+    "ch": 16,
+    "norm_groups": 8,
+    "ch_mult": [1, 1],
+    "num_res_blocks": 1,
+    "attn_resolutions": [],
+    "image_size": [32, 40],
+}
+
 # Architecture and schedule per preset; 'paper' is the defaults of the models above.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
@@ -313,15 +323,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "trainer": {"batch_size": 16, "epochs": 50},
     },
     "tiny": {
-        "model": {
-            "ch": 16,
-            "norm_groups": 8,
-            "ch_mult": [1, 1],
-            "num_res_blocks": 1,
-            "attn_resolutions": [],
-            "n_embed": 64,
-            "image_size": [32, 40],
-        },
+        "model": {**_MODEL_32X40, "n_embed": 64},
         "disc": {"ndf": 8, "n_layers": 2, "disc_start": 50},
         # A 0.2 M-parameter model learns far faster than the paper's lr per sample allows.
         "optim": {"base_lr": 1e-4},
@@ -333,15 +335,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # no GAN (started early it wrecks the reconstructions: contact L1 0.90x the mean frame at 600 steps
     # against 1.63x without it); lr 1e-4 x batch 8 = 8e-4 (2e-3 learns slower); 2000 steps.
     "cpu": {
-        "model": {
-            "ch": 16,
-            "norm_groups": 8,
-            "ch_mult": [1, 1],
-            "num_res_blocks": 1,
-            "attn_resolutions": [],
-            "n_embed": 256,
-            "image_size": [32, 40],
-        },
+        "model": {**_MODEL_32X40, "n_embed": 1024},
         "disc": {"enabled": False},
         "optim": {"base_lr": 1e-4},
         "trainer": {"batch_size": 8, "steps": 2000, "log_every": 20, "checkpoint_every": 500, "threads": 1},
@@ -349,11 +343,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
 }
 
+_TINY_HEAD: dict[str, Any] = {"channels": [16, 32], "groups": 4, "se_reduction": 4, "mlp": [32]}
+
 HEAD_PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "small": {"trainer": {"batch_size": 64, "epochs": 100}},
     "tiny": {
-        "head": {"channels": [16, 32], "groups": 4, "se_reduction": 4, "mlp": [32]},
+        "head": _TINY_HEAD,
         "optim": {"warmup_steps": 10, "lr": 1e-3},
         "trainer": {"batch_size": 16, "epochs": 20, "log_every": 5, "checkpoint_every": 50, "threads": 1},
         "eval_every": 2,
@@ -362,7 +358,7 @@ HEAD_PRESETS: dict[str, dict[str, Any]] = {
     # The equal head budget of docs/science.md: the tiny head (26.6 k parameters), batch 32, 10 epochs,
     # one evaluation per epoch, final = mean of the last 3.
     "cpu": {
-        "head": {"channels": [16, 32], "groups": 4, "se_reduction": 4, "mlp": [32]},
+        "head": _TINY_HEAD,
         "optim": {"warmup_steps": 50, "lr": 1e-3},
         "trainer": {"batch_size": 32, "epochs": 10, "log_every": 20, "checkpoint_every": 500, "threads": 1},
         "eval_every": 1,
