@@ -17,6 +17,7 @@ import torch
 
 from training.config import DataConfig
 from unit_collect.core import conventions as cv
+from unit_collect.core.contact import MIN_PIXELS, THRESHOLD, detect_store_contact
 from unit_collect.core.loader import LoaderError, LoaderSide, TactileDataset
 from unit_collect.core.splits import NoSavedSplit, SavedSplit, load_split, make_split
 from unit_collect.core.splits import SplitConfig as StoreSplitConfig
@@ -115,6 +116,7 @@ def open_side(
     image_hw: tuple[int, int] | None,
     with_index: bool = False,
     require_true: Sequence[str] = (),
+    frame_mask: np.ndarray | None = None,
 ) -> TactileDataset:
     """The frames of one split side (``"all"`` = every active episode) at ``image_hw``; with
     ``require_true`` (bool keys, e.g. ``[contact]``) only the frames where they are all True."""
@@ -127,6 +129,7 @@ def open_side(
             image_hw=tuple(image_hw) if image_hw else None,
             with_index=with_index,
             require_true=require_true,
+            frame_mask=frame_mask,
         )
     except LoaderError as exc:
         raise DataError(str(exc)) from None
@@ -243,34 +246,61 @@ def smallest_key(dataset: Path) -> str:
 
 @dataclass(frozen=True)
 class ContactChoice:
-    """Whether a job uses contact frames only, and why (said in its summary.json)."""
+    """Whether a job uses contact frames only, from which source, and why (said in its summary.json).
+
+    ``detected`` is the per-frame detector output (:mod:`unit_collect.core.contact`) for a store without
+    a ``contact`` key; None when the key is used or every frame is."""
 
     contact_only: bool
     reason: str
+    detected: np.ndarray | None = None
 
     @property
     def require_true(self) -> list[str]:
         """The loader's ``require_true`` for this choice."""
-        return [cv.CONTACT_KEY] if self.contact_only else []
+        return [cv.CONTACT_KEY] if self.contact_only and self.detected is None else []
 
     def as_summary(self) -> dict[str, object]:
         """The summary.json entry."""
-        return {"contact_only": self.contact_only, "key": cv.CONTACT_KEY, "reason": self.reason}
+        out: dict[str, object] = {"contact_only": self.contact_only, "reason": self.reason}
+        if self.contact_only:
+            out["source"] = f"key '{cv.CONTACT_KEY}'" if self.detected is None else "detector"
+        if self.detected is not None:
+            out["detector"] = {
+                "threshold": THRESHOLD,
+                "min_pixels": MIN_PIXELS,
+                "frames": int(self.detected.sum()),
+            }
+        return out
 
 
 def resolve_contact_only(data: DataConfig, *, default: bool, job: str) -> ContactChoice:
     """``data.contact_only`` resolved against the store: None = ``default`` when the store has a
-    ``contact`` key (off without one); True without the key is a :class:`DataError`."""
+    ``contact`` key (off without one); True without the key runs the image detector
+    (:func:`unit_collect.core.contact.detect_store_contact`: each episode against its first frame)."""
     has = cv.CONTACT_KEY in store_keys(data.dataset)
     if data.contact_only is True and not has:
-        raise DataError(
-            f"{data.dataset}: data.contact_only is on but the store has no '{cv.CONTACT_KEY}' key "
-            "(simulated stores have one; for a recorded store leave it unset)"
+        detected = detect_store_contact(data.dataset, key=data.image_key)
+        if not detected.any():
+            raise DataError(
+                f"{data.dataset}: data.contact_only is on, the store has no '{cv.CONTACT_KEY}' key and the "
+                f"detector (>= {MIN_PIXELS} pixels changed by > {THRESHOLD} grey levels from each "
+                "episode's first frame) found no contact frame"
+            )
+        return ContactChoice(
+            True,
+            f"data.contact_only=True; no '{cv.CONTACT_KEY}' key: detected from the images against each "
+            "episode's first frame",
+            detected,
         )
     if data.contact_only is not None:
         return ContactChoice(data.contact_only, f"data.contact_only={data.contact_only} (set in the config)")
     if not has:
-        return ContactChoice(False, f"the store has no '{cv.CONTACT_KEY}' key: every frame is used")
+        return ContactChoice(
+            False,
+            f"the store has no '{cv.CONTACT_KEY}' key: every frame is used (data.contact_only=true detects "
+            "contact from the images)",
+        )
     if default:
         return ContactChoice(
             True, f"default of the {job} job: frames without contact carry interpolated poses"

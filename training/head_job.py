@@ -156,6 +156,7 @@ def _targets(
         image_hw=None,
         with_index=task.with_index,
         require_true=contact.require_true,
+        frame_mask=contact.detected,
     )
     out = []
     for start in range(0, len(ds), 1024):
@@ -206,6 +207,7 @@ def _train(
             image_hw=info["image_size"],
             with_index=task.with_index,
             require_true=contact.require_true,
+            frame_mask=contact.detected,
         )
         for side in ("train", split.eval_side)
     }

@@ -19,20 +19,24 @@ from training.kinds import JOB_KINDS
 from training.rundir import RunDir
 from training.verdict import judge
 from unit_collect.core import conventions as cv
+from unit_collect.core.contact import detect_contact, detect_store_contact
 from unit_collect.core.loader import LoaderError, TactileDataset
-from unit_collect.core.store import EpisodeMeta
+from unit_collect.core.store import EpisodeMeta, EpisodeStore
+
+BLANK = (90, 110, 100)  # pose_frame's background (BGR)
 
 
 def _store_with_lift_off(path: Path, episodes: int = 6, frames: int = 12) -> Path:
-    """Bar frames whose last third is 'lift-off': blank images, contact False, poses far off."""
+    """Bar frames between a blank first frame (the gel before the touch) and a blank last third
+    (lift-off): contact False there, and their poses are far off."""
     rng = np.random.default_rng(3)
 
     def episode(e: int) -> tuple[dict[str, np.ndarray], EpisodeMeta]:
         yaw = rng.uniform(-1.2, 1.2, frames)
-        contact = np.arange(frames) < 2 * frames // 3
+        contact = (np.arange(frames) >= 1) & (np.arange(frames) < 2 * frames // 3)
         quat = np.stack([np.zeros(frames), np.zeros(frames), np.sin(yaw / 2), np.cos(yaw / 2)], 1)
         images = np.stack([pose_frame(a, 0.0, 0.0, "bar") for a in yaw])
-        images[~contact] = images[0].min()  # a blank gel
+        images[~contact] = np.array(BLANK, np.uint8)  # the gel without the bar
         pose = np.concatenate([np.zeros((frames, 3)), quat], 1).astype(np.float32)
         arrays = {
             cv.TACTILE_KEY: images,
@@ -57,13 +61,13 @@ def test_loader_keeps_only_frames_where_the_flags_are_true(lift_off_store: Path)
     touching = TactileDataset(
         lift_off_store, side="all", keys=[cv.POSE6D_KEY], image_hw=None, require_true=[cv.CONTACT_KEY]
     )
-    assert len(every) == 72 and len(touching) == 48
+    assert len(every) == 72 and len(touching) == 42
     frames = np.concatenate([touching.frame_indices(i) for i in range(len(touching))])
-    assert ((frames % 12) < 8).all()  # never a lift-off frame
+    assert ((frames % 12 >= 1) & (frames % 12 < 8)).all()  # never a frame without contact
     windows = TactileDataset(
         lift_off_store, side="all", keys=[cv.POSE6D_KEY], horizon=4, require_true=[cv.CONTACT_KEY]
     )
-    assert len(windows) == 6 * 5  # windows inside the 8 contact frames of each episode
+    assert len(windows) == 6 * 4  # windows inside the 7 contact frames of each episode
     with pytest.raises(LoaderError, match="not one bool"):
         TactileDataset(lift_off_store, side="all", require_true=[cv.CONTACT_AREA_KEY])
     with pytest.raises(LoaderError, match="not in the store"):
@@ -79,8 +83,8 @@ def test_pose_trains_on_contact_frames_by_default_and_says_so(
     summary = RunDir(out).read_summary()
     assert summary["frames"]["contact_only"] is True and "interpolated" in summary["frames"]["reason"]
     split = summary["split"]
-    assert split["train_frames"] == 8 * split["train_episodes"]
-    assert split["eval_frames"] == 8 * split["eval_episodes"]
+    assert split["train_frames"] == 7 * split["train_episodes"]
+    assert split["eval_frames"] == 7 * split["eval_episodes"]
     # The verdict: baseline beside the metric, a flag, and the console's words.
     assert set(summary["baseline"]) >= {"rot_mae_rad"}
     verdict = summary["verdict"]
@@ -98,14 +102,46 @@ def test_pose_trains_on_contact_frames_by_default_and_says_so(
     assert RunDir(every).read_summary()["split"]["train_frames"] == 12 * split["train_episodes"]
 
 
-def test_contact_only_on_a_store_without_the_key_is_refused(
-    pretrained: Path, pose_store: Path, tmp_path
+def test_contact_detector_against_the_first_frame(lift_off_store: Path, tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    blank = np.full((240, 320, 3), BLANK, np.uint8)
+    noisy = np.clip(blank + rng.integers(-3, 4, (4, 240, 320, 3)), 0, 255).astype(np.uint8)
+    pressed = noisy.copy()
+    pressed[0, 100:105, 100:106] += 20  # 30 pixels: contact
+    pressed[1, 100:102, 100:105] += 20  # 10 pixels: below min_pixels
+    assert detect_contact(pressed, blank).tolist() == [True, False, False, False]
+    small = pressed[:, ::2, ::2]  # 120x160: min_pixels scales to 5
+    assert detect_contact(small, blank[::2, ::2]).tolist() == [True, False, False, False]
+    with pytest.raises(ValueError, match="differ in shape"):
+        detect_contact(pressed, blank[:10])
+    truth = np.asarray(EpisodeStore.open(lift_off_store).read_range(cv.CONTACT_KEY, 0, 72), dtype=bool)
+    assert (detect_store_contact(lift_off_store) == truth).all()
+
+
+def test_contact_only_on_a_store_without_the_key_uses_the_detector(
+    pretrained: Path, lift_off_store: Path, tmp_path: Path
 ) -> None:
-    r = train_tiny(
-        "pose", pose_store, tmp_path / "x", "--representation", pretrained, "--set", "data.contact_only=true"
-    )
-    assert r.exit_code == 2 and "no 'contact' key" in r.output
-    assert not (tmp_path / "x").exists()
+    # The same frames without the contact key: the detector finds the same 7 frames per episode.
+    src = EpisodeStore.open(lift_off_store)
+    keys = [cv.TACTILE_KEY, cv.POSE6D_KEY, cv.POSE3D_KEY, cv.TIMESTAMP_KEY]
+    episodes = []
+    for ep in range(src.n_episodes):
+        rows = src.episode_range(ep)
+        episodes.append(
+            ({k: np.asarray(src.read_range(k, rows.start, rows.stop)) for k in keys}, src.episode_meta(ep))
+        )
+    plain = write_episodes(tmp_path / "plain", episodes, durable=False)
+    out = tmp_path / "detected"
+    r = train_tiny("pose", plain, out, "--representation", pretrained, "--set", "trainer.epochs=1",
+                   "--set", "data.contact_only=true")  # fmt: skip
+    assert r.exit_code == 0, r.output
+    summary = RunDir(out).read_summary()
+    assert summary["frames"]["source"] == "detector" and summary["frames"]["detector"]["frames"] == 42
+    assert summary["split"]["train_frames"] == 7 * summary["split"]["train_episodes"]
+    default = tmp_path / "default"
+    r = train_tiny("pose", plain, default, "--representation", pretrained, "--set", "trainer.epochs=1")
+    assert r.exit_code == 0, r.output
+    assert RunDir(default).read_summary()["frames"]["contact_only"] is False  # no key: every frame, said
 
 
 def test_cpu_preset_keeps_the_papers_latent_and_starts_without_a_gan() -> None:

@@ -139,6 +139,8 @@ class TactileDataset(PerProcessStore, Dataset):
         with_index: add ``"episode"`` and ``"frame"`` (global index of each frame) int64 entries.
         require_true: bool keys (e.g. ``contact``) a frame must have True to be used; a window containing
             a frame where one is False is dropped, as for ``drop_invalid``. The keys need not be loaded.
+        frame_mask: ``(n_frames,)`` bool over the whole store (e.g. :mod:`unit_collect.core.contact`'s
+            detector): only frames where it is True are used, as for ``require_true``.
     """
 
     def __init__(
@@ -155,6 +157,7 @@ class TactileDataset(PerProcessStore, Dataset):
         drop_invalid: bool | None = None,
         with_index: bool = False,
         require_true: Sequence[str] = (),
+        frame_mask: np.ndarray | None = None,
     ) -> None:
         if horizon is not None and horizon < 1:
             raise LoaderError(f"horizon must be at least 1 (or None for single frames), got {horizon}")
@@ -189,6 +192,14 @@ class TactileDataset(PerProcessStore, Dataset):
                 drop_invalid = bool(POSE_KEYS & set(self.keys))
             self.episodes = np.asarray(episodes, dtype=np.int64)
             required = self._required_flags(store, require_true)
+            if frame_mask is not None:
+                mask = np.asarray(frame_mask, dtype=bool).reshape(-1)
+                if len(mask) != store.n_frames:
+                    raise LoaderError(
+                        f"{self.dataset_dir}: frame_mask has {len(mask)} entries, the store "
+                        f"{store.n_frames} frames"
+                    )
+                required = mask if required is None else required & mask
             self.require_true = list(require_true)
             self._ep, self._lo, self._hi, self._first = self._index(
                 store, episodes, drop_invalid, pad_before, pad_after, required

@@ -282,6 +282,7 @@ def write_pose_bars(path: Path, table: list[dict[str, Any]]) -> None:
     width = max(
         left + len(groups) * (len(backbones) * bar + gap) + 20,
         left + sum(20 + 8 * len(t) for t in legend) + 10,
+        500,  # the title
     )
     img = np.full((height + bottom + 60, width, 3), 255, np.uint8)
     y0 = 40 + height
