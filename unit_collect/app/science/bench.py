@@ -25,12 +25,13 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, Field
@@ -48,7 +49,7 @@ class BenchOptions(BaseModel):
 
     out: Path
     preset: str = Field("cpu", description="training preset of every job (cpu, paper, small, tiny)")
-    device: str = Field("cpu", description="cpu, cuda or auto")
+    device: Literal["cpu", "cuda", "auto"] = Field("cpu", description="cpu, cuda or auto")
     jobs: int = Field(1, ge=1, le=64, description="training subprocesses at once")
     threads: int = Field(1, ge=1, le=256, description="torch threads per job")
     seeds: list[int] | None = Field(None, description="seeds of the pose heads (default: the scale's)")
@@ -88,8 +89,6 @@ def make_data(spec: DataSpec, folder: Path, renderer: Any) -> Path:
     if _complete(path, spec):
         return path
     if path.exists():  # interrupted while writing: start it again
-        import shutil
-
         shutil.rmtree(path)
     t0 = time.perf_counter()
     summary = write_sim_dataset(
@@ -228,8 +227,6 @@ def run_jobs(jobs: list[Job], *, parallel: int, log_dir: Path, threads: int = 1)
         while todo and len(running) < parallel:
             job = todo.pop(0)
             if job.out.exists():  # an unfinished run of an earlier, interrupted benchmark
-                import shutil
-
                 shutil.rmtree(job.out)
             fh = (log_dir / f"{job.name}.txt").open("w")
             log.info("start %s", job.name)
@@ -262,8 +259,6 @@ def reconstruction(
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """Scores per representation and set ({"vq": {"training object": ReconScore...}}) and the frames
     of the grid (inputs and the VQ model's reconstructions per set)."""
-    import torch
-
     from training.recon_eval import load_autoencoder, reconstruct, reference_at, score, store_frames
 
     sets = {"training object (held-out ball)": data["held_out"]}
@@ -290,7 +285,6 @@ def reconstruction(
                 pick = np.linspace(0, len(x) - 1, 4).round().astype(int)
                 grid[label] = (x[pick], recon[pick])
         del model
-        torch.cuda.empty_cache() if torch.cuda.is_available() else None
     return scores, grid
 
 
