@@ -168,17 +168,18 @@ def pretrain_jobs(scale: ScienceScale, opts: BenchOptions, data: dict[str, Path]
 
 
 def pose_jobs(scale: ScienceScale, opts: BenchOptions, data: dict[str, Path]) -> list[Job]:
-    """Every (object, task, backbone, seed) pose run; cheap ones first."""
+    """Every (object, task, backbone, seed) pose run, seed by seed, cheap backbones first."""
     runs = opts.out / "runs"
     vq, novq = runs / "pretrain_vq", runs / "pretrain_novq"
     seeds = opts.seeds or scale.seeds
     hw = _input_size(opts.preset)
     jobs = []
     order = {"unit": 0, "no-vq": 1, "cnn-scratch": 2, "resnet34-scratch": 3}
-    for backbone in sorted(scale.backbones, key=order.__getitem__):
-        for spec in scale.pose:
-            for task in scale.tasks:
-                for seed in seeds:
+    # Seed by seed (each seed's full comparison before the next: a partial run still compares them all).
+    for seed in seeds:
+        for backbone in sorted(scale.backbones, key=order.__getitem__):
+            for spec in scale.pose:
+                for task in scale.tasks:
                     name = f"pose_{spec.name}_{task}_{backbone}_s{seed}"
                     extra = ["--task", task, "--set", f"trainer.seed={seed}", "--set", "split.val_ratio=0.2"]
                     if backbone in ("unit", "no-vq"):
