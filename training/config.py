@@ -282,13 +282,18 @@ class _HeadJobConfig(_Section):
 class PoseConfig(_HeadJobConfig):
     """`unit-collect train pose`: 3D (quaternion) or 6D (xyz + quaternion) pose from tactile images."""
 
-    architecture: ClassVar[tuple[str, ...]] = (*_HeadJobConfig.architecture, "task")
+    architecture: ClassVar[tuple[str, ...]] = (*_HeadJobConfig.architecture, "task", "position_unit")
 
     job: Literal["pose"] = "pose"
     task: PoseTask = Field("3d", description="3d = rotation only; 6d = position and rotation.")
     pose_key: str | None = Field(None, description="Store key of the target; None = 3Dpose / 6Dpose.")
     position_weight: float = Field(
-        1000.0, ge=0.0, le=1e9, description="Weight of the position MSE (6d, metres)."
+        1000.0, ge=0.0, le=1e9, description="Weight of the position MSE (6d, in position_unit)."
+    )
+    position_unit: Literal["m", "mm"] = Field(
+        "m",
+        description="Unit the head predicts positions in (6d): m as the paper; mm keeps a millimetre-scale "
+        "motion at a scale AdamW's steps resolve. Metrics are in mm either way.",
     )
 
 
@@ -366,13 +371,14 @@ HEAD_PRESETS: dict[str, dict[str, Any]] = {
     },
 }
 
-#: Pose presets: the head presets, and for ``cpu`` a position weight that lets position learn. The
-#: paper's 1000 x MSE in metres weighs a 1 mm error 1e-3, next to a rotation loss of 0.1-0.7 rad: on
-#: the simulator's millimetre-scale in-hand motion the position stayed at the constant (0.73 vs 0.74 mm)
-#: while 1e6 (= MSE in mm) learned it (0.43-0.53 mm), docs/science.md.
+#: Pose presets: the head presets, and for ``cpu`` positions in mm with weight 1 (1 x MSE in mm). The
+#: paper's 1000 x MSE in metres weighs a 1 mm error 1e-3 next to a rotation loss of 0.1-0.7 rad: on the
+#: simulator's millimetre-scale in-hand motion the position stayed at the constant (0.73 vs 0.74 mm), and
+#: so it did with the same weighting in mm; 1 x MSE(mm) learned it (0.43-0.53 mm). The same loss in
+#: metres (weight 1e6) does not: AdamW's lr-sized steps are then 1 mm (docs/science.md).
 POSE_PRESETS: dict[str, dict[str, Any]] = {
     **HEAD_PRESETS,
-    "cpu": {**HEAD_PRESETS["cpu"], "position_weight": 1e6},
+    "cpu": {**HEAD_PRESETS["cpu"], "position_unit": "mm", "position_weight": 1.0},
 }
 
 

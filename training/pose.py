@@ -6,7 +6,8 @@ reads ``6Dpose`` (N, 7). The head predicts 4 (3d) or 7 (6d) numbers; predicted q
 normalised before scoring.
 
 Loss: ``2 arccos |<q_hat, q>|`` (dot clamped to 1 - 1e-7; |.| because q and -q are one rotation), plus
-``position_weight`` (1000) x MSE of the position in metres for 6d. Metrics on the held-out episodes:
+``position_weight`` (1000) x MSE of the position in ``position_unit`` (metres; ``mm`` for the cpu preset)
+for 6d. Metrics on the held-out episodes:
 ``rot_mae_rad`` (mean angle error), and for 6d ``pos_mae_mm_{x,y,z}`` (per-axis mean absolute error, the
 reference's position metric), ``pos_mae_mm`` (their mean) and ``pos_euclid_mm`` (mean Euclidean error).
 """
@@ -85,8 +86,23 @@ def pose_task(cfg: PoseConfig) -> HeadTask:
             f"choose another with --set pose_key=KEY or --task"
         )
 
+    # Targets (and predictions) hold positions in position_unit; metrics and the baseline get metres.
+    scale = 1000.0 if cfg.task == "6d" and cfg.position_unit == "mm" else 1.0
+
     def target_fn(batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        return batch[key].float()[:, -dim:]  # 3d from a 6Dpose: its quaternion
+        y = batch[key].float()[:, -dim:]  # 3d from a 6Dpose: its quaternion
+        if scale != 1.0:
+            y = torch.cat([y[:, :3] * scale, y[:, 3:]], 1)
+        return y
+
+    def in_metres(y: torch.Tensor) -> torch.Tensor:
+        return y if scale == 1.0 else torch.cat([y[:, :3] / scale, y[:, 3:]], 1)
+
+    def metrics_fn(pred: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+        return pose_metrics(in_metres(pred), in_metres(target))
+
+    def baseline_fn(train: torch.Tensor, test: torch.Tensor) -> dict[str, float]:
+        return constant_baseline(in_metres(train), in_metres(test))
 
     def loss_fn(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         loss = quaternion_angle_loss(pred[:, -4:], target[:, -4:])
@@ -100,10 +116,14 @@ def pose_task(cfg: PoseConfig) -> HeadTask:
         out_dim=dim,
         target_fn=target_fn,
         loss_fn=loss_fn,
-        metrics_fn=pose_metrics,
+        metrics_fn=metrics_fn,
         best_key="rot_mae_rad",
-        baseline_fn=constant_baseline,
-        summary_extra={"task": cfg.task, "target_key": key, "units": {"rotation": "rad", "position": "mm"}},
+        baseline_fn=baseline_fn,
+        summary_extra={
+            "task": cfg.task,
+            "target_key": key,
+            "units": {"rotation": "rad", "position": "mm", "predicted_position": cfg.position_unit},
+        },
         verdict_keys=["rot_mae_rad", "pos_mae_mm"] if cfg.task == "6d" else ["rot_mae_rad"],
         contact_default=True,
     )

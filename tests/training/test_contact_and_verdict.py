@@ -144,6 +144,20 @@ def test_contact_only_on_a_store_without_the_key_uses_the_detector(
     assert RunDir(default).read_summary()["frames"]["contact_only"] is False  # no key: every frame, said
 
 
+def test_positions_predicted_in_mm_are_scored_in_mm(pretrained: Path, pose_store: Path, tmp_path) -> None:
+    baselines = []
+    for unit in ("m", "mm"):
+        out = tmp_path / unit
+        r = train_tiny("pose", pose_store, out, "--representation", pretrained, "--task", "6d",
+                       "--set", "trainer.epochs=1", "--set", f"position_unit={unit}")  # fmt: skip
+        assert r.exit_code == 0, r.output
+        summary = RunDir(out).read_summary()
+        assert summary["units"]["predicted_position"] == unit
+        assert 0.3 < summary["final"]["pos_mae_mm"] < 30  # mm either way, not metres nor micrometres
+        baselines.append(summary["baseline"])
+    assert baselines[0] == pytest.approx(baselines[1], rel=1e-5)
+
+
 def test_cpu_preset_keeps_the_papers_latent_and_starts_without_a_gan() -> None:
     cfg = build_config(PretrainConfig, preset="cpu", flags={"data": {"dataset": "x"}})
     assert cfg.model.latent_shape == (3, 16, 20) and tuple(cfg.model.image_size) == (32, 40)
@@ -154,7 +168,8 @@ def test_cpu_preset_keeps_the_papers_latent_and_starts_without_a_gan() -> None:
     assert tiny.model.latent_shape == (3, 16, 20) and tiny.disc.disc_start == 50  # the tests' preset stays
     pose = build_config(PoseConfig, preset="cpu", presets=dict(JOB_KINDS["pose"].presets), flags={
         "data": {"dataset": "x"}, "representation": "r"})  # fmt: skip
-    assert pose.position_weight == 1e6 and pose.head.channels == [16, 32] and pose.trainer.epochs == 10
+    assert pose.position_unit == "mm" and pose.position_weight == 1.0
+    assert pose.head.channels == [16, 32] and pose.trainer.epochs == 10
     classify = build_config(ClassifyConfig, preset="cpu", presets=dict(JOB_KINDS["classify"].presets), flags={
         "data": {"dataset": "x"}, "representation": "r"})  # fmt: skip
     assert classify.head.channels == [16, 32]
