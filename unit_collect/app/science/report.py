@@ -21,6 +21,7 @@ PAPER = {
 ROT_TARGET = 0.6  # UniT-frozen 6D rotation MAE <= 0.6x the constant
 POS_TARGET = 0.6  # position MAE <= 0.6x the constant
 RECON_TARGET = 2.0  # unseen objects: mean-frame L1 / model L1 on contact pixels >= 2
+MARGIN = 0.05  # as training.verdict: "better than the constant" needs 5 %
 
 LABELS = {
     "unit": "UniT (frozen)",
@@ -99,6 +100,7 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
             add(f"{obj}: UniT-frozen 6D rotation <= {ROT_TARGET}x constant", "6D not run", None)
             continue
         ratio = unit["rot"]["mean"] / unit["rot_const"]
+        learned = ratio <= 1 - MARGIN  # an ordering between models no better than a constant says nothing
         add(
             f"{obj}: UniT-frozen 6D rotation <= {ROT_TARGET}x constant",
             f"{unit['rot']['mean']:.3f} vs {unit['rot_const']:.3f} rad ({ratio:.2f}x)",
@@ -110,11 +112,10 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
             if row is None:
                 add(name, f"{other} not run at this scale", None)
             else:
-                add(
-                    name,
-                    f"{unit['rot']['mean']:.3f} vs {row['rot']['mean']:.3f} rad",
-                    unit["rot"]["mean"] < row["rot"]["mean"],
-                )
+                text = f"{unit['rot']['mean']:.3f} vs {row['rot']['mean']:.3f} rad"
+                if not learned:
+                    text += " (UniT no better than the constant: the ordering says nothing)"
+                add(name, text, learned and unit["rot"]["mean"] < row["rot"]["mean"])
         pratio = unit["pos"]["mean"] / unit["pos_const"]
         add(
             f"{obj}: UniT-frozen 6D position <= {POS_TARGET}x constant",
