@@ -148,6 +148,8 @@ def markdown(results: dict[str, Any]) -> str:
     """The benchmark's report as Markdown (printed by the command, saved as table.md)."""
     scale, opts, m = results["scale"], results["options"], results["machine"]
     n_seeds = len(opts.get("seeds") or scale["seeds"])
+    done = max((len(r["seeds"]) for r in results["pose_table"]), default=0)
+    seeds_text = f"{n_seeds} seed(s)" if done == n_seeds else f"the seeds finished: {done} of {n_seeds}"
     lines = [
         f"# bench science, scale {scale['name']} ({results['date']})",
         "",
@@ -157,7 +159,7 @@ def markdown(results: dict[str, Any]) -> str:
         f"{results['timings']['data_s']:.0f} s, pretraining {results['timings']['pretrain_s']:.0f} s, pose "
         f"{results['timings']['pose_s']:.0f} s).",
         "",
-        f"## Pose on held-out episodes (contact frames; mean ± std over {n_seeds} seed(s))",
+        f"## Pose on held-out episodes (contact frames; mean ± std over {seeds_text})",
         "",
         "| object | task | backbone | epochs | rotation MAE (rad) | / constant | position MAE (mm) "
         "| / constant | "
