@@ -7,6 +7,9 @@ STAMP  := $(VENV)/.installed
 PEERS  := $(VENV)/peers
 PEERS_STAMP := $(PEERS)/.installed
 CHROMIUM ?= /usr/bin/chromium
+# Test workers: most long tests wait on subprocesses (servers, SLURM, training), so 4 fit 2 cores. A
+# module stays on one worker (--dist loadscope): its servers start once and its tests keep their order.
+TEST_WORKERS ?= 4
 
 .PHONY: install demo test lint bench screenshots clean
 
@@ -30,7 +33,7 @@ demo: install
 	$(BIN)/unit-collect demo
 
 test: install
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadscope
 
 # Rewrites the dashboard screenshots in docs/img (the browser test writes them to a temp folder otherwise).
 screenshots: install
@@ -47,6 +50,7 @@ bench: install
 	$(BIN)/unit-collect bench train --threads 1 --steps 3
 	$(BIN)/unit-collect bench policy --preset tiny --preset paper --threads 1 --steps 10
 	$(BIN)/unit-collect bench dashboard --duration 10
+	$(BIN)/unit-collect bench jobs --executor local --repeats 3
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
