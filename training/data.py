@@ -17,6 +17,7 @@ import torch
 
 from training.config import DataConfig
 from unit_collect.core import conventions as cv
+from unit_collect.core.contact import MIN_PIXELS, THRESHOLD, detect_store_contact
 from unit_collect.core.loader import LoaderError, LoaderSide, TactileDataset
 from unit_collect.core.splits import NoSavedSplit, SavedSplit, load_split, make_split
 from unit_collect.core.splits import SplitConfig as StoreSplitConfig
@@ -109,8 +110,11 @@ def open_side(
     split: SavedSplit | None,
     image_hw: tuple[int, int] | None,
     with_index: bool = False,
+    require_true: Sequence[str] = (),
+    frame_mask: np.ndarray | None = None,
 ) -> TactileDataset:
-    """The frames of one split side (``"all"`` = every active episode) at ``image_hw``."""
+    """The frames of one split side (``"all"`` = every active episode) at ``image_hw``; with
+    ``require_true`` (bool keys, e.g. ``[contact]``) only the frames where they are all True."""
     try:
         return TactileDataset(
             dataset,
@@ -119,6 +123,8 @@ def open_side(
             split=split,
             image_hw=tuple(image_hw) if image_hw else None,
             with_index=with_index,
+            require_true=require_true,
+            frame_mask=frame_mask,
         )
     except LoaderError as exc:
         raise DataError(str(exc)) from None
@@ -231,3 +237,81 @@ def smallest_key(dataset: Path) -> str:
     if not specs:
         raise DataError(f"{dataset}: the store has no data keys")
     return min(specs, key=lambda k: int(np.prod(specs[k][0], dtype=np.int64)) * specs[k][1].itemsize)
+
+
+@dataclass(frozen=True)
+class ContactChoice:
+    """Whether a job uses contact frames only, from which source, and why (said in its summary.json).
+
+    ``detected`` is the per-frame detector output (:mod:`unit_collect.core.contact`) for a store without
+    a ``contact`` key; None when the key is used or every frame is."""
+
+    contact_only: bool
+    reason: str
+    detected: np.ndarray | None = None
+
+    @property
+    def require_true(self) -> list[str]:
+        """The loader's ``require_true`` for this choice."""
+        return [cv.CONTACT_KEY] if self.contact_only and self.detected is None else []
+
+    def as_summary(self) -> dict[str, object]:
+        """The summary.json entry."""
+        out: dict[str, object] = {"contact_only": self.contact_only, "reason": self.reason}
+        if self.contact_only:
+            out["source"] = f"key '{cv.CONTACT_KEY}'" if self.detected is None else "detector"
+        if self.detected is not None:
+            out["detector"] = {
+                "threshold": THRESHOLD,
+                "min_pixels": MIN_PIXELS,
+                "frames": int(self.detected.sum()),
+            }
+        return out
+
+
+def resolve_contact_only(data: DataConfig, *, default: bool, job: str) -> ContactChoice:
+    """``data.contact_only`` resolved against the store: None = ``default`` when the store has a
+    ``contact`` key (off without one); True without the key runs the image detector
+    (:func:`unit_collect.core.contact.detect_store_contact`: each episode against its first frame)."""
+    has = cv.CONTACT_KEY in store_keys(data.dataset)
+    if data.contact_only is True and not has:
+        detected = detect_store_contact(data.dataset, key=data.image_key)
+        if not detected.any():
+            raise DataError(
+                f"{data.dataset}: data.contact_only is on, the store has no '{cv.CONTACT_KEY}' key and the "
+                f"detector (>= {MIN_PIXELS} pixels changed by > {THRESHOLD} grey levels from each "
+                "episode's first frame) found no contact frame"
+            )
+        return ContactChoice(
+            True,
+            f"data.contact_only=True; no '{cv.CONTACT_KEY}' key: detected from the images against each "
+            "episode's first frame",
+            detected,
+        )
+    if data.contact_only is not None:
+        return ContactChoice(data.contact_only, f"data.contact_only={data.contact_only} (set in the config)")
+    if not has:
+        return ContactChoice(
+            False,
+            f"the store has no '{cv.CONTACT_KEY}' key: every frame is used (data.contact_only=true detects "
+            "contact from the images)",
+        )
+    if default:
+        return ContactChoice(
+            True, f"default of the {job} job: frames without contact carry interpolated poses"
+        )
+    return ContactChoice(False, f"default of the {job} job: every frame")
+
+
+def contact_flags(ds: TactileDataset) -> np.ndarray | None:
+    """(len(ds),) bool: the ``contact`` flag of each sample's first frame, or None when the store has
+    no ``contact`` key."""
+    store = EpisodeStore.open(ds.dataset_dir, mode="r")
+    try:
+        if cv.CONTACT_KEY not in store.keys:
+            return None
+        flags = np.asarray(store.read_range(cv.CONTACT_KEY, 0, store.n_frames), dtype=bool).reshape(-1)
+    finally:
+        store.close()
+    firsts = np.array([ds.frame_indices(i)[0] for i in range(len(ds))], dtype=np.int64)
+    return flags[firsts]
