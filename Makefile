@@ -8,9 +8,9 @@ PEERS  := $(VENV)/peers
 PEERS_STAMP := $(PEERS)/.installed
 CHROMIUM ?= /usr/bin/chromium
 # Test workers: the suite's tests spend about two thirds of their time waiting (servers, SLURM, training
-# subprocesses), so 6 workers keep 2 cores busy. A module stays on one worker (--dist loadscope): its
-# servers start once and its tests keep their order.
-TEST_WORKERS ?= 6
+# subprocesses), so 4 workers keep 2 cores busy (6 measured slower: CPU-bound start-ups then time out).
+# A module stays on one worker (--dist loadscope): its servers start once, its tests keep their order.
+TEST_WORKERS ?= 4
 
 .PHONY: install demo test lint bench screenshots clean
 

@@ -28,7 +28,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
         store.add_episode(
             {TACTILE_KEY: frames, TIMESTAMP_KEY: np.arange(3) / 10.0}, EpisodeMeta(object="ball")
         )
-    with start_server(data, args=SERVER_ARGS) as proc:
+    with start_server(data, args=SERVER_ARGS, timeout_s=600) as proc:  # taxim starts slowly under load
         yield proc
 
 

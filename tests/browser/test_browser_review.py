@@ -84,7 +84,7 @@ def prepared(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[ServerP
         )
     finally:
         queue.close()
-    with start_server(data, args=SERVER_ARGS) as proc:
+    with start_server(data, args=SERVER_ARGS, timeout_s=600) as proc:  # taxim starts slowly under load
         yield proc, {"flagged": flagged, "other": other}
 
 

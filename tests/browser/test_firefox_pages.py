@@ -35,7 +35,7 @@ def ff_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProces
             {TACTILE_KEY: frames, TIMESTAMP_KEY: 1.7e9 + np.arange(4) / 10.0}, EpisodeMeta(object=obj)
         )
     store.close()
-    with start_server(data, args=SERVER_ARGS) as proc:
+    with start_server(data, args=SERVER_ARGS, timeout_s=600) as proc:
         yield proc
 
 

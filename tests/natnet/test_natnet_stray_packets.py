@@ -125,7 +125,7 @@ def test_old_frames_replayed_from_the_servers_address_never_silence_the_stream(
     while the real stream runs: no restart is believed, the stream never looks silent, each replayed
     frame is counted foreign and the log names the replay's real sender."""
     motive = start_motive()
-    client = connect_client(motive)
+    client = connect_client(motive, silence_s=30.0)  # a loaded host's own stalls are not under test
     client.wait_frame(20.0)
     n0, restarts0 = client.stats().frames, client.stats().reconnects
     replay = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

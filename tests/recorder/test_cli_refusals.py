@@ -198,10 +198,10 @@ def multicast_motive():
 def test_devices_applies_the_spec_options_in_multicast(multicast_motive: int) -> None:
     """local= names the interface that joins the group; the same parser as `record --mocap`."""
     spec = f"NATNET://127.0.0.1:{multicast_motive}?multicast=1&local=127.0.0.1"  # the scheme in any case
-    run = _run("devices", "--natnet", spec)
+    run = _run("devices", "--natnet", spec, "--listen", "10")  # a starved host may stream late
     assert run.returncode == 0, run.stdout + run.stderr[-2000:]
     assert "multicast 239.255.42.99" in run.stdout
-    frames = re.search(r"(\d+) frames in 1 s", run.stdout)
+    frames = re.search(r"(\d+) frames in 10 s", run.stdout)
     assert frames and int(frames.group(1)) > 0, run.stdout  # the rate itself is a bench figure
 
 

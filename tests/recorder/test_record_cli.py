@@ -55,7 +55,9 @@ def test_record_writes_aligned_episode_and_raw_mocap(tmp_path: Path) -> None:
     assert g.quat_angle(pose[:, 3:], truth[:, 3:]).max() < 0.01  # rad
     raw = store.raw("mocap", 0)
     t_raw = raw[TIMESTAMP_KEY]
-    assert abs((len(t_raw) - 1) / (t_raw[-1] - t_raw[0]) - 120) < 12
+    # The camera clock: frame numbers over exposure time (frames a starved client dropped do not count).
+    numbers = raw["frame_number"].astype(np.float64)
+    assert abs((numbers[-1] - numbers[0]) / (t_raw[-1] - t_raw[0]) - 120) < 6
     assert set(raw) >= {"sensor_pose", "usb_plug_pose", "sensor_valid", "usb_plug_valid", "frame_number"}
 
 

@@ -228,6 +228,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def devices(
         natnet: str | None = typer.Option(None, "--natnet", help="Test a NatNet server at HOST[:PORT]."),
         timeout: float = typer.Option(2.0, min=0.1, help="Seconds to wait for the NatNet server."),
+        listen: float = typer.Option(1.0, min=0.1, max=60.0, help="Seconds to stream from it."),
     ) -> None:
         """List the tactile sensors found here and (with --natnet) test a Motive server."""
         from hardware.errors import HardwareError, MocapSpecError
@@ -260,12 +261,12 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             f"natnet  {address}: {info.app_name} {app_version}, NatNet {version}, {mode}, data port "
             f"{info.data_port}, clock {info.clock_frequency_hz} Hz"
         )
-        # Stream for a second: rigid body names, rate, latency, tracking. The server says whether it
+        # Stream for --listen seconds: rigid body names, rate, latency, tracking. The server says whether it
         # multicasts; the spec's local= (the interface that joins the group) and up= apply.
         source.multicast = info.multicast
         try:
             with source:
-                time.sleep(1.0)
+                time.sleep(listen)
                 st = source.stats()
         except HardwareError as e:
             typer.echo(f"natnet  {address}: streaming failed: {e}", err=True)
@@ -275,7 +276,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         )
         latency = f"{st.system_latency_ms:.1f} ms" if st.system_latency_ms is not None else "n/a"
         typer.echo(
-            f"natnet  {address}: {st.frames} frames in 1 s ({st.rate_hz:.0f} Hz), drops {st.drops}, "
+            f"natnet  {address}: {st.frames} frames in {listen:g} s ({st.rate_hz:.0f} Hz), drops {st.drops}, "
             f"malformed {st.malformed}, foreign {st.foreign}, system latency {latency}; "
             f"rigid bodies: {tracking}"
         )
