@@ -89,9 +89,33 @@ def get_taxim():  # -> taxim's TaximJax (left untyped: jax is an optional depend
     if late:
         log.warning("jax started before the simulator: its frames may vary by a few grey levels per run")
     log.info("starting taxim (GelSight Mini calibration, jax %s)", jax.default_backend())
-    with warnings.catch_warnings():  # taxim passes jit's deprecated `device=`: its business, not the user's
-        warnings.simplefilter("ignore", DeprecationWarning)
-        return taxim.Taxim(calib_folder=taxim.CALIB_GELSIGHT_MINI, backend="jax", device="cpu")
+    import taxim.taxim_jax as taxim_jax
+
+    # taxim builds its shadow table with jnp.array on nested Python lists, which jax converts element by
+    # element (~4.5 s of every start); through numpy first the same float32 table takes milliseconds.
+    jnp = taxim_jax.jnp
+    taxim_jax.jnp = _ListsThroughNumpy(jnp)
+    try:
+        with warnings.catch_warnings():  # taxim passes jit's deprecated `device=`: its business, not ours
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return taxim.Taxim(calib_folder=taxim.CALIB_GELSIGHT_MINI, backend="jax", device="cpu")
+    finally:
+        taxim_jax.jnp = jnp
+
+
+class _ListsThroughNumpy:
+    """``jax.numpy`` whose ``array`` converts a Python list with numpy first (same values, same dtype)."""
+
+    def __init__(self, jnp: object) -> None:
+        self._jnp = jnp
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._jnp, name)
+
+    def array(self, obj: object, *args: object, **kwargs: object) -> object:
+        if isinstance(obj, list):
+            obj = np.asarray(obj)
+        return self._jnp.array(obj, *args, **kwargs)
 
 
 def pixel_mm_at(width: int) -> float:
