@@ -34,7 +34,7 @@ demo: install
 	$(BIN)/unit-collect demo
 
 test: install
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadscope --durations=25
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadscope --no-loadscope-reorder --durations=25
 
 # Rewrites the dashboard screenshots in docs/img (the browser test writes them to a temp folder otherwise).
 screenshots: install

@@ -7,10 +7,8 @@ The parent keeps the other end. In the child, :func:`watch_parent` sets a stop e
 sends ``"stop"``, closes its end, or dies (the kernel closes the socket then; the parent pid changing
 says the same), so a SIGKILLed recorder leaves no device process behind.
 
-A device process may ask for a higher CPU priority (:func:`raise_priority`): capture must not starve
-behind a training job or a busy desktop. Below niceness 0 that needs root, ``CAP_SYS_NICE`` or an
-``RLIMIT_NICE`` allowance (``/etc/security/limits.conf``: ``@video - nice -10``); without it the process
-runs at normal priority and says so once.
+A device process may ask for a higher CPU priority (:mod:`hardware.priority`): capture must not starve
+behind a training job or a busy desktop.
 """
 
 from __future__ import annotations
@@ -29,9 +27,6 @@ from typing import Any
 from hardware.errors import HardwareError
 
 log = logging.getLogger(__name__)
-
-#: Niceness device processes ask for (0 = normal; negative = before normal processes).
-DEVICE_NICE = -10
 
 
 def start_child(module: str) -> tuple[subprocess.Popen, Connection]:
@@ -107,22 +102,6 @@ def send(conn: Connection, message: tuple[str, Any]) -> None:
     except Exception:
         kind, payload = message
         conn.send((kind, HardwareError(f"{type(payload).__name__}: {payload}")))
-
-
-def raise_priority(nice: int | None) -> int:
-    """Ask for niceness ``nice`` (``None``: leave it); returns the niceness the process has."""
-    if nice is not None and nice != os.getpriority(os.PRIO_PROCESS, 0):
-        try:
-            os.setpriority(os.PRIO_PROCESS, 0, nice)
-        except OSError as exc:
-            log.info(
-                "running at normal priority (niceness %d not allowed: %s); allow it with an RLIMIT_NICE "
-                "line in /etc/security/limits.conf, e.g. '@video - nice %d'",
-                nice,
-                exc.strerror,
-                nice,
-            )
-    return os.getpriority(os.PRIO_PROCESS, 0)
 
 
 def await_message(proc: subprocess.Popen, conn: Connection, what: str, timeout_s: float) -> Any:

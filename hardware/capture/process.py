@@ -25,9 +25,10 @@ import time
 from multiprocessing.connection import Connection
 from typing import Any
 
-from hardware.capture.child import DEVICE_NICE, await_message, start_child, stop_child
+from hardware.capture.child import await_message, start_child, stop_child
 from hardware.capture.ring import FrameRing
 from hardware.errors import DeviceDisconnected, ReadTimeout
+from hardware.priority import DEVICE_NICE
 from hardware.sensor import SensorInfo, SensorStats, TactileFrame, TactileSensor, open_sensor
 
 log = logging.getLogger(__name__)
@@ -41,7 +42,7 @@ class ProcessSensor(TactileSensor):
     ``options`` must pickle (they cross into the process). ``ring_s`` is how many seconds of frames the
     ring holds at the sensor's nominal rate (at least 16 frames); ``start_timeout_s`` bounds the start
     (the simulator compiles its renderer first: seconds, a minute on a loaded machine); ``nice`` is the
-    CPU priority the process asks for (see :func:`hardware.capture.child.raise_priority`; ``None``:
+    CPU priority the process asks for (see :func:`hardware.priority.raise_priority`; ``None``:
     normal).
     """
 

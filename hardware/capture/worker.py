@@ -19,9 +19,10 @@ import time
 from multiprocessing.connection import Connection
 from typing import Any
 
-from hardware.capture.child import raise_priority, send, watch_parent
+from hardware.capture.child import send, watch_parent
 from hardware.capture.ring import FrameRing
 from hardware.errors import DeviceDisconnected, ReadTimeout
+from hardware.priority import raise_priority
 
 log = logging.getLogger(__name__)
 

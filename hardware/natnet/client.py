@@ -37,6 +37,7 @@ from hardware.mocap import MocapFrame, MocapSource, MocapStats, RigidBodySample
 from hardware.natnet import protocol as nn
 from hardware.natnet.clock import ClockSync
 from hardware.natnet.spec import check_port
+from hardware.priority import raise_thread_priority
 from unit_collect.core.geometry import y_up_to_z_up
 
 if TYPE_CHECKING:
@@ -369,6 +370,7 @@ class NatNetClient(MocapSource):
 
     # --- the receive thread ------------------------------------------------------------------------------
     def _receive_loop(self) -> None:
+        raise_thread_priority()  # frames are read as they come, whatever else the process does
         while not self._stop.is_set():
             try:
                 sockets = [s for s in (self._cmd, self._data) if s is not None]

@@ -8,8 +8,11 @@ A window rather than an all-time minimum lets the estimate follow the drift betw
 (tens of ppm: with a 10 s window the lag is at most a few tenths of a millisecond).
 
 Clock jumps (NTP stepping this host's clock, Motive restarting its clock) are detected and the window
-restarts: a sample far below the minimum is taken at once; samples far above it must persist for a
-while, so that one packet stuck behind a stalled process does not move the estimate.
+restarts: a sample far below the minimum is taken at once; samples far above it must persist for
+``confirm_s`` of receive time (and ``confirm`` packets), so that the backlog a stalled process reads in
+one burst (every packet of it late, all received within milliseconds) does not move the estimate. A
+count alone did: a 0.4 s stall of a loaded dashboard gave 50 late packets at once, two restarts
+(forward, then back) and seconds of poses that failed to align.
 """
 
 from __future__ import annotations
@@ -25,7 +28,13 @@ class ClockSync:
     """Sliding-window minimum estimate of ``host time - server time``, in seconds."""
 
     def __init__(
-        self, frequency_hz: int, *, window_s: float = 10.0, jump_s: float = 0.25, confirm: int = 12
+        self,
+        frequency_hz: int,
+        *,
+        window_s: float = 10.0,
+        jump_s: float = 0.25,
+        confirm: int = 12,
+        confirm_s: float = 1.0,
     ) -> None:
         if frequency_hz <= 0:
             raise ValueError(f"clock frequency must be positive, got {frequency_hz}")
@@ -33,10 +42,12 @@ class ClockSync:
         self.window_s = window_s
         self.jump_s = jump_s
         self.confirm = confirm
+        self.confirm_s = confirm_s
         self.resets = 0
         self.samples = 0  # packets observed since the last (re)start of the estimate
         self._window: deque[tuple[float, float]] = deque()  # (monotonic s, offset s), offsets increasing
         self._above = 0  # consecutive samples far above the minimum
+        self._above_since = 0.0  # receive time of the first of them
 
     @property
     def offset_s(self) -> float | None:
@@ -57,8 +68,10 @@ class ClockSync:
                 self._restart(f"offset fell by {current - sample:.3f} s")
             elif sample > current + self.jump_s:
                 self._above += 1
-                if self._above < self.confirm:
-                    return  # a late packet, or the first of a jump: wait for more
+                if self._above == 1:
+                    self._above_since = t_received
+                if self._above < self.confirm or t_received - self._above_since < self.confirm_s:
+                    return  # late packets, or the start of a jump: wait until it persists
                 self._restart(f"offset rose by {sample - current:.3f} s")
             else:
                 self._above = 0

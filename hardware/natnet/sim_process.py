@@ -18,15 +18,14 @@ import threading
 from multiprocessing.connection import Connection
 
 from hardware.capture.child import (
-    DEVICE_NICE,
     await_message,
-    raise_priority,
     send,
     start_child,
     stop_child,
     watch_parent,
 )
 from hardware.natnet.sim_motive import SimMotive, SimMotiveConfig
+from hardware.priority import DEVICE_NICE, raise_priority
 
 log = logging.getLogger(__name__)
 

@@ -15,11 +15,13 @@ from pathlib import Path
 
 import pytest
 
+from unit_collect.app.service.launch import wait_for_viewer
+
 DOCS_IMG = Path(__file__).resolve().parents[2] / "docs" / "img"
 #: `make screenshots` sets this to docs/img to refresh the docs' images; tests write to a temp folder.
 REFRESH = os.environ.get("UNIT_COLLECT_SCREENSHOTS")
 SCREENSHOTS = Path(REFRESH) if REFRESH else Path(tempfile.mkdtemp(prefix="dashboard-screenshots-"))
-pytestmark = pytest.mark.browser
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 HOSTILE_LABEL = '<img src=x onerror="window.pwned=1">nut'
 
@@ -39,15 +41,6 @@ def wait_until(condition, timeout_s: float) -> None:
     while not condition():
         assert time.monotonic() < deadline, "timed out"
         time.sleep(0.2)
-
-
-def viser_connected(page, iframe: str) -> None:
-    """The 3D view drew its canvas and its WebSocket (relayed at /viewer) delivered the scene: messages
-    from viser's server reached its client (counted by viewer-frame.js, which the relay loads first)."""
-    frame = page.frame_locator(iframe)
-    frame.locator("canvas").first.wait_for(timeout=90_000)
-    viewer = next(f for f in page.frames if f.url.split("?")[0].endswith("/viewer/") and f.parent_frame)
-    viewer.wait_for_function("window.unitViewer && window.unitViewer.messages >= 1", timeout=60_000)
 
 
 def open_page(page, server, name: str) -> None:
@@ -92,7 +85,7 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
         "document.querySelector('.rec-dot').textContent.match(/REC ([3-9]|\\d\\d)/)", timeout=20_000
     )
     assert page.get_attribute("#viewer-live", "src") == "/viewer/"  # same origin, relayed by the service
-    viser_connected(page, "#viewer-live")
+    wait_for_viewer(page, "#viewer-live", 90_000)
     shot(page, "collect")
     # Software WebGL (no GPU here) costs the test machine's CPU: hide the 3D view until the next shot.
     page.click("#viewer-toggle-live")
@@ -165,7 +158,7 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     end = min(1 + 10, stored - 1) - 1
     page.wait_for_selector(f"text=kept 1–{end}")
     page.click("#viewer-toggle-episode")  # show the episode's poses in 3D for the screenshot
-    viser_connected(page, "#viewer-episode")
+    wait_for_viewer(page, "#viewer-episode", 90_000)
     shot(page, "episodes")
     labelled = api(server, "/api/datasets/e2e/episodes/0")
     user_tags = [t for t in labelled["tags"] if t not in labelled["quality_tags"]]  # e.g. mocap_silent stays

@@ -23,7 +23,7 @@ from unit_collect.app.service.launch import ServerProcess, start_server
 from unit_collect.core.conventions import POSE6D_KEY, POSE_VALID_KEY, TACTILE_KEY, TIMESTAMP_KEY
 from unit_collect.core.store import EpisodeMeta, EpisodeStore
 
-pytestmark = pytest.mark.browser
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
 SERVER_ARGS = ["--sensor", "sim", "--mocap", "sim", "--sim-render-size", "60x80", "--sim-mocap-rate", "30"]
 STAND_IN = [sys.executable, str(Path(__file__).parents[1] / "service" / "stand_in_trainer.py")]
 N = 20

@@ -49,6 +49,7 @@ def firefox() -> Iterator[Firefox]:
 
 
 @pytest.mark.browser
+@pytest.mark.slow
 def test_every_page_works_in_firefox(firefox: Firefox, ff_server: ServerProcess, tmp_path: Path) -> None:
     for page in ("collect", "episodes", "splits", "jobs"):
         firefox.goto(f"{ff_server.base}/#{page}")

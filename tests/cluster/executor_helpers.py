@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import os
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import pytest
 import yaml
@@ -16,13 +14,13 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tests" / "service"))
 
 from service_helpers import make_dataset  # noqa: E402
+from slurm_cluster import wait_until  # noqa: E402
 
 from unit_collect.app.jobs import JobQueue  # noqa: E402
 from unit_collect.app.jobs.settings import load_settings, make_executor  # noqa: E402
 
 #: The job queue's stand-in trainer (tests/service): the trainer's process contract without torch.
 STAND_IN = [sys.executable, str(ROOT / "tests" / "service" / "stand_in_trainer.py")]
-T = TypeVar("T")
 
 __all__ = [
     "ROOT",
@@ -75,16 +73,3 @@ def slurm_queue(folder: Path, config: Path, *, command: list[str] | None = None)
     )
     queue.start()
     return queue
-
-
-def wait_until(what: str, predicate: Callable[[], T], timeout: float = 240.0) -> T:
-    """Poll ``predicate`` (with backoff) until it returns something truthy; TimeoutError naming ``what``."""
-    deadline, delay = time.monotonic() + timeout, 0.1
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"{what}: not within {timeout:.0f} s")
-        time.sleep(delay)
-        delay = min(delay * 1.5, 1.0)

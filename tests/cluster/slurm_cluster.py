@@ -42,11 +42,14 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 import pytest
+
+T = TypeVar("T")
 
 DAEMONS = ("munged", "slurmctld", "slurmd")
 CLIENTS = ("sbatch", "srun", "squeue", "scontrol", "scancel", "sinfo")
@@ -104,6 +107,19 @@ def _node_memory_mb() -> int:
     with open("/proc/meminfo") as f:
         total_kib = next(int(line.split()[1]) for line in f if line.startswith("MemTotal:"))
     return max(256, int(total_kib / 1024 * 0.8))
+
+
+def wait_until(what: str, predicate: Callable[[], T], timeout: float = 240.0) -> T:
+    """Poll ``predicate`` (with backoff) until it returns something truthy; TimeoutError naming ``what``."""
+    deadline, delay = time.monotonic() + timeout, 0.1
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{what}: not within {timeout:.0f} s")
+        time.sleep(delay)
+        delay = min(delay * 1.5, 1.0)
 
 
 def free_port() -> int:

@@ -23,6 +23,7 @@ from slurm_cluster import (
     free_port,
     parse_scontrol_line,
     unavailable_reason,
+    wait_until,
 )
 
 # A Python process that logs the signals it gets (CONT, TERM, USR1, INT) with a time stamp, then on
@@ -61,18 +62,6 @@ dist.destroy_process_group()
 
 def timing(what: str, seconds: float) -> None:
     print(f"TIMING {what}: {seconds:.2f} s", flush=True)
-
-
-def wait_until(predicate, timeout: float, what: str):
-    deadline, delay = time.monotonic() + timeout, 0.1
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"{what} not within {timeout:.0f} s")
-        time.sleep(delay)
-        delay = min(delay * 1.5, 2.0)
 
 
 def log_lines(path: Path) -> list[str]:
@@ -190,7 +179,7 @@ def test_scancel_sends_term_then_kill_after_killwait(slurm_cluster: SlurmCluster
     # GRACE longer than KillWait: the process handles SIGTERM but does not exit, so slurmstepd SIGKILLs it.
     job, log = signal_job(slurm_cluster, tmp_path, grace=60)
     slurm_cluster.wait_for(job, "RUNNING")
-    wait_until(lambda: "start" in events(log), 120, "logger start")
+    wait_until("logger start", lambda: "start" in events(log), 120)
     t0 = time.time()
     slurm_cluster.run("scancel", str(job))
     info = slurm_cluster.wait_for(job, "CANCELLED", timeout=120)
@@ -210,7 +199,7 @@ def test_scancel_graceful_exit_and_signal_only(slurm_cluster: SlurmCluster, tmp_
     # Plain scancel; the process exits 3 quickly on SIGTERM: the job is still CANCELLED.
     job, log = signal_job(slurm_cluster, tmp_path, grace=0.2)
     slurm_cluster.wait_for(job, "RUNNING")
-    wait_until(lambda: "start" in events(log), 120, "logger start")
+    wait_until("logger start", lambda: "start" in events(log), 120)
     slurm_cluster.run("scancel", str(job))
     info = slurm_cluster.wait_for(job, "CANCELLED")
     assert "exit 3" in events(log), log_lines(log)
@@ -219,7 +208,7 @@ def test_scancel_graceful_exit_and_signal_only(slurm_cluster: SlurmCluster, tmp_
     # scancel --signal=TERM without --batch: only job *steps* are signalled; a batch-only job gets nothing.
     job2, log2 = signal_job(slurm_cluster, tmp_path, grace=0.2)
     slurm_cluster.wait_for(job2, "RUNNING")
-    wait_until(lambda: "start" in events(log2), 120, "logger start")
+    wait_until("logger start", lambda: "start" in events(log2), 120)
     slurm_cluster.run("scancel", "--signal=TERM", str(job2))
     time.sleep(3)
     assert "got TERM" not in events(log2)
@@ -242,7 +231,7 @@ def test_time_limit_signal_ahead_then_timeout(slurm_cluster: SlurmCluster, tmp_p
     job, log = signal_job(slurm_cluster, tmp_path, "--time=0:01", "--signal=B:USR1@45", grace=60)
     running = slurm_cluster.wait_for(job, "RUNNING")
     assert running["TimeLimit"] == "00:01:00", running
-    wait_until(lambda: "start" in events(log), 120, "logger start")
+    wait_until("logger start", lambda: "start" in events(log), 120)
     info = slurm_cluster.wait_for(job, "TIMEOUT", timeout=240)
     ev = events(log)
     start = ev["start"]
@@ -260,7 +249,7 @@ def test_requeue_restarts_same_job_id_with_restart_count(slurm_cluster: SlurmClu
     # --open-mode=append: a requeued job truncates its output file otherwise (the first run's log is lost).
     job, log = signal_job(slurm_cluster, tmp_path, "--open-mode=append", grace=0)
     slurm_cluster.wait_for(job, "RUNNING")
-    wait_until(lambda: "start" in events(log), 120, "logger start")
+    wait_until("logger start", lambda: "start" in events(log), 120)
     t0 = time.monotonic()
     slurm_cluster.run("scontrol", "requeue", str(job))
     held = slurm_cluster.wait_for(job, "PENDING")
@@ -270,7 +259,7 @@ def test_requeue_restarts_same_job_id_with_restart_count(slurm_cluster: SlurmClu
     assert held["Reason"] in ("BeginTime", "None"), held
     slurm_cluster.run("scontrol", "update", f"JobId={job}", "StartTime=now")
     slurm_cluster.wait_for(job, "RUNNING", timeout=120)
-    wait_until(lambda: len([x for x in log_lines(log) if " start " in x]) == 2, 120, "second start")
+    wait_until("second start", lambda: len([x for x in log_lines(log) if " start " in x]) == 2, 120)
     timing("scontrol requeue -> running again (with StartTime=now)", time.monotonic() - t0)
     starts = [x.split(" ", 1)[1] for x in log_lines(log) if " start " in x]
     assert starts == [f"start job={job} restart=none", f"start job={job} restart=1"], log_lines(log)
@@ -439,7 +428,7 @@ def test_dependency_chain(slurm_cluster: SlurmCluster, tmp_path: Path):
     assert slurm_cluster.wait_for(anyway, FINAL_STATES)["JobState"] == "COMPLETED"
     # afterok on a failed parent never runs: it stays PENDING (the queue must cancel it itself).
     never = wait_until(
-        lambda: (j := slurm_cluster.job(ok)) and j["Reason"] == "DependencyNeverSatisfied" and j, 60, "never"
+        "never", lambda: (j := slurm_cluster.job(ok)) and j["Reason"] == "DependencyNeverSatisfied" and j, 60
     )
     assert never["JobState"] == "PENDING" and never["Dependency"] == f"afterok:{parent}(failed)"
     assert not (tmp_path / "ok.out").exists()
@@ -494,7 +483,7 @@ def test_min_job_age_purges_finished_jobs(tmp_path: Path):
         job = cluster.sbatch("-o", str(tmp_path / "x.out"), "--wrap", "true")
         cluster.wait_for(job, FINAL_STATES)
         t_end = time.monotonic()
-        wait_until(lambda: cluster.job(job) is None, 240, "purge of the finished job")
+        wait_until("purge of the finished job", lambda: cluster.job(job) is None, 240)
         timing("MinJobAge=2: COMPLETED -> unknown to scontrol", time.monotonic() - t_end)
         p = cluster.run("scontrol", "show", "job", str(job), check=False)
         assert p.returncode != 0 and "Invalid job id" in p.stderr
@@ -511,7 +500,7 @@ def test_teardown_stops_everything_and_removes_the_folder(tmp_path: Path):
         cluster.sbatch("-o", "/dev/null", "--wrap", f"while [ ! -e {gate} ]; do sleep 0.2; done")
         job = cluster.sbatch("-o", "/dev/null", "--wrap", "setsid bash -c 'sleep 600 & disown' ; sleep 600")
         cluster.wait_for(job, "RUNNING")
-        wait_until(lambda: len(_sleepers(cluster.stray_pids())) >= 2, 60, "job processes visible")
+        wait_until("job processes visible", lambda: len(_sleepers(cluster.stray_pids())) >= 2, 60)
     assert not root.exists()
     for name, pid in pids.items():
         assert not Path(f"/proc/{pid}").exists() or _is_zombie(pid), name

@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from tactile_frames import write_frames
 
 from hardware.capture import FrameRing, ProcessSensor
 from hardware.capture.ring import shm_dir
@@ -46,12 +47,7 @@ def _until(predicate, timeout_s: float) -> bool:
 
 @pytest.fixture
 def frames_folder(tmp_path: Path) -> Path:
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    rng = np.random.default_rng(0)
-    for i in range(10):
-        cv2.imwrite(str(folder / f"{i:03d}.png"), rng.integers(0, 255, TACTILE_SHAPE, dtype=np.uint8))
-    return folder
+    return write_frames(tmp_path / "frames")
 
 
 def _rings() -> set[str]:

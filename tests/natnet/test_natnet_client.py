@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import os
 import socket
+import threading
 import time
 
 import natnet
 import numpy as np
 import pytest
 from natnet_helpers import until
+from priority_probe import expected_device_nice
 
 from hardware.errors import DeviceNotFound, UnknownRigidBody
 from hardware.mocap import MocapFrame, MocapSpecError, open_mocap
@@ -300,7 +303,8 @@ def test_frame_numbers_going_back_mean_a_restart() -> None:
 
 
 def test_host_clock_jump_restarts_the_estimate(caplog) -> None:
-    """NTP steps this host's clock 5 s forward mid-stream: pose times follow once the jump is confirmed."""
+    """NTP steps this host's clock 5 s forward mid-stream: pose times follow once the jump is confirmed
+    (a second of packets all late by it)."""
     from hardware.natnet.sim_motive import SimMotive
 
     motive = SimMotive(SimMotiveConfig(command_port=0, data_port=0))
@@ -309,12 +313,12 @@ def test_host_clock_jump_restarts_the_estimate(caplog) -> None:
     client.handle_packet(nn.pack_server_info(motive.server_info), t0)
     client.handle_packet(nn.pack_model_defs(motive.model_defs, (4, 1)), t0)
     latency = 0.0035  # mid-exposure to arrival
-    for k in range(1, 41):
+    for k in range(1, 181):  # 1.5 s at 120 Hz, the host clock 5 s ahead after the first 20 frames
         jump = 5.0 if k > 20 else 0.0
         client.handle_packet(motive.frame_packet(k), motive.exposure_time(k) + latency + jump)
     assert client.stats().clock_resets == 1 and "clock jump" in caplog.text
     last = client.latest
-    assert abs(last.t_exposure - (motive.exposure_time(40) + 5.0)) < 2e-3
+    assert abs(last.t_exposure - (motive.exposure_time(180) + 5.0)) < 2e-3
 
 
 def test_specs_are_case_insensitive_and_refuse_ipv6_and_bad_options() -> None:
@@ -362,3 +366,14 @@ def test_packets_are_stamped_when_they_arrive_not_when_they_are_read() -> None:
         rx.close()
         tx.close()
     assert sent - 0.01 <= stamp < read - 0.4, "the arrival time, half a second before the read"
+
+
+def test_the_receive_thread_alone_asks_for_the_device_priority() -> None:
+    """hardware.priority: the NatNet receiver reads frames before the rest of its process runs (at
+    DEVICE_NICE where the system allows it); the process around it keeps its niceness."""
+    own, expected = os.getpriority(os.PRIO_PROCESS, 0), expected_device_nice()
+    with open_mocap("sim", sim=SimMotiveConfig(seed=1), bodies=["sensor", "usb_plug"]) as mocap:
+        assert until(lambda: mocap.stats().frames > 0, 30.0)
+        (tid,) = [t.native_id for t in threading.enumerate() if t.name == "natnet-receive"]
+        assert os.getpriority(os.PRIO_PROCESS, tid) == expected
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == own

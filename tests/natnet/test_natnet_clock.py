@@ -37,14 +37,26 @@ def test_window_follows_drift() -> None:
 
 
 def test_backward_jump_is_taken_at_once_forward_jump_after_confirmation() -> None:
-    clock = ClockSync(F, jump_s=0.25, confirm=5)
+    clock = ClockSync(F, jump_s=0.25, confirm=5, confirm_s=0.5)
     _feed(clock, 100.0, np.full(50, 0.001))
     _feed(clock, 99.0, np.full(1, 0.001), t0=0.5)  # host clock stepped back 1 s
     assert clock.offset_s == pytest.approx(99.001) and clock.resets == 1
-    _feed(clock, 101.0, np.full(3, 0.001), t0=0.6)  # a few late packets (or the start of a jump)
+    _feed(clock, 101.0, np.full(30, 0.001), t0=0.6)  # 0.3 s of late packets (or the start of a jump)
     assert clock.offset_s == pytest.approx(99.001) and clock.resets == 1
-    _feed(clock, 101.0, np.full(5, 0.001), t0=0.7)  # it persists: a real jump
+    _feed(clock, 101.0, np.full(30, 0.001), t0=0.9)  # it persists past confirm_s: a real jump
     assert clock.offset_s == pytest.approx(101.001) and clock.resets == 2
+
+
+def test_a_stalled_reader_s_backlog_never_moves_the_estimate() -> None:
+    """A process that did not read its socket for 0.8 s reads 100 late packets at once: each far above
+    the offset, all received within a few ms. That is lateness, not a jump: no restart."""
+    clock = ClockSync(F, jump_s=0.25)
+    _feed(clock, 100.0, np.full(200, 0.001))  # 2 s of packets at 100 Hz, 1 ms delay
+    read_at = 2.0 + 0.8 + 100.0
+    for i in range(100):  # sent from 2.0 s to 2.99 s, all read at 2.8 s (plus a few us each)
+        server_s = 2.0 + i / 100
+        clock.observe(round(server_s * F), max(read_at + i * 1e-5, server_s + 100.001), now_mono=2.8)
+    assert clock.resets == 0 and clock.offset_s == pytest.approx(100.001)
 
 
 def test_errors() -> None:

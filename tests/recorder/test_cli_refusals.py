@@ -10,9 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-import cv2
-import numpy as np
 import pytest
+from tactile_frames import write_frames
 
 from hardware.natnet.client import probe_natnet
 from unit_collect.app.recorder import TAG_MOCAP_SILENT
@@ -43,12 +42,7 @@ def _one_error_line(run: subprocess.CompletedProcess[str], starts: str) -> str:
 @pytest.fixture
 def frames(tmp_path: Path) -> Path:
     """A folder of stored-size tactile frames: the `video:` sensor replays them (no taxim start-up)."""
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    rng = np.random.default_rng(0)
-    for i in range(10):
-        cv2.imwrite(str(folder / f"{i:03d}.png"), rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
-    return folder
+    return write_frames(tmp_path / "frames")
 
 
 @pytest.mark.parametrize("duration", ["inf", "1e308", "nan"])

@@ -9,9 +9,9 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
+from tactile_frames import write_frames
 
 from unit_collect.core import geometry as g
 from unit_collect.core.conventions import POSE6D_KEY, POSE_VALID_KEY, TIMESTAMP_KEY, TRUE_POSE6D_KEY
@@ -64,11 +64,7 @@ def test_record_writes_aligned_episode_and_raw_mocap(tmp_path: Path) -> None:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_signal_ends_the_episode_cleanly(tmp_path: Path, sig: signal.Signals) -> None:
     """A replayed image folder (the real frame path, no taxim start-up) with the simulated Motive."""
-    frames = tmp_path / "frames"
-    frames.mkdir()
-    rng = np.random.default_rng(0)
-    for i in range(10):
-        cv2.imwrite(str(frames / f"{i:03d}.png"), rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
+    frames = write_frames(tmp_path / "frames")
     dataset = tmp_path / "plug"
     cmd = [CLI, "record", str(dataset), "--object", "usb_plug", "--duration", "60", "--health-every", "0.3"]
     cmd += ["--sensor", f"video:{frames}", "--mocap", "sim"]
@@ -102,6 +98,7 @@ def test_signal_ends_the_episode_cleanly(tmp_path: Path, sig: signal.Signals) ->
     assert len(store.raw("mocap", 0)[TIMESTAMP_KEY]) > 10
 
 
+@pytest.mark.slow
 def test_bench_capture_runs_and_reports_its_figures(tmp_path: Path) -> None:
     """A smoke run of the benchmark's recording part (figures are measured, never asserted here). The
     --json file's folder does not exist yet: it is made before the run, so the figures are not lost."""

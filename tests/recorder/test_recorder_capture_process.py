@@ -5,32 +5,25 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
+from priority_probe import expected_device_nice
 from recorder_fakes import FakeMocap
+from tactile_frames import write_frames
 
 from hardware.capture import ProcessSensor
 from unit_collect.app.recorder import TAG_SENSOR_DISCONNECTED, Recorder, RecorderConfig
-from unit_collect.core.conventions import TACTILE_SHAPE, TIMESTAMP_KEY
+from unit_collect.core.conventions import TIMESTAMP_KEY
 from unit_collect.core.store import EpisodeMeta, EpisodeStore
-
-
-def _folder(tmp_path: Path) -> Path:
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    rng = np.random.default_rng(1)
-    for i in range(10):
-        cv2.imwrite(str(folder / f"{i:03d}.png"), rng.integers(0, 255, TACTILE_SHAPE, dtype=np.uint8))
-    return folder
 
 
 def test_a_killed_capture_process_ends_the_episode_and_keeps_its_frames(
     store: EpisodeStore, scenario, tmp_path: Path
 ) -> None:
-    sensor = ProcessSensor(f"video:{_folder(tmp_path)}", rate_hz=20.0)
+    sensor = ProcessSensor(f"video:{write_frames(tmp_path / 'frames', seed=1)}", rate_hz=20.0)
     with Recorder(store, sensor, FakeMocap(scenario), RecorderConfig()) as rec:
         rec.start_episode(EpisodeMeta(object="usb_plug"), duration_s=60)
         deadline = time.monotonic() + 30
@@ -49,3 +42,25 @@ def test_a_killed_capture_process_ends_the_episode_and_keeps_its_frames(
     assert len(t) == meta.n_frames >= 5 and np.all(np.diff(t) > 0)
     assert meta.extra["recording"]["frames"] == meta.n_frames
     assert not sensor.is_connected
+
+
+def test_capture_the_ticks_the_writer_and_nothing_else_ask_for_the_device_priority(
+    store: EpisodeStore, scenario, tmp_path: Path
+) -> None:
+    """hardware.priority: the capture process and the recorder's tick and writer threads run at
+    DEVICE_NICE where the system allows it (normal priority otherwise); the rest of this process keeps
+    its own niceness, so a web server around the recorder is not raised with it."""
+    own, expected = os.getpriority(os.PRIO_PROCESS, 0), expected_device_nice()
+    sensor = ProcessSensor(f"video:{write_frames(tmp_path / 'frames')}", rate_hz=20.0)
+    with Recorder(store, sensor, FakeMocap(scenario), RecorderConfig()) as rec:
+        rec.start_episode(EpisodeMeta(object="usb_plug"), duration_s=60)
+        deadline = time.monotonic() + 30
+        while rec.status().episode_frames < 3:
+            assert time.monotonic() < deadline, rec.status()
+            time.sleep(0.1)
+        threads = {t.name: t.native_id for t in threading.enumerate()}
+        assert sensor.niceness == expected
+        for name in ("recorder-ticks", "recorder-writer"):
+            assert os.getpriority(os.PRIO_PROCESS, threads[name]) == expected, name
+        assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == own
+        rec.stop()

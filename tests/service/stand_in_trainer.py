@@ -36,6 +36,7 @@ def main(argv: list[str]) -> int:
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     print(f"stand-in {kind} on {dataset} from step {start} (resume={resume})", flush=True)
+    print(f"stand-in niceness {os.getpriority(os.PRIO_PROCESS, 0)}", flush=True)
     for step in range(start + 1, steps + 1):
         if stop["now"]:
             run.write_progress(

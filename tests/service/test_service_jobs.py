@@ -15,6 +15,8 @@ from pathlib import Path
 import pytest
 
 from unit_collect.app.jobs import JobQueue, JobState, build_job_config
+from unit_collect.app.jobs.executor import ExecutorError
+from unit_collect.app.jobs.settings import load_settings, make_executor
 
 STAND_IN = [sys.executable, str(Path(__file__).with_name("stand_in_trainer.py"))]
 
@@ -56,6 +58,30 @@ def test_job_runs_with_validated_config_file_and_argv(queue: JobQueue, tmp_path:
     # The log opens with the command a user can paste, whatever launcher the queue uses.
     assert f"\n$ unit-collect train pretrain {tmp_path / 'ds'} --out {run} --config" in text
     assert queue.read_progress(job.id).state == "done"
+
+
+def test_local_jobs_run_at_a_lower_priority_unless_the_config_says_otherwise(tmp_path: Path) -> None:
+    """The training job leaves the CPU to capture and the dashboard: niceness 10 by default (the
+    executor config's ``local: {nice: N}`` sets it; 0 keeps the server's own)."""
+    config = tmp_path / "executor.yaml"
+    own = os.getpriority(os.PRIO_PROCESS, 0)
+    for text, expected in (("", max(own, 10)), ("local: {nice: 0}\n", own)):
+        config.write_text(text)
+        executor = make_executor("local", load_settings(config))
+        folder = tmp_path / f"nice-{expected}"
+        q = JobQueue(
+            folder / "jobs.sqlite", folder / "runs", command=STAND_IN, poll_s=0.05, executor=executor
+        )
+        q.start()
+        try:
+            job = q.submit("pretrain", _config(tmp_path), dataset=tmp_path / "ds")
+            assert q.wait(job.id, timeout_s=60).state == JobState.SUCCEEDED
+            assert f"stand-in niceness {expected}\n" in q.read_log(job.id)[0]
+        finally:
+            q.close()
+    config.write_text("local: {nice: 25}\n")
+    with pytest.raises(ExecutorError, match=r"local\.nice"):
+        load_settings(config)
 
 
 def test_streaming_reads_hold_back_a_line_or_character_still_being_written(

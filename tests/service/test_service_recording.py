@@ -162,6 +162,7 @@ def test_one_recording_across_clients_survives_a_viewer_dropping(server) -> None
     assert store.n_episodes == 2 and store.episode_meta(1).deleted and not store.episode_meta(0).deleted
 
 
+@pytest.mark.slow
 def test_the_dashboard_and_the_cli_keep_the_same_provenance(server, tmp_path: Path) -> None:
     """One metadata builder for both front ends: an episode recorded from the dashboard carries every
     field an episode of `unit-collect record` with the same rig carries, with the same values where

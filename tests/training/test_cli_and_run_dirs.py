@@ -38,6 +38,7 @@ def test_every_train_command_has_help_from_the_console_script(command: str) -> N
 
 
 # pretrain and policy run through the console script in test_pretrain.py / test_policy_job.py.
+@pytest.mark.slow
 @pytest.mark.parametrize("command", ("describe", "pose", "classify"))
 def test_train_commands_run_for_real_from_the_console_script(
     command: str, pretrained: Path, pose_store: Path, mixed_store: Path, tmp_path: Path

@@ -25,6 +25,7 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
 
     import uvicorn
 
+    from hardware.priority import DEVICE_NICE, raise_priority
     from unit_collect.app.jobs.executor import ExecutorError
     from unit_collect.app.jobs.settings import load_settings, make_executor
     from unit_collect.app.service.app import create_app
@@ -72,6 +73,9 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
     typer.echo(f"data directory: {settings.data_dir.resolve()}")
     # A bounded graceful shutdown: open streams (MJPEG, WebSockets) never hold a Ctrl-C/SIGTERM for
     # long; the lifespan still stops the recorder (the episode is committed) after it.
+    if settings.sensor != "none" or settings.mocap != "none":
+        # This process runs the rig: every thread it starts from here on (hardware.priority).
+        raise_priority(DEVICE_NICE)
     config = uvicorn.Config(
         create_app(settings), log_level="warning", lifespan="on", timeout_graceful_shutdown=3
     )

@@ -4,6 +4,9 @@
   ``CUDA_VISIBLE_DEVICES``) or an anonymous CPU slot.
 - **Launch.** The training command's argv (never a shell string), in its own process group, stdout and
   stderr appended to ``<run_dir>/job.log`` after a header line with the command as a user would type it.
+- **Priority.** Jobs run at niceness ``nice`` (default :data:`LOCAL_JOB_NICE`): the machine that trains
+  is often the rig's, and a job must leave the CPU to capture, the recorder and the dashboard when they
+  need it (it still gets every cycle they leave). A GPU job loses nothing that matters by it.
 - **Stop** sends SIGTERM to the job's process group (the trainer saves a checkpoint and exits 3, and
   data-loader workers get it too), then SIGKILL after the grace period.
 - **Restarts.** A job cannot outlive the server that started it: when the server closes, its running
@@ -26,15 +29,25 @@ from unit_collect.app.jobs.records import JobRecord, JobState
 
 logger = logging.getLogger(__name__)
 
+#: Niceness of local jobs unless the executor config says otherwise (``local: {nice: N}``).
+LOCAL_JOB_NICE = 10
+
 
 class LocalExecutor(Executor):
     """Subprocesses on this machine, one job per slot (see the module docstring)."""
 
     name = "local"
 
-    def __init__(self, slots: Sequence[str | None] | None = None, *, cancel_grace_s: float = 10.0) -> None:
+    def __init__(
+        self,
+        slots: Sequence[str | None] | None = None,
+        *,
+        cancel_grace_s: float = 10.0,
+        nice: int = LOCAL_JOB_NICE,
+    ) -> None:
         self.slots: list[str | None] = list(slots) if slots else [None]
         self.cancel_grace_s = cancel_grace_s
+        self.nice = nice
         self._procs: dict[str, subprocess.Popen] = {}
         self._slot_of: dict[str, int] = {}
         self._stop_at: dict[str, float] = {}
@@ -68,6 +81,11 @@ class LocalExecutor(Executor):
                 env=env,
                 start_new_session=True,  # its own process group: a stop reaches data-loader workers too
             )
+        if self.nice:
+            # Linux sets the niceness of the job's main thread, still starting its interpreter: the
+            # threads and processes it makes later (torch's, data loaders) inherit it.
+            with contextlib.suppress(OSError):  # gone already: observe() reports its exit
+                os.setpriority(os.PRIO_PROCESS, proc.pid, self.nice)
         self._procs[launch.job_id] = proc
         self._slot_of[launch.job_id] = slot
         return Started(external_id=None, pid=proc.pid, slot=slot)

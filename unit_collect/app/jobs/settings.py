@@ -3,6 +3,8 @@
 The file (YAML) is ``--executor-config FILE``, else ``$UNIT_COLLECT_EXECUTOR_CONFIG``, else
 ``~/.config/unit-collect/executor.yaml`` when it exists::
 
+    local:
+      nice: 10                               # CPU niceness of local jobs (0: as the server)
     slurm:
       shared_roots: [/shared/lab]            # folders this machine and the compute nodes both see
       python: /shared/lab/unit/.venv/bin/python   # the interpreter the nodes run (default: this one)
@@ -25,10 +27,10 @@ import os
 from pathlib import Path
 
 import yaml
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from unit_collect.app.jobs.executor import Executor, ExecutorError
-from unit_collect.app.jobs.local import LocalExecutor
+from unit_collect.app.jobs.local import LOCAL_JOB_NICE, LocalExecutor
 from unit_collect.app.jobs.slurm import SlurmExecutor, SlurmSettings
 
 ENV_VAR = "UNIT_COLLECT_EXECUTOR_CONFIG"
@@ -36,11 +38,26 @@ DEFAULT_PATH = Path("~/.config/unit-collect/executor.yaml")
 EXECUTORS = ("local", "slurm")
 
 
+class LocalSettings(BaseModel):
+    """Settings of the local executor."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    nice: int = Field(
+        LOCAL_JOB_NICE,
+        ge=0,
+        le=19,
+        description="CPU niceness of local jobs: the machine that trains is often the one that records, "
+        "and capture, the recorder and the dashboard must not wait behind a training job (0: no lower).",
+    )
+
+
 class ExecutorSettings(BaseModel):
     """The whole executor config file."""
 
     model_config = ConfigDict(extra="forbid")
 
+    local: LocalSettings = Field(default_factory=LocalSettings)
     slurm: SlurmSettings | None = None
 
 
@@ -84,7 +101,7 @@ def make_executor(
 ) -> Executor:
     """The executor called ``name`` (local or slurm) with its settings."""
     if name == "local":
-        return LocalExecutor(slots, cancel_grace_s=cancel_grace_s)
+        return LocalExecutor(slots, cancel_grace_s=cancel_grace_s, nice=settings.local.nice)
     if name == "slurm":
         if settings.slurm is None:
             raise ExecutorError(

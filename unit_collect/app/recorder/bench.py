@@ -28,7 +28,8 @@ log = logging.getLogger(__name__)
 
 #: Frames whose true relative speed is below this are left out of the time error (it divides by speed).
 MIN_SPEED_M_S = 0.002
-_CLI = [sys.executable, "-c", "from unit_collect.app.cli import main; main()"]
+#: The unit-collect console command of this interpreter.
+CLI = [sys.executable, "-c", "from unit_collect.app.cli import main; main()"]
 
 
 def process_cpu_s(pid: int) -> float | None:
@@ -83,10 +84,10 @@ class BackgroundLoad:
                 "--frames",
                 "8",
             ]
-            subprocess.run([*_CLI, *dataset], check=True, stdout=subprocess.DEVNULL)
+            subprocess.run([*CLI, *dataset], check=True, stdout=subprocess.DEVNULL)
             job = ["train", "pretrain", str(data), "--out", str(root / "run"), "--preset", "tiny"]
             job += ["--steps", "1000000", "--batch-size", "4", "--device", "cpu"]
-            self._job = subprocess.Popen([*_CLI, *job], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            self._job = subprocess.Popen([*CLI, *job], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             self._procs.append(self._job)
         for _ in range(self.hogs):
             self._procs.append(subprocess.Popen([sys.executable, "-c", "while 1: pass"]))

@@ -34,6 +34,7 @@ import numpy as np
 
 from hardware.errors import DeviceDisconnected, HardwareError, UnknownRigidBody
 from hardware.mocap import MocapSource
+from hardware.priority import raise_thread_priority
 from hardware.sensor import TactileFrame, TactileSensor
 from unit_collect.app.recorder.config import (
     TAG_CLOCK_JUMP,
@@ -357,6 +358,7 @@ class Recorder:
     # ------------------------------------------------------------------ tick thread
 
     def _run(self) -> None:
+        raise_thread_priority()  # a tick must not wait behind the web server or a job (hardware.priority)
         period = 1.0 / self.config.rate_hz
         t0 = first_tick(self.sensor, self.config, self._wall, lambda: self._closing)
         clock = ClockWatch(self._wall, self.config.clock_jump_s)

@@ -21,7 +21,6 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from hardware.capture.child import DEVICE_NICE
 from hardware.mocap import MocapSource, open_mocap
 from hardware.registry import spec_scheme
 from hardware.sensor import TactileSensor, open_sensor
@@ -219,10 +218,10 @@ def _open_sensor(spec: RigSpec, scenario: Scenario | None, options: dict[str, An
     if spec.capture == "process":
         from hardware.capture import ProcessSensor
 
-        # A camera's capture (grab, decode) is light and bounded by its frame rate: it may run before
-        # the rest. The simulator's renderer is CPU-bound while it renders ahead: with a priority it
-        # would starve the recorder itself, so it runs at normal priority.
-        return ProcessSensor(spec.sensor, nice=None if spec.is_sim_sensor else DEVICE_NICE, **options)
+        # Capture runs before the rest (hardware.priority): a camera's grab and decode are bounded by its
+        # frame rate, the simulator's rendering by its lookahead; the recorder's threads and the NatNet
+        # receiver ask for the same priority, so rendering ahead cannot starve them either.
+        return ProcessSensor(spec.sensor, **options)
     return open_sensor(spec.sensor, **options)
 
 

@@ -12,6 +12,7 @@ import queue
 import threading
 from typing import Any
 
+from hardware.priority import raise_thread_priority
 from unit_collect.app.recorder.config import FrameListener, LiveFrame
 from unit_collect.core.store import EpisodeWriter, FrameError
 
@@ -94,6 +95,7 @@ class DiskWriter:
         self._thread.join()
 
     def _run(self) -> None:
+        raise_thread_priority()  # the writer keeps up with the ticks (hardware.priority)
         while (item := self._queue.get()) is not None:
             if self.error is not None:
                 continue  # the episode is lost; drain the queue so finish() returns

@@ -16,8 +16,11 @@
 from __future__ import annotations
 
 import asyncio
+import collections
 import logging
+import re
 import statistics
+import subprocess
 import tempfile
 import threading
 import time
@@ -31,7 +34,8 @@ from pydantic import BaseModel, Field
 
 from unit_collect.app.service.bench_viewer import DemoStart, ViewerCpu, measure_demo_start, measure_viewer_cpu
 from unit_collect.app.service.hub import unpack_frame
-from unit_collect.app.service.launch import ServerProcess, launch_chromium, start_server
+from unit_collect.app.service.launch import ServerProcess, launch_chromium, start_server, wait_for_viewer
+from unit_collect.core.conventions import POSE_VALID_KEY, TIMESTAMP_KEY
 
 logger = logging.getLogger(__name__)
 
@@ -335,7 +339,15 @@ class CaptureUnderLoad(BaseModel):
     frames_lost: dict[str, int] = Field(description="Lost frames by cause: sensor, recorder, disk.")
     late_ticks: int
     pose_valid_fraction: float | None
+    invalid_runs: list[tuple[float, float]] = Field(
+        default_factory=list,
+        description="The longest runs of frames without a valid pose: (start s into the episode, length s).",
+    )
     tags: list[str]
+    server_warnings: dict[str, int] = Field(
+        default_factory=dict,
+        description="WARNING lines in the server's last 200 lines of output, numbers blanked, counted.",
+    )
     render_size: list[int] | None = Field(None, description="The simulated Mini's taxim resolution at start.")
     browser_fps: float = Field(description="Live frames the Collect page decoded per second meanwhile.")
     viewer_connected: bool = Field(description="The 3D view's canvas and WebSocket were up on the page.")
@@ -350,23 +362,30 @@ class CaptureUnderLoad(BaseModel):
             f"{'connected' if self.viewer_connected else 'NOT connected'}): {self.recorded_frames} of "
             f"{self.expected_frames} frames in {self.minutes:g} min, lost {total} (sensor {lost['sensor']}, "
             f"recorder {lost['recorder']}, disk {lost['disk']}), late ticks {self.late_ticks}, pose valid "
-            f"{valid}, render {self.render_size}, live view {self.browser_fps:.1f} fps in the browser, job "
-            f"{self.job_state}, tags {self.tags or 'none'}"
+            f"{valid} (longest invalid runs {self.invalid_runs or 'none'}), render {self.render_size}, "
+            f"live view {self.browser_fps:.1f} fps in the browser, job "
+            f"{self.job_state}, tags {self.tags or 'none'}, server warnings {self.server_warnings or 'none'}"
         )
 
 
 def _viser_connected(page: Any) -> bool:
-    """The 3D view drew its canvas and viser's server reached its client (messages counted by
-    viewer-frame.js, which the relay loads first; viser's own panel is hidden on the page)."""
-    frame = page.frame_locator("#viewer-live")
+    """Whether the Collect page's 3D view connected (:func:`wait_for_viewer`); a failure is logged."""
     try:
-        frame.locator("canvas").first.wait_for(timeout=60_000)
-        viewer = next(f for f in page.frames if f.url.split("?")[0].endswith("/viewer/") and f.parent_frame)
-        viewer.wait_for_function("window.unitViewer && window.unitViewer.messages >= 1", timeout=60_000)
+        wait_for_viewer(page)
     except Exception as exc:  # playwright's TimeoutError: report it, measure on
         logger.warning("the 3D view did not connect: %s", exc)
         return False
     return True
+
+
+def invalid_runs(valid: np.ndarray, t: np.ndarray, most: int = 3) -> list[tuple[float, float]]:
+    """The ``most`` longest runs of ``valid == False``: (start s after ``t[0]``, length s), longest first."""
+    bad = np.concatenate([[False], ~np.asarray(valid, bool), [False]])
+    edges = np.flatnonzero(np.diff(bad.astype(np.int8)))
+    starts, stops = edges[::2], edges[1::2]  # run i covers frames starts[i] .. stops[i] - 1
+    period = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    runs = [(float(t[a] - t[0]), float(t[b - 1] - t[a]) + period) for a, b in zip(starts, stops, strict=True)]
+    return [(round(s, 1), round(n, 1)) for s, n in sorted(runs, key=lambda r: -r[1])[:most]]
 
 
 def run_capture_under_load(
@@ -379,55 +398,80 @@ def run_capture_under_load(
 ) -> CaptureUnderLoad:
     """Record ``minutes`` from a fresh ``unit-collect serve`` (simulated rig, 3D view on) with Chromium on
     the Collect page, ``hogs`` CPU hogs and (``train``) a tiny pretraining job running, the sensor
-    capturing per ``capture``; the frames lost by cause come from the committed episode's metadata."""
+    capturing per ``capture``; the frames lost by cause come from the committed episode's metadata.
+
+    The job is launched from the dashboard (``POST /api/jobs``), so it runs as a user's job would: under
+    the local executor, at its priority (docs/training.md)."""
     from playwright.sync_api import sync_playwright
 
-    from unit_collect.app.recorder.bench import BackgroundLoad
+    from unit_collect.app.recorder.bench import CLI, BackgroundLoad
     from unit_collect.core.store import EpisodeStore
 
     args = server_args or ["--sensor", "sim", "--mocap", "sim"]
     duration_s = minutes * 60.0
     with (
         tempfile.TemporaryDirectory(prefix="bench-capture-load-") as data,
-        BackgroundLoad(hogs=hogs, train=train) as load,
-        start_server(Path(data), args=args, env={"UNIT_COLLECT_CAPTURE": capture}, timeout_s=600) as srv,
-        tempfile.TemporaryDirectory(prefix="bench-chromium-") as profile,
-        sync_playwright() as pw,
+        BackgroundLoad(hogs=hogs) as load,
     ):
-        context = launch_chromium(pw, profile, viewport={"width": 1400, "height": 1000})
-        page = context.new_page()
-        page.goto(f"{srv.url}#collect" if "?" in srv.url else f"{srv.base}/#collect")
-        page.wait_for_selector("body[data-ready=collect]", timeout=60_000)
-        connected = _viser_connected(page)
-        srv.post_json("/api/datasets", {"name": "bench-load"})  # select never creates one
-        srv.post_json("/api/recording/select", {"dataset": "bench-load", "object": "ball"})
-        page.evaluate("window.unitLive.frames = 0")
-        t0 = time.monotonic()
-        srv.post_json("/api/recording/start", {"countdown_s": 0, "duration_s": duration_s})
-        deadline = t0 + duration_s + 120
-        while srv.get_json("/api/recording")["health"]["state"] != "idle" and time.monotonic() < deadline:
-            time.sleep(1.0)
-        fps = page.evaluate("window.unitLive.frames") / (time.monotonic() - t0)
-        status = srv.get_json("/api/recording")
-        job_state = load.job_state
-        context.close()
+        if train:  # the job's dataset, there before the server starts
+            dataset = [str(Path(data) / "datasets" / "bench-train"), "--objects", "ball,usb_plug"]
+            subprocess.run([*CLI, "sim-dataset", *dataset, "--episodes", "2", "--frames", "8"], check=True)
+        env = {"UNIT_COLLECT_CAPTURE": capture}
+        with (
+            start_server(Path(data), args=args, env=env, timeout_s=600) as srv,
+            tempfile.TemporaryDirectory(prefix="bench-chromium-") as profile,
+            sync_playwright() as pw,
+        ):
+            job = None
+            if train:
+                body = {"kind": "pretrain", "dataset": "bench-train", "preset": "tiny", "name": "load"}
+                body["config"] = {"trainer": {"steps": 1_000_000, "batch_size": 4}}
+                job = srv.post_json("/api/jobs", body)["id"]
+            context = launch_chromium(pw, profile, viewport={"width": 1400, "height": 1000})
+            page = context.new_page()
+            page.goto(f"{srv.url}#collect" if "?" in srv.url else f"{srv.base}/#collect")
+            page.wait_for_selector("body[data-ready=collect]", timeout=60_000)
+            connected = _viser_connected(page)
+            srv.post_json("/api/datasets", {"name": "bench-load"})  # select never creates one
+            srv.post_json("/api/recording/select", {"dataset": "bench-load", "object": "ball"})
+            page.evaluate("window.unitLive.frames = 0")
+            t0 = time.monotonic()
+            srv.post_json("/api/recording/start", {"countdown_s": 0, "duration_s": duration_s})
+            deadline = t0 + duration_s + 120
+            while srv.get_json("/api/recording")["health"]["state"] != "idle" and time.monotonic() < deadline:
+                time.sleep(1.0)
+            fps = page.evaluate("window.unitLive.frames") / (time.monotonic() - t0)
+            status = srv.get_json("/api/recording")
+            job_state = None if job is None else srv.get_json(f"/api/jobs/{job}")["state"]
+            warnings = collections.Counter(
+                re.sub(r"\d+(\.\d+)?", "N", line.split(" WARNING ", 1)[1].strip())
+                for line in list(srv.output)
+                if " WARNING " in line
+            )
+            context.close()
         result = status.get("last_result") or {}
         store = EpisodeStore.open(Path(data) / "datasets" / "bench-load", mode="r")
         if result.get("index") is None or store.n_episodes == 0:
             raise RuntimeError(f"the dashboard recording committed no episode: {result.get('reason')}")
         meta = store.episode_meta(int(result["index"]))
         stats = meta.extra["recording"]
+        episode = store.episode(int(result["index"]), keys=[POSE_VALID_KEY, TIMESTAMP_KEY])
+        runs = invalid_runs(episode[POSE_VALID_KEY], episode[TIMESTAMP_KEY])
         store.close()
+    what = [load.describe()] if hogs else []
+    what += ["tiny pretraining job from the dashboard"] if train else []
     return CaptureUnderLoad(
         capture=capture,
-        load=load.describe(),
+        load=" + ".join(what) or "no added load",
         minutes=minutes,
         expected_frames=round(duration_s * float(status["health"]["rate_hz"])),
         recorded_frames=int(stats["frames"]),
         frames_lost=stats["frames_lost"],
         late_ticks=int(stats["late_ticks"]),
         pose_valid_fraction=stats["pose_valid_fraction"],
+        invalid_runs=runs,
         tags=list(meta.tags),
+        server_warnings=dict(warnings),
         render_size=meta.camera.get("render_size"),
         browser_fps=fps,
         viewer_connected=connected,

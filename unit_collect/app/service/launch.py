@@ -169,3 +169,12 @@ def launch_chromium(pw: Any, profile: str | Path, **options: Any) -> Any:
     return pw.chromium.launch_persistent_context(
         str(profile), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS, **options
     )
+
+
+def wait_for_viewer(page: Any, iframe: str = "#viewer-live", timeout_ms: int = 60_000) -> None:
+    """Wait until the 3D view in ``iframe`` of a Playwright ``page`` drew its canvas and viser's server
+    reached its client: messages over the /viewer relay, counted by viewer-frame.js (which the relay
+    loads first; viser's own panel is hidden on the page). Raises Playwright's TimeoutError otherwise."""
+    page.frame_locator(iframe).locator("canvas").first.wait_for(timeout=timeout_ms)
+    viewer = next(f for f in page.frames if f.url.split("?")[0].endswith("/viewer/") and f.parent_frame)
+    viewer.wait_for_function("window.unitViewer && window.unitViewer.messages >= 1", timeout=timeout_ms)
