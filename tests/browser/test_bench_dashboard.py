@@ -9,7 +9,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+from unit_collect.app.service.bench import invalid_runs
 
 CLI = [sys.executable, "-c", "from unit_collect.app.cli import main; main()"]
 
@@ -27,6 +30,15 @@ def test_capture_under_load_records_through_the_dashboard_and_accounts_for_every
     assert set(figures["frames_lost"]) == {"sensor", "recorder", "disk"}
     assert figures["recorded_frames"] + sum(figures["frames_lost"].values()) == figures["expected_frames"]
     assert figures["viewer_connected"] is True and figures["render_size"] is not None
+    assert all(start >= 0 and length > 0 for start, length in figures["invalid_runs"])
     assert figures["load"] == "tiny pretraining job from the dashboard"
     assert figures["job_state"] in {"queued", "running"}, figures  # launched, still going
     assert "dashboard recording (process capture" in run.stdout
+
+
+def test_invalid_runs_are_the_longest_stretches_without_a_pose_in_seconds() -> None:
+    valid = np.array([1, 1, 0, 0, 0, 1, 0, 1, 1, 0, 0], bool)
+    t = 100.0 + np.arange(11) * 0.1
+    assert invalid_runs(valid, t) == [(0.2, 0.3), (0.9, 0.2), (0.6, 0.1)]
+    assert invalid_runs(valid, t, most=1) == [(0.2, 0.3)]
+    assert invalid_runs(np.ones(5, bool), t[:5]) == []
