@@ -9,7 +9,8 @@ A window rather than an all-time minimum lets the estimate follow the drift betw
 
 Clock jumps (NTP stepping this host's clock, Motive restarting its clock) are detected and the window
 restarts: a sample far below the minimum is taken at once; samples far above it must persist for
-``confirm_s`` of receive time (and ``confirm`` packets), so that the backlog a stalled process reads in
+``confirm_s`` of receive time (and ``confirm`` packets), unless the server's transmit ticks went back
+(Motive restarted its clock: taken at once), so that the backlog a stalled process reads in
 one burst (every packet of it late, all received within milliseconds) does not move the estimate. A
 count alone did: a 0.4 s stall of a loaded dashboard gave 50 late packets at once, two restarts
 (forward, then back) and seconds of poses that failed to align.
@@ -48,6 +49,7 @@ class ClockSync:
         self._window: deque[tuple[float, float]] = deque()  # (monotonic s, offset s), offsets increasing
         self._above = 0  # consecutive samples far above the minimum
         self._above_since = 0.0  # receive time of the first of them
+        self._last_transmit = 0  # transmit ticks of the last sample taken
 
     @property
     def offset_s(self) -> float | None:
@@ -66,6 +68,8 @@ class ClockSync:
         if current is not None:
             if sample < current - self.jump_s:
                 self._restart(f"offset fell by {current - sample:.3f} s")
+            elif sample > current + self.jump_s and transmit_ticks < self._last_transmit:
+                self._restart("the server's clock went back")  # Motive restarted: its own evidence
             elif sample > current + self.jump_s:
                 self._above += 1
                 if self._above == 1:
@@ -76,6 +80,7 @@ class ClockSync:
             else:
                 self._above = 0
         self.samples += 1
+        self._last_transmit = transmit_ticks
         while self._window and self._window[-1][1] >= sample:
             self._window.pop()
         self._window.append((now, sample))
@@ -97,6 +102,7 @@ class ClockSync:
             self.frequency_hz = int(frequency_hz)
         self._window.clear()
         self._above = 0
+        self._last_transmit = 0
         self.samples = 0
 
     def _restart(self, why: str) -> None:

@@ -47,6 +47,15 @@ def test_backward_jump_is_taken_at_once_forward_jump_after_confirmation() -> Non
     assert clock.offset_s == pytest.approx(101.001) and clock.resets == 2
 
 
+def test_a_server_clock_that_went_back_is_a_restart_at_once() -> None:
+    """Motive restarted: its transmit ticks start again near 0 while the host's time goes on, so the
+    offset rises by the server's uptime. That is the server's own evidence: no confirmation wait."""
+    clock = ClockSync(F, jump_s=0.25)
+    _feed(clock, 100.0, np.full(300, 0.001))  # 3 s of server uptime
+    _feed(clock, 103.5, np.full(1, 0.001), t0=0.0)  # its clock restarted at 0, 3.5 s of host time later
+    assert clock.resets == 1 and clock.offset_s == pytest.approx(103.501)
+
+
 def test_a_stalled_reader_s_backlog_never_moves_the_estimate() -> None:
     """A process that did not read its socket for 0.8 s reads 100 late packets at once: each far above
     the offset, all received within a few ms. That is lateness, not a jump: no restart."""

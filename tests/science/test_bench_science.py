@@ -13,6 +13,7 @@ from unit_collect.app.cli import app
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # its training runs beside the suite's servers, which run at device priority
 def test_smoke_pipeline_beats_the_constant(tmp_path) -> None:
     out = tmp_path / "bench"
     r = CliRunner().invoke(
