@@ -10,10 +10,10 @@ A window rather than an all-time minimum lets the estimate follow the drift betw
 Clock jumps (NTP stepping this host's clock, Motive restarting its clock) are detected and the window
 restarts: a sample far below the minimum is taken at once; samples far above it must persist for
 ``confirm_s`` of receive time (and ``confirm`` packets), unless the server's transmit ticks went back
-(Motive restarted its clock: taken at once), so that the backlog a stalled process reads in
-one burst (every packet of it late, all received within milliseconds) does not move the estimate. A
-count alone did: a 0.4 s stall of a loaded dashboard gave 50 late packets at once, two restarts
-(forward, then back) and seconds of poses that failed to align.
+(Motive restarted its clock: its own evidence, taken at once). Where receive times are read after the
+fact (no kernel arrival stamp: the client uses ``SO_TIMESTAMPNS`` on Linux), a stalled reader gets its
+backlog in one burst, every packet late and all received within milliseconds: a count of late packets
+alone would take that for a jump, a span of receive time does not.
 """
 
 from __future__ import annotations
