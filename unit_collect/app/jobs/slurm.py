@@ -68,6 +68,8 @@ CLUSTER_WORDS = {
 EXIT_RECORD = "exit-{job_id}"
 #: Written when the queue cancels the job, so that its end reads as cancelled even after a restart.
 CANCEL_MARK = "cancel-{job_id}"
+#: The note a pending job carries once the cluster put it back in the queue (preemption, node failure).
+_REQUEUED = "requeued by the cluster"
 
 
 class SlurmSettings(BaseModel):
@@ -156,7 +158,9 @@ class SlurmExecutor(Executor):
             entry = listed.get(slurm_id)
             cancelled = _cancel_mark(job).is_file()
             if entry is not None and entry.state in PENDING:
-                requeued = ", requeued by the cluster" if job.state == JobState.RUNNING else ""
+                # Said from the poll that sees the running job pending again until it runs again.
+                was_requeued = job.state == JobState.RUNNING or _REQUEUED in (job.cluster_state or "")
+                requeued = f", {_REQUEUED}" if was_requeued else ""
                 out[job.id] = Observation("pending", detail=f"{entry.state} ({entry.reason}){requeued}")
             elif entry is not None and entry.state in RUNNING:
                 self._escalate(job, cancelled)
