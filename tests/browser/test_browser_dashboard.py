@@ -77,7 +77,7 @@ def test_record_label_trim_split_and_train_through_the_ui(page, server) -> None:
     page.wait_for_function("document.querySelector('select[name=dataset]').value === 'e2e'")
     page.fill("input[name=object]", "ball")
     page.press("input[name=object]", "Tab")  # change event: select the object
-    page.fill("input[name=countdown]", "1")
+    page.fill("input[name=countdown]", "3")  # long enough for a starved page to show it
     page.click("#record")
     page.wait_for_selector(".countdown:not([hidden])", timeout=60_000)  # the countdown shows first
     page.wait_for_selector(".rec-dot:not([hidden])", timeout=60_000)
