@@ -3,10 +3,12 @@ through the shared-memory ring, and a capture process that dies ends the episode
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -20,16 +22,25 @@ from unit_collect.core.conventions import TIMESTAMP_KEY
 from unit_collect.core.store import EpisodeMeta, EpisodeStore
 
 
-def test_a_killed_capture_process_ends_the_episode_and_keeps_its_frames(
-    store: EpisodeStore, scenario, tmp_path: Path
-) -> None:
-    sensor = ProcessSensor(f"video:{write_frames(tmp_path / 'frames', seed=1)}", rate_hz=20.0)
+@contextlib.contextmanager
+def _recording(
+    store: EpisodeStore, scenario, folder: Path, frames: int
+) -> Iterator[tuple[Recorder, ProcessSensor]]:
+    """A recorder on a replayed folder through a capture process, in an episode with ``frames`` frames."""
+    sensor = ProcessSensor(f"video:{folder}", rate_hz=20.0)
     with Recorder(store, sensor, FakeMocap(scenario), RecorderConfig()) as rec:
         rec.start_episode(EpisodeMeta(object="usb_plug"), duration_s=60)
         deadline = time.monotonic() + 30
-        while rec.status().episode_frames < 5:
+        while rec.status().episode_frames < frames:
             assert time.monotonic() < deadline, rec.status()
             time.sleep(0.1)
+        yield rec, sensor
+
+
+def test_a_killed_capture_process_ends_the_episode_and_keeps_its_frames(
+    store: EpisodeStore, scenario, tmp_path: Path
+) -> None:
+    with _recording(store, scenario, write_frames(tmp_path / "frames", seed=1), 5) as (rec, sensor):
         os.kill(sensor.pid, signal.SIGKILL)
         assert rec.wait(15.0), "a dead capture process ends the episode, it does not hang it"
         result = rec.last_result
@@ -51,13 +62,7 @@ def test_capture_the_ticks_the_writer_and_nothing_else_ask_for_the_device_priori
     DEVICE_NICE where the system allows it (normal priority otherwise); the rest of this process keeps
     its own niceness, so a web server around the recorder is not raised with it."""
     own, expected = os.getpriority(os.PRIO_PROCESS, 0), expected_device_nice()
-    sensor = ProcessSensor(f"video:{write_frames(tmp_path / 'frames')}", rate_hz=20.0)
-    with Recorder(store, sensor, FakeMocap(scenario), RecorderConfig()) as rec:
-        rec.start_episode(EpisodeMeta(object="usb_plug"), duration_s=60)
-        deadline = time.monotonic() + 30
-        while rec.status().episode_frames < 3:
-            assert time.monotonic() < deadline, rec.status()
-            time.sleep(0.1)
+    with _recording(store, scenario, write_frames(tmp_path / "frames"), 3) as (rec, sensor):
         threads = {t.name: t.native_id for t in threading.enumerate()}
         assert sensor.niceness == expected
         for name in ("recorder-ticks", "recorder-writer"):
