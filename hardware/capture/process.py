@@ -28,7 +28,7 @@ from typing import Any
 from hardware.capture.child import await_message, start_child, stop_child
 from hardware.capture.ring import FrameRing
 from hardware.errors import DeviceDisconnected, ReadTimeout
-from hardware.priority import DEVICE_NICE
+from hardware.priority import device_nice
 from hardware.sensor import SensorInfo, SensorStats, TactileFrame, TactileSensor, open_sensor
 
 log = logging.getLogger(__name__)
@@ -42,8 +42,7 @@ class ProcessSensor(TactileSensor):
     ``options`` must pickle (they cross into the process). ``ring_s`` is how many seconds of frames the
     ring holds at the sensor's nominal rate (at least 16 frames); ``start_timeout_s`` bounds the start
     (the simulator compiles its renderer first: seconds, a minute on a loaded machine); ``nice`` is the
-    CPU priority the process asks for (see :func:`hardware.priority.raise_priority`; ``None``:
-    normal).
+    CPU niceness the process asks for (``None``: :func:`hardware.priority.device_nice`).
     """
 
     def __init__(
@@ -53,7 +52,7 @@ class ProcessSensor(TactileSensor):
         ring_s: float = 5.0,
         start_timeout_s: float = 180.0,
         hang_s: float = 10.0,
-        nice: int | None = DEVICE_NICE,
+        nice: int | None = None,
         **options: Any,
     ) -> None:
         super().__init__(reconnect_attempts=0)
@@ -62,7 +61,7 @@ class ProcessSensor(TactileSensor):
         self.ring_s = ring_s
         self.start_timeout_s = start_timeout_s
         self.hang_s = hang_s
-        self.nice = nice
+        self.nice = device_nice() if nice is None else nice
         self._probe = open_sensor(spec, **options)  # checks spec and options here; its info until connected
         self._ring: FrameRing | None = None
         self._proc: subprocess.Popen | None = None

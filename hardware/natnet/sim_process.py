@@ -25,7 +25,7 @@ from hardware.capture.child import (
     watch_parent,
 )
 from hardware.natnet.sim_motive import SimMotive, SimMotiveConfig
-from hardware.priority import DEVICE_NICE, raise_priority
+from hardware.priority import device_nice, raise_priority
 
 log = logging.getLogger(__name__)
 
@@ -34,14 +34,14 @@ class SimMotiveProcess:
     """A simulated Motive configured by ``config`` in a process of its own (see the module docstring)."""
 
     def __init__(
-        self, config: SimMotiveConfig, *, nice: int | None = DEVICE_NICE, start_timeout_s: float = 60.0
+        self, config: SimMotiveConfig, *, nice: int | None = None, start_timeout_s: float = 60.0
     ) -> None:
         if config.start_time is None:  # both processes must share one scenario start
             import time
 
             config = config.model_copy(update={"start_time": time.time()})
         self.config = config
-        self.nice = nice
+        self.nice = device_nice() if nice is None else nice
         self.start_timeout_s = start_timeout_s
         self.command_port = config.command_port
         self.data_port = config.data_port

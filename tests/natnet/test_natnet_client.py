@@ -11,7 +11,6 @@ import natnet
 import numpy as np
 import pytest
 from natnet_helpers import until
-from priority_probe import expected_device_nice
 
 from hardware.errors import DeviceNotFound, UnknownRigidBody
 from hardware.mocap import MocapFrame, MocapSpecError, open_mocap
@@ -368,10 +367,10 @@ def test_packets_are_stamped_when_they_arrive_not_when_they_are_read() -> None:
     assert sent - 0.01 <= stamp < read - 0.4, "the arrival time, half a second before the read"
 
 
-def test_the_receive_thread_alone_asks_for_the_device_priority() -> None:
+def test_the_receive_thread_alone_asks_for_the_device_priority(device_priority: int) -> None:
     """hardware.priority: the NatNet receiver reads frames before the rest of its process runs (at
-    DEVICE_NICE where the system allows it); the process around it keeps its niceness."""
-    own, expected = os.getpriority(os.PRIO_PROCESS, 0), expected_device_nice()
+    the default device niceness where the system allows it); the process around it keeps its niceness."""
+    own, expected = os.getpriority(os.PRIO_PROCESS, 0), device_priority
     with open_mocap("sim", sim=SimMotiveConfig(seed=1), bodies=["sensor", "usb_plug"]) as mocap:
         assert until(lambda: mocap.stats().frames > 0, 30.0)
         (tid,) = [t.native_id for t in threading.enumerate() if t.name == "natnet-receive"]

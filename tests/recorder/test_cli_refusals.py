@@ -3,6 +3,7 @@ it: real subprocesses, one `error: ...` line (no traceback, no pydantic dump), e
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import socket
@@ -67,6 +68,44 @@ def test_record_option_errors_are_one_line(tmp_path: Path, args: list[str], star
     dataset = tmp_path / "d"
     _one_error_line(_run("record", str(dataset), "--object", "ball", "--duration", "1", *args), starts)
     assert not dataset.exists()
+
+
+@pytest.mark.parametrize("value", ["fast", "-30", "1.5"])
+@pytest.mark.parametrize("command", ["record", "serve"])
+def test_a_bad_device_niceness_is_refused_before_anything_starts(
+    tmp_path: Path, frames: Path, command: str, value: str
+) -> None:
+    """UNIT_COLLECT_DEVICE_NICE (hardware.priority) is checked at start: one line naming the variable."""
+    args = {
+        "record": [
+            "record",
+            str(tmp_path / "d"),
+            "--object",
+            "ball",
+            "--duration",
+            "1",
+            "--mocap",
+            "none",
+            "--sensor",
+            f"video:{frames}",
+        ],
+        "serve": [
+            "serve",
+            "--data",
+            str(tmp_path / "data"),
+            "--sensor",
+            "none",
+            "--mocap",
+            "sim",
+            "--port",
+            "0",
+        ],
+    }[command]
+    env = {**os.environ, "UNIT_COLLECT_DEVICE_NICE": value}
+    run = subprocess.run([CLI, *args], capture_output=True, text=True, timeout=300, env=env)
+    line = _one_error_line(run, "error: ")
+    assert f"UNIT_COLLECT_DEVICE_NICE='{value}': a niceness is an integer from -20 to 19" in line
+    assert not (tmp_path / "d").exists() and not (tmp_path / "data" / "datasets").exists()
 
 
 @pytest.mark.parametrize("command", ["record", "sim-dataset"])

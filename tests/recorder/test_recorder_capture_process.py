@@ -12,7 +12,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-from priority_probe import expected_device_nice
 from recorder_fakes import FakeMocap
 from tactile_frames import write_frames
 
@@ -56,12 +55,12 @@ def test_a_killed_capture_process_ends_the_episode_and_keeps_its_frames(
 
 
 def test_capture_the_ticks_the_writer_and_nothing_else_ask_for_the_device_priority(
-    store: EpisodeStore, scenario, tmp_path: Path
+    store: EpisodeStore, scenario, tmp_path: Path, device_priority: int
 ) -> None:
-    """hardware.priority: the capture process and the recorder's tick and writer threads run at
-    DEVICE_NICE where the system allows it (normal priority otherwise); the rest of this process keeps
-    its own niceness, so a web server around the recorder is not raised with it."""
-    own, expected = os.getpriority(os.PRIO_PROCESS, 0), expected_device_nice()
+    """hardware.priority: the capture process and the recorder's tick and writer threads run at the
+    default device niceness where the system allows it (normal priority otherwise); the rest of this
+    process keeps its own niceness, so a web server around the recorder is not raised with it."""
+    own, expected = os.getpriority(os.PRIO_PROCESS, 0), device_priority
     with _recording(store, scenario, write_frames(tmp_path / "frames"), 3) as (rec, sensor):
         threads = {t.name: t.native_id for t in threading.enumerate()}
         assert sensor.niceness == expected

@@ -115,7 +115,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         from pydantic import ValidationError
 
         from hardware.errors import HardwareError
-        from hardware.priority import DEVICE_NICE, raise_priority
+        from hardware.priority import device_nice, raise_priority
         from unit_collect.app.cli.errors import fail, validation_message
         from unit_collect.app.recorder import (
             Recorder,
@@ -168,7 +168,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 sim_render_size=render_size,
                 capture=capture,
             )
-            raise_priority(DEVICE_NICE)  # before the rig's threads start (hardware.priority)
+            raise_priority(device_nice())  # before the rig's threads start (hardware.priority)
             rig = open_rig(spec)
             check_rate(config, rig.sensor.info)
             # An existing dataset must take this rig's keys, raw fields and pose frame: say so now, not

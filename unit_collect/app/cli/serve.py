@@ -25,7 +25,7 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
 
     import uvicorn
 
-    from hardware.priority import DEVICE_NICE, raise_priority
+    from hardware.priority import device_nice, raise_priority
     from unit_collect.app.jobs.executor import ExecutorError
     from unit_collect.app.jobs.settings import load_settings, make_executor
     from unit_collect.app.service.app import create_app
@@ -39,6 +39,7 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
         typer.echo(f"binding {host}: generated access token {token}")
     try:
         settings = ServiceSettings(host=host, token=token, **fields)
+        nice = device_nice()  # a bad UNIT_COLLECT_DEVICE_NICE is an error before anything starts
     except (UnsafeSettings, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
@@ -75,7 +76,7 @@ def run_server(*, host: str, token: str | None, **fields: Any) -> None:
     # long; the lifespan still stops the recorder (the episode is committed) after it.
     if settings.sensor != "none" or settings.mocap != "none":
         # This process runs the rig: every thread it starts from here on (hardware.priority).
-        raise_priority(DEVICE_NICE)
+        raise_priority(nice)
     config = uvicorn.Config(
         create_app(settings), log_level="warning", lifespan="on", timeout_graceful_shutdown=3
     )
