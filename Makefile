@@ -14,20 +14,31 @@ TEST_WORKERS ?= 4
 
 .PHONY: install demo test lint bench screenshots clean
 
-install: $(STAMP) $(PEERS_STAMP)
+SYSTEM_STAMP := $(VENV)/.system-packages
+
+# The three parts are independent: `make -j3 install` (what .ci/run does) runs them side by side.
+install: $(STAMP) $(PEERS_STAMP) $(SYSTEM_STAMP)
 
 # Re-installs only when the dependency declarations change (idempotent and fast otherwise).
-$(STAMP): pyproject.toml constraints.txt .ci/ensure-browsers .ci/ensure-slurm
+# --no-compile: Python compiles a module when it is first imported; compiling every file of torch, jax and
+# scipy at install took 84 of 183 s here and most of them are never imported.
+$(STAMP): pyproject.toml constraints.txt
+	@mkdir -p $(VENV)
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -c constraints.txt -e ".[all,dev]"
-	@bash .ci/ensure-browsers
-	@bash .ci/ensure-slurm
+	$(BIN)/python -m pip install -q --no-compile -c constraints.txt -e ".[all,dev]"
 	@touch $(STAMP)
 
+# Debian's browsers and SLURM for the browser and cluster tests (apt: one after the other).
+$(SYSTEM_STAMP): .ci/ensure-browsers .ci/ensure-slurm
+	@bash .ci/ensure-browsers
+	@bash .ci/ensure-slurm
+	@mkdir -p $(VENV) && touch $(SYSTEM_STAMP)
+
 $(PEERS_STAMP): tests/peers/constraints.txt
+	@mkdir -p $(VENV)  # first, so that the two venvs never race to create it
 	@test -x $(PEERS)/bin/python || $(PYTHON) -m venv $(PEERS)
-	$(PEERS)/bin/python -m pip install -q -c tests/peers/constraints.txt "zarr>=2.18,<3" numcodecs numpy
+	$(PEERS)/bin/python -m pip install -q --no-compile -c tests/peers/constraints.txt "zarr>=2.18,<3" numcodecs numpy
 	@touch $(PEERS_STAMP)
 
 demo: install

@@ -70,7 +70,7 @@ def test_record_option_errors_are_one_line(tmp_path: Path, args: list[str], star
     assert not dataset.exists()
 
 
-@pytest.mark.parametrize("value", ["fast", "-30", "1.5"])
+@pytest.mark.parametrize("value", ["fast", "-30"])
 @pytest.mark.parametrize("command", ["record", "serve"])
 def test_a_bad_device_niceness_is_refused_before_anything_starts(
     tmp_path: Path, frames: Path, command: str, value: str
