@@ -20,13 +20,16 @@ SYSTEM_STAMP := $(VENV)/.system-packages
 install: $(STAMP) $(PEERS_STAMP) $(SYSTEM_STAMP)
 
 # Re-installs only when the dependency declarations change (idempotent and fast otherwise).
-# --no-compile: Python compiles a module when it is first imported; compiling every file of torch, jax and
-# scipy at install took 84 of 183 s here and most of them are never imported.
+# Byte-compiled on every core (compileall -j 0) instead of pip's one: 84 of 183 s of the install here. They
+# must be compiled: where PYTHONDONTWRITEBYTECODE is set (it is on this project's machines), a module left
+# uncompiled is compiled again by every process that imports it.
 $(STAMP): pyproject.toml constraints.txt
 	@mkdir -p $(VENV)
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q --no-compile -c constraints.txt -e ".[all,dev]"
+	@# As pip does, files that do not compile are skipped (torch ships one for Python >= 3.12).
+	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib > /dev/null || true
 	@touch $(STAMP)
 
 # Debian's browsers and SLURM for the browser and cluster tests (apt: one after the other).
@@ -38,7 +41,7 @@ $(SYSTEM_STAMP): .ci/ensure-browsers .ci/ensure-slurm
 $(PEERS_STAMP): tests/peers/constraints.txt
 	@mkdir -p $(VENV)  # first, so that the two venvs never race to create it
 	@test -x $(PEERS)/bin/python || $(PYTHON) -m venv $(PEERS)
-	$(PEERS)/bin/python -m pip install -q --no-compile -c tests/peers/constraints.txt "zarr>=2.18,<3" numcodecs numpy
+	$(PEERS)/bin/python -m pip install -q -c tests/peers/constraints.txt "zarr>=2.18,<3" numcodecs numpy
 	@touch $(PEERS_STAMP)
 
 demo: install
