@@ -21,6 +21,7 @@ from unit_collect.app.recorder import (
     RecorderConfig,
     RecorderStatus,
 )
+from unit_collect.app.recorder.threads import ListenerThread
 from unit_collect.core import geometry as g
 from unit_collect.core.conventions import POSE6D_KEY, POSE_VALID_KEY, TIMESTAMP_KEY, TRUE_POSE6D_KEY
 from unit_collect.core.store import EpisodeMeta, EpisodeStore, FrameError
@@ -203,7 +204,9 @@ def test_slow_listener_never_slows_recording(store: EpisodeStore, scenario) -> N
         release.set()
     stats = store.episode_meta(0).extra["recording"]
     assert stats["frames"] + stats["dropped_frames"] == 10 and stats["frames"] >= 7  # see the first test
-    assert len(seen) <= 1 + 4  # the blocked listener got its mailbox's worth and missed the rest
+    # Blocked on a preview frame, the slow listener got at most its mailbox's worth (the newest) of the
+    # 10 recorded frames; idle frames after the release may follow, as many as the host's load lets in.
+    assert seen and sum(f.recording for f in seen) <= ListenerThread.MAILBOX
     recorded = [f for f in fast if f.recording]
     assert [f.episode_frame for f in recorded] == list(range(len(recorded)))
     assert all(f.pose_valid and f.pose is not None for f in recorded)

@@ -310,37 +310,38 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         from hardware.sim.objects import UnknownObject
         from unit_collect.app.cli.errors import fail, validation_message
 
-        try:
-            config = SimMotiveConfig(
-                host=host,
-                command_port=command_port,
-                data_port=data_port,
-                rate_hz=rate,
-                multicast=multicast,
-                object=object_name,
-                seed=seed,
-                motion=motion,  # type: ignore[arg-type]
-                sensor_body=sensor_body,
-                object_body=object_body,
-                start_time=start_time,
-                jitter_ms=jitter_ms,
-                dropout_prob=dropout_prob,
-                loss_prob=loss_prob,
-            )
-            motive = SimMotive(config).start()
-        except ValidationError as e:
-            raise fail(validation_message(e, {"rate_hz": "--rate", "object": "--object"})) from None
-        except UnknownObject as e:
-            raise fail(f"--object: {e}") from None
-        except OSError as e:  # a port in use, a host that is not this machine's
-            raise fail(str(e)) from None
         interrupt = _Interrupt()
-        mode = "multicast" if multicast else "unicast"
-        typer.echo(  # the bound ports: with 0 the system chose them
-            f"simulated Motive on {host}:{motive.command_port}/{motive.data_port} ({mode}, {rate:g} Hz); "
-            "Ctrl-C stops"
-        )
+        # Caught before the ports are announced: a SIGTERM right after that line is a clean stop.
         with interrupt.installed():
+            try:
+                config = SimMotiveConfig(
+                    host=host,
+                    command_port=command_port,
+                    data_port=data_port,
+                    rate_hz=rate,
+                    multicast=multicast,
+                    object=object_name,
+                    seed=seed,
+                    motion=motion,  # type: ignore[arg-type]
+                    sensor_body=sensor_body,
+                    object_body=object_body,
+                    start_time=start_time,
+                    jitter_ms=jitter_ms,
+                    dropout_prob=dropout_prob,
+                    loss_prob=loss_prob,
+                )
+                motive = SimMotive(config).start()
+            except ValidationError as e:
+                raise fail(validation_message(e, {"rate_hz": "--rate", "object": "--object"})) from None
+            except UnknownObject as e:
+                raise fail(f"--object: {e}") from None
+            except OSError as e:  # a port in use, a host that is not this machine's
+                raise fail(str(e)) from None
+            mode = "multicast" if multicast else "unicast"
+            typer.echo(  # the bound ports: with 0 the system chose them
+                f"simulated Motive on {host}:{motive.command_port}/{motive.data_port} ({mode}, {rate:g} Hz); "
+                "Ctrl-C stops"
+            )
             motive.serve(interrupt.event)
 
     @bench.command("capture")
