@@ -240,9 +240,9 @@ def test_job_results_flag_a_model_no_better_than_the_baseline(page, server, prep
     assert ["probe_l1", 1] in plotted
     # The other job has no baseline: none is made up.
     open_page(page, server, f"jobs/{jobs['other']}", "jobs")
-    page.wait_for_selector("#results-table")
-    assert page.locator("#job-verdict").count() == 0
-    assert "no baseline" in page.inner_text("#job-results")
+    # A hash change keeps the document: wait for this job's results to replace the flagged job's.
+    page.wait_for_selector("#job-results:has-text('no baseline')")
+    page.wait_for_selector("#job-verdict", state="detached")
     # Compare: the config differences of the two runs.
     page.check(f"#job-table tr[data-id='{jobs['flagged']}'] input[type=checkbox]")
     page.check(f"#job-table tr[data-id='{jobs['other']}'] input[type=checkbox]")
@@ -261,8 +261,9 @@ def test_delete_a_job_and_a_dataset_with_confirm_and_undo(page, server, prepared
     open_page(page, server, "episodes", "episodes")
     page.click(".datasets-panel summary")
     page.fill("input[name=dataset-search]", "scra")
+    # The search filters: 'review' goes (the list reloads asynchronously: wait for it), 'scratch' stays.
+    page.wait_for_selector("#dataset-table tr[data-name='review']", state="detached")
     page.wait_for_selector("#dataset-table tr[data-name='scratch']")
-    assert page.locator("#dataset-table tr[data-name='review']").count() == 0  # the search filters
     page.click("#dataset-table tr[data-name='scratch'] button.delete-dataset")
     page.wait_for_selector(".toast:has-text('Deleted dataset scratch')")
     assert "scratch" not in [d["name"] for d in api(server, "/api/datasets")]
