@@ -63,16 +63,30 @@ class Job:
     out: Path
     argv: list[str]
     meta: dict[str, Any]
+    after: tuple[Job, ...] = ()  # the runs whose output this one reads (a frozen head: its pretraining)
+
+    @property
+    def identity(self) -> Any:
+        """What a finished run must have been made by: its command, and those of the runs it reads (a
+        pretraining redone with other steps makes its frozen heads stale though their commands are
+        the same)."""
+        if not self.after:
+            return self.argv[1:]
+        return {"argv": self.argv[1:], "after": {job.name: job.identity for job in self.after}}
 
     @property
     def done(self) -> bool:
-        """Finished, with exactly this command (a run of another scale or preset is redone)."""
+        """Finished, with exactly this identity (a run of another scale or preset is redone)."""
         mark = self.out / ARGV_MARK
         return (
             (self.out / "summary.json").is_file()
             and mark.is_file()
-            and json.loads(mark.read_text()) == self.argv[1:]
+            and json.loads(mark.read_text()) == self.identity
         )
+
+    def mark_finished(self) -> None:
+        """Record what made the finished run in its directory (``done`` compares it)."""
+        (self.out / ARGV_MARK).write_text(json.dumps(self.identity))
 
     def summary(self) -> dict[str, Any]:
         return json.loads((self.out / "summary.json").read_text())
@@ -167,10 +181,14 @@ def pretrain_jobs(scale: ScienceScale, opts: BenchOptions, data: dict[str, Path]
     return jobs
 
 
-def pose_jobs(scale: ScienceScale, opts: BenchOptions, data: dict[str, Path]) -> list[Job]:
-    """Every (object, task, backbone, seed) pose run, seed by seed, cheap backbones first."""
+def pose_jobs(
+    scale: ScienceScale, opts: BenchOptions, data: dict[str, Path], pretrain: list[Job]
+) -> list[Job]:
+    """Every (object, task, backbone, seed) pose run, seed by seed, cheap backbones first; a frozen
+    head's identity includes its pretraining job's (of ``pretrain``)."""
     runs = opts.out / "runs"
     vq, novq = runs / "pretrain_vq", runs / "pretrain_novq"
+    reads = {job.out: job for job in pretrain}
     seeds = opts.seeds or scale.seeds
     hw = _input_size(opts.preset)
     jobs = []
@@ -182,10 +200,12 @@ def pose_jobs(scale: ScienceScale, opts: BenchOptions, data: dict[str, Path]) ->
                 for task in scale.tasks:
                     name = f"pose_{spec.name}_{task}_{backbone}_s{seed}"
                     extra = ["--task", task, "--set", f"trainer.seed={seed}", "--set", "split.val_ratio=0.2"]
+                    after: tuple[Job, ...] = ()
                     if backbone in ("unit", "no-vq"):
                         rep = vq if backbone == "unit" else novq
                         extra += ["--backbone", "unit", "--representation", str(rep)]
                         epochs = scale.head_epochs
+                        after = (reads[rep],) if rep in reads else ()
                     elif backbone == "cnn-scratch":  # the UniT encoder's architecture, random init, trained
                         extra += ["--backbone", "cnn-scratch", "--representation", str(vq)]
                         epochs = scale.scratch_epochs
@@ -203,7 +223,7 @@ def pose_jobs(scale: ScienceScale, opts: BenchOptions, data: dict[str, Path]) ->
                         "seed": seed,
                         "epochs": epochs,
                     }
-                    jobs.append(Job(name, runs / name, argv, meta))
+                    jobs.append(Job(name, runs / name, argv, meta, after))
     return jobs
 
 
@@ -241,7 +261,7 @@ def run_jobs(jobs: list[Job], *, parallel: int, log_dir: Path, threads: int = 1)
             fh.close()
             running.remove(entry)
             if proc.returncode == 0 and (job.out / "summary.json").is_file():
-                (job.out / ARGV_MARK).write_text(json.dumps(job.argv[1:]))
+                job.mark_finished()
             if proc.returncode != 0 or not job.done:
                 failed.append(job.name)
                 log.error(
@@ -328,7 +348,9 @@ def run_bench(scale: ScienceScale, opts: BenchOptions, *, report_only: bool = Fa
     if "pretrain_vq" in failed:
         raise RuntimeError(f"pretraining failed: see {logs / 'pretrain_vq.txt'}")
     poses = [
-        j for j in pose_jobs(scale, opts, data) if not (j.meta["backbone"] == "no-vq" and not scale.no_vq)
+        j
+        for j in pose_jobs(scale, opts, data, pre)
+        if not (j.meta["backbone"] == "no-vq" and not scale.no_vq)
     ]
     t0 = time.perf_counter()
     if not report_only:

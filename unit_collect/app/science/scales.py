@@ -131,7 +131,9 @@ SCALES: dict[str, ScienceScale] = {
         unseen=DataSpec(
             name="unseen", objects=["nut", "screw", "strawberry"], episodes=10, frames=30, motion="explore"
         ),
-        pretrain_steps=2000,
+        # 8000, not the cpu preset's 2000: measured, unseen objects' reconstruction 1.67x -> 2.20x the mean
+        # frame, the frozen heads unchanged (docs/science.md); about 12 of the scale's ~41 minutes.
+        pretrain_steps=8000,
         backbones=["unit", "no-vq", "cnn-scratch", "resnet34-scratch"],
         tasks=["3d", "6d"],
         seeds=[0, 1, 2],
