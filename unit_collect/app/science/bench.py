@@ -194,8 +194,9 @@ def pose_jobs(
     jobs = []
     order = {"unit": 0, "no-vq": 1, "cnn-scratch": 2, "resnet34-scratch": 3}
     # Seed by seed (each seed's full comparison before the next: a partial run still compares them all).
+    backbones = [b for b in scale.backbones if b != "no-vq" or scale.no_vq]  # no w/o-VQ pretraining: none
     for seed in seeds:
-        for backbone in sorted(scale.backbones, key=order.__getitem__):
+        for backbone in sorted(backbones, key=order.__getitem__):
             for spec in scale.pose:
                 for task in scale.tasks:
                     name = f"pose_{spec.name}_{task}_{backbone}_s{seed}"
@@ -205,7 +206,7 @@ def pose_jobs(
                         rep = vq if backbone == "unit" else novq
                         extra += ["--backbone", "unit", "--representation", str(rep)]
                         epochs = scale.head_epochs
-                        after = (reads[rep],) if rep in reads else ()
+                        after = (reads[rep],)
                     elif backbone == "cnn-scratch":  # the UniT encoder's architecture, random init, trained
                         extra += ["--backbone", "cnn-scratch", "--representation", str(vq)]
                         epochs = scale.scratch_epochs
@@ -347,11 +348,7 @@ def run_bench(scale: ScienceScale, opts: BenchOptions, *, report_only: bool = Fa
     timings["pretrain_s"] = time.perf_counter() - t0
     if "pretrain_vq" in failed:
         raise RuntimeError(f"pretraining failed: see {logs / 'pretrain_vq.txt'}")
-    poses = [
-        j
-        for j in pose_jobs(scale, opts, data, pre)
-        if not (j.meta["backbone"] == "no-vq" and not scale.no_vq)
-    ]
+    poses = pose_jobs(scale, opts, data, pre)
     t0 = time.perf_counter()
     if not report_only:
         failed += run_jobs(poses, parallel=opts.jobs, log_dir=logs, threads=opts.threads)
